@@ -219,9 +219,16 @@ def test_imitation_error(n_two):
     with pytest.raises(ValueError, match="joints"):
         evaluate(ZeroPolicy(n_two), TWO, episodes=1, max_steps=2,
                  demos=[{"seed": seed, "qpos": q[:, :3]}])
-    with pytest.raises(ValueError, match="no demo seed"):
+    # a demo on a seed outside the evaluation seeds gets its own (imitation-only) rollout
+    q5 = _demo_qpos(n_two, 5, 6)
+    r = evaluate(ZeroPolicy(n_two), TWO, episodes=1, max_steps=6,
+                 demos=[{"seed": 5, "qpos": q5 + 0.2}, {"seed": seed, "qpos": q}])
+    assert r.imitation_error == pytest.approx(0.1)  # mean of 0.2 (seed 5) and 0.0
+    assert r.imitation_episodes == 2 and len(r.episodes) == 1
+    assert r.episodes[0]["imitation_error"] == 0.0
+    with pytest.raises(ValueError, match="repeats seed"):
         evaluate(ZeroPolicy(n_two), TWO, episodes=1, max_steps=2,
-                 demos=[{"seed": 5, "qpos": q}])
+                 demos=[{"seed": 5, "qpos": q}, {"seed": 5, "qpos": q}])
     with pytest.raises(ValueError, match="'seed' and 'qpos'"):
         evaluate(ZeroPolicy(n_two), TWO, episodes=1, demos=[{"qpos": q}])
 

@@ -52,6 +52,10 @@ class _PositionFrameTask(mink.FrameTask):
         super().set_target(transform_target_to_world)
         self._target = transform_target_to_world.translation().copy()
 
+    def set_position_cost(self, position_cost) -> None:
+        super().set_position_cost(position_cost)
+        self._w = np.broadcast_to(np.asarray(position_cost, dtype=float), (3,)).copy()
+
     def set_position(self, position: np.ndarray) -> None:
         """Cheaper than ``set_target`` when only the position matters."""
         self._target = np.asarray(position, dtype=float)
@@ -174,6 +178,11 @@ class IKExecutor:
     def reset(self) -> None:
         self._last = self.env.data.ctrl.copy()
         self.n_failed = 0
+
+    def hold(self, ctrl: np.ndarray) -> None:
+        """Make ``ctrl`` the command held when a later solve fails (e.g. after a caller
+        overrode some joints of the last solution)."""
+        self._last = np.asarray(ctrl, dtype=float).copy()
 
     def sync(self) -> None:
         """Load the env's measured robot joint positions into the planner's configuration."""

@@ -19,14 +19,20 @@ with a 95% percentile-bootstrap CI (2000 resamples of the episodes, generator se
 episodes that succeeded at some step (``None`` if none did); ``safe_deploy_rate``, the fraction
 of episodes that broke no safety rule; ``imitation_error`` (below).
 
+Policies that read the simulator state (the scripted experts) have a ``bind(env)`` method;
+``evaluate`` calls it with the ``DexEnv`` (``env.unwrapped``) once per env it makes, before the
+first episode.
+
 Demonstrations (``demos``): a list of dicts ``{"seed": int, "qpos": array (T, n_robot_joints)}``
 where ``qpos[0]`` is the robot's joint positions (``env.robot_joints`` order, i.e.
 ``data.qpos[env.robot_qadr]``) right after ``env.reset(seed=seed)`` and ``qpos[t]`` after ``t``
 steps. For each evaluated episode whose seed has a demo, the imitation error is the mean
 absolute joint-position difference (rad; m for slides) between the rollout and the demo over
 their common steps and all robot joints; the result's ``imitation_error`` is its mean over
-those episodes (``None`` when no demos are given). Demos whose seeds match no evaluation seed
-are an error.
+those episodes (``None`` when no demos are given). A demo whose seed is not an evaluation seed
+(e.g. the held-out split of a dataset recorded on training seeds, :func:`dexenvs.demos.load`)
+gets one extra rollout from its own seed, used for the imitation error only (it counts in no
+other figure); the result's ``imitation_episodes`` says how many demos were compared.
 """
 
 from __future__ import annotations
@@ -199,10 +205,14 @@ def _run_chunk(spec: _Spec, items: list[tuple[int, int]]) -> list[tuple[int, dic
     policy = _load_policy(spec.policy) if isinstance(spec.policy, str) else spec.policy
     env = gym.make(spec.env_id, **spec.make_kwargs)
     try:
+        bind = getattr(policy, "bind", None)
+        if callable(bind):
+            bind(env.unwrapped)
         monitor = SafetyMonitor(env.unwrapped)
         out = []
         for index, seed in items:
-            rec, frames = _run_episode(env, policy, monitor, seed, index in spec.video,
+            rec, frames = _run_episode(env, policy, monitor, seed,
+                                       index >= 0 and index in spec.video,
                                        spec.demos.get(seed))
             out.append((index, rec.to_dict(), frames))
         return out
@@ -242,7 +252,7 @@ def _seeds(episodes: int, seeds) -> list[int]:
     return out
 
 
-def _demos(demos, seeds: list[int]) -> dict[int, np.ndarray]:
+def _demos(demos) -> dict[int, np.ndarray]:
     if demos is None:
         return {}
     by_seed = {}
@@ -254,12 +264,13 @@ def _demos(demos, seeds: list[int]) -> dict[int, np.ndarray]:
         if q.ndim != 2 or len(q) == 0 or not np.isfinite(q).all():
             raise ValueError(f"demos[{i}]['qpos'] must be a finite (T, n_robot_joints) array, "
                              f"got shape {q.shape}")
-        by_seed[int(d["seed"])] = q
-    wanted = {s: q for s, q in by_seed.items() if s in set(seeds)}
-    if not wanted:
-        raise ValueError("no demo seed matches an evaluation seed (demo seeds: "
-                         f"{sorted(by_seed)[:5]}..., evaluation seeds from {seeds[0]})")
-    return wanted
+        seed = d["seed"]
+        if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+            raise ValueError(f"demos[{i}]['seed'] must be an int, got {seed!r}")
+        if int(seed) in by_seed:
+            raise ValueError(f"demos[{i}] repeats seed {int(seed)}; one demo per seed")
+        by_seed[int(seed)] = q
+    return by_seed
 
 
 def _policy_info(policy, path: str | None) -> dict[str, Any]:
@@ -391,7 +402,8 @@ def evaluate(policy, env_id: str, episodes: int = 100, seeds=None, env_kwargs=No
     make_kwargs = dict(kwargs)
     if video_idx:
         make_kwargs["render_mode"] = "rgb_array"
-    demo_map = _demos(demos, seed_list)
+    demo_map = _demos(demos)
+    extra_seeds = sorted(set(demo_map) - set(seed_list))
     if not isinstance(workers, int | np.integer) or workers < 1:
         raise ValueError(f"workers must be a positive int, got {workers!r}")
     workers = min(int(workers), len(seed_list))
@@ -405,7 +417,8 @@ def evaluate(policy, env_id: str, episodes: int = 100, seeds=None, env_kwargs=No
 
     spec = _Spec(policy=path if path is not None else policy, env_id=env_id,
                  make_kwargs=make_kwargs, video=video_idx, demos=demo_map)
-    items = list(enumerate(seed_list))
+    # demo seeds outside the evaluation seeds: imitation-only rollouts (negative indices)
+    items = list(enumerate(seed_list)) + [(-1 - k, s) for k, s in enumerate(extra_seeds)]
     if workers == 1:
         outputs = _run_chunk(spec, items)
     else:
@@ -416,8 +429,14 @@ def evaluate(policy, env_id: str, episodes: int = 100, seeds=None, env_kwargs=No
             futures = [pool.submit(_run_chunk, spec, c) for c in chunks]
             outputs = [o for f in futures for o in f.result()]
     outputs.sort(key=lambda o: o[0])
+    extra_imitation = [o[1]["imitation_error"] for o in outputs if o[0] < 0]
+    outputs = [o for o in outputs if o[0] >= 0]
     episode_dicts = [o[1] for o in outputs]
     records = [EpisodeRecord.from_dict(d) for d in episode_dicts]
+    agg = aggregate(records)
+    imitation = [r.imitation_error for r in records if r.imitation_error is not None]
+    imitation += [float(v) for v in extra_imitation]
+    agg["imitation_error"] = float(np.mean(imitation)) if imitation else None
 
     if video is not None:
         from dexenvs.harness.video import write_video
@@ -432,6 +451,7 @@ def evaluate(policy, env_id: str, episodes: int = 100, seeds=None, env_kwargs=No
     curve = learning_curve if learning_curve is not None else (curve or info["learning_curve"])
     return Result(env_id=env_id, env_kwargs=_jsonable(kwargs), trainer=str(info["trainer"]),
                   trainer_config=info["config"], policy_path=path, training=train,
-                  eval_seeds=seed_list, episodes=episode_dicts, **aggregate(records),
+                  eval_seeds=seed_list, episodes=episode_dicts, **agg,
+                  imitation_episodes=len(imitation) if demo_map else None,
                   learning_curve=_jsonable(curve) if curve is not None else None,
                   provenance=provenance())

@@ -25,7 +25,7 @@ import secrets
 import socket
 import subprocess
 import tempfile
-from dataclasses import dataclass, field, fields
+from dataclasses import MISSING, dataclass, field, fields
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -105,6 +105,7 @@ RESULT_SCHEMA: dict[str, Any] = {
         "median_time_to_success": {"type": ["number", "null"], "minimum": 0},
         "safe_deploy_rate": _RATE,
         "imitation_error": {"type": ["number", "null"], "minimum": 0},
+        "imitation_episodes": {"type": ["integer", "null"], "minimum": 0},
         "learning_curve": {
             "type": ["array", "null"],
             "items": {
@@ -255,6 +256,9 @@ class Result:
     learning_curve: list | None
     provenance: dict
     schema_version: int = SCHEMA_VERSION
+    #: how many demos the imitation error averages over (None without demos); optional in
+    #: the JSON (older results lack it)
+    imitation_episodes: int | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return json.loads(json.dumps({f.name: getattr(self, f.name) for f in fields(self)}))
@@ -262,7 +266,8 @@ class Result:
     @classmethod
     def from_dict(cls, d: dict) -> Result:
         validate_result(d)
-        return cls(**{f.name: d[f.name] for f in fields(cls)})
+        return cls(**{f.name: d[f.name] for f in fields(cls)
+                      if f.name in d or f.default is MISSING})
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True, allow_nan=False) + "\n"
