@@ -164,7 +164,7 @@ def test_train_help_lists_the_trainers_config_fields_with_their_docstrings(tmp_p
             assert f"{name} (" in proc.stdout and repr(default) in proc.stdout
             assert doc.split()[0] in proc.stdout
     proc = run("train", "--help", cwd=tmp_path)
-    assert proc.returncode == 0 and "trainers: random, zero" in proc.stdout, proc.stdout
+    assert proc.returncode == 0 and "trainers: expert, random, zero" in proc.stdout, proc.stdout
 
 
 def test_train_eval_render_and_leaderboard_end_to_end(tmp_path):

@@ -10,10 +10,11 @@
     policy = trainers.load_policy("outputs/random-policy")
 
 ``trainers.names()`` lists the registered trainers; importing this package registers the
-reference trainers ``random`` and ``zero`` (:mod:`trainers.reference`).
+reference trainers ``random`` and ``zero`` (:mod:`trainers.reference`) and the scripted
+experts' ``expert`` (:mod:`trainers.expert`).
 """
 
-from trainers import reference  # noqa: F401  (registers "random" and "zero")
+from trainers import expert, reference  # noqa: F401  (register "expert", "random", "zero")
 from trainers.api import (
     FORMAT,
     FORMAT_VERSION,

@@ -1,0 +1,134 @@
+"""Scripted experts, one per task family, built on the execution layer.
+
+::
+
+    import gymnasium as gym
+    import dexenvs
+    from dexenvs.experts import Expert
+
+    env = gym.make("dexenvs/CubeGrasp-v0")          # joint_pos, the expert's action mode
+    expert = Expert(env.unwrapped)                  # reads the true state of this env
+    obs, info = env.reset(seed=0)
+    expert.reset()
+    while True:
+        obs, r, term, trunc, info = env.step(expert.act())
+        if term or trunc:
+            break
+
+Each step the task's :class:`~dexenvs.experts.base.Script` plans keypoint targets (palm centre
+and five fingertips; sometimes a palm orientation and a few direct finger-joint targets) from
+the simulator state; :class:`~dexenvs.control.ik.IKExecutor` turns them into joint targets
+under the robot's joint, velocity and collision limits, and the expert returns them as a
+``joint_pos`` action. ``expert.last_plan`` holds the keypoint targets of the last step (the
+demonstration recorder stores them). The trainer ``expert`` (``trainers.expert``) wraps this
+as a saved, harness-evaluated policy.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from dexenvs.experts.base import KEYPOINTS, Plan, Script
+
+if TYPE_CHECKING:
+    from dexenvs.core.env import DexEnv
+
+#: task class name -> (module, script class) of its expert
+SCRIPTS: dict[str, tuple[str, str]] = {
+    "CubeGrasp": ("dexenvs.experts.cube", "GraspScript"),
+    "CubeTwoFinger": ("dexenvs.experts.cube", "TwoFingerScript"),
+    "CubeReorient": ("dexenvs.experts.cube", "ReorientScript"),
+    "CubeFlip": ("dexenvs.experts.cube", "ReorientScript"),
+    "WheelTurn": ("dexenvs.experts.wheel", "WheelScript"),
+    "BottleOpen": ("dexenvs.experts.bottle", "BottleScript"),
+    "BottleCap": ("dexenvs.experts.bottle", "BottleScript"),
+    "PickPlace": ("dexenvs.experts.pick_place", "PickPlaceScript"),
+    "Wipe": ("dexenvs.experts.wipe", "WipeScript"),
+}
+
+__all__ = ["KEYPOINTS", "SCRIPTS", "Expert", "Plan", "Script", "script_class"]
+
+
+def script_class(task_name: str) -> type[Script]:
+    if task_name not in SCRIPTS:
+        raise ValueError(f"no scripted expert for task {task_name!r}; experts exist for: "
+                         f"{', '.join(SCRIPTS)}")
+    module, cls = SCRIPTS[task_name]
+    return getattr(importlib.import_module(module), cls)
+
+
+class Expert:
+    """Runs a task's script through the IK executor on one env (``env.unwrapped``).
+
+    The env must use ``action_mode="joint_pos"``; ``speed`` (> 0) scales the script's clock."""
+
+    def __init__(self, env: DexEnv, speed: float = 1.0, solver: str = "daqp") -> None:
+        from dexenvs.control.ik import IKExecutor
+
+        env = getattr(env, "unwrapped", env)
+        if env.action_mode != "joint_pos":
+            raise ValueError(f"the expert emits joint_pos actions; make the env with "
+                             f"action_mode='joint_pos' (got {env.action_mode!r})")
+        if not (np.isfinite(speed) and speed > 0):
+            raise ValueError(f"speed must be a finite number > 0, got {speed!r}")
+        self.env = env
+        self.speed = float(speed)
+        self.script = script_class(type(env.task).__name__)(env)
+        self.ik = IKExecutor(env, "default", solver, orientation=self.script.orientation)
+        if self.ik.keypoints and self.ik.keypoints[0] == "palm":
+            palm_task = self.ik.frame_tasks[0]
+            palm_task.set_position_cost(self.script.palm_cost[0])
+            if self.ik.orientation:
+                palm_task.set_orientation_cost(self.script.palm_cost[1])
+        # the plan's rows the IK can act on (a palm on a fixed mount with frozen wrist joints,
+        # or fingers the task does not drive, are not movable)
+        self._rows = np.array([KEYPOINTS.index(k) for k in self.ik.keypoints], dtype=int)
+        # hand joint name (no prefix) -> actuator index, for the plans' joint overrides
+        self._joint_act = {}
+        for i, name in enumerate(env.actuator_names):
+            short = name.split("_A_", 1)[1] if "_A_" in name else None
+            if short is not None:
+                self._joint_act[short] = i
+        self._low, self._span = env._act_low, env._act_span
+        self._active = env.active_actuators
+        self._t = 0
+        self.last_plan: Plan | None = None
+
+    def reset(self) -> None:
+        """Call after every ``env.reset``: re-reads the initial state."""
+        self.ik.reset()
+        self._t = 0
+        self.script.start()
+        self.last_plan = None
+
+    def act(self) -> np.ndarray:
+        plan = self.script.plan(self._t * self.speed)
+        self._t += 1
+        self.last_plan = plan
+        from dexenvs.control.keypoints import KeypointCommand
+
+        targets = np.asarray(plan.targets, dtype=float)
+        if targets.shape != (len(KEYPOINTS), 3):
+            raise ValueError(f"a plan has one target per keypoint {KEYPOINTS}: shape "
+                             f"({len(KEYPOINTS)}, 3), got {targets.shape}")
+        if len(self._rows):
+            quat = None
+            if self.ik.orientation:  # no orientation in the plan: hold the current one
+                quat = self.script.palm_quat() if plan.palm_quat is None else plan.palm_quat
+            cmd = KeypointCommand(targets[self._rows], quat, horizon=self.env.control_dt)
+            ctrl, _info = self.ik.solve(cmd)
+        else:
+            ctrl = self.env.data.ctrl.copy()
+        for joint, value in plan.joints.items():
+            i = self._joint_act.get(joint)
+            if i is None:
+                raise ValueError(f"plan names joint {joint!r}, which has no actuator; hand "
+                                 f"actuators: {', '.join(self._joint_act)}")
+            ctrl[i] = value
+        ctrl = np.clip(ctrl, self.env.ctrl_low, self.env.ctrl_high)
+        self.ik.hold(ctrl)  # a later QP failure holds this, overrides included
+        a = 2.0 * (ctrl[self._active] - self._low) / self._span - 1.0
+        return np.clip(a, -1.0, 1.0).astype(np.float32)

@@ -1,0 +1,173 @@
+"""The scripted experts: they run on every env, solve their tasks on a few seeds, and go
+through the trainer API and the harness like any other policy."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dexenvs
+import trainers
+from dexenvs.experts import SCRIPTS, Expert, script_class
+from dexenvs.harness import evaluate
+from trainers.api import CheckpointError
+from trainers.expert import ExpertPolicy
+
+#: seeds each expert solves (a regression check: the experts are deterministic). Envs whose
+#: expert solves too few seeds to list are smoke-tested only (see the leaderboard for rates).
+SOLVED = {
+    "dexenvs/CubeGrasp-v0": (1_000_000, 1_000_001, 1_000_002),
+}
+
+
+def _rollout(env, expert, seed):
+    env.reset(seed=seed)
+    expert.reset()
+    steps, info = 0, {}
+    while True:
+        action = expert.act()
+        assert action.shape == env.action_space.shape and action.dtype == np.float32
+        assert np.all(np.abs(action) <= 1.0)
+        _obs, _r, term, trunc, info = env.step(action)
+        steps += 1
+        if term or trunc:
+            return info, steps
+
+
+def test_every_env_has_an_expert():
+    for env_id in dexenvs.ENV_IDS:
+        env = gym.make(env_id)
+        try:
+            assert type(env.unwrapped.task).__name__ in SCRIPTS, env_id
+        finally:
+            env.close()
+
+
+@pytest.mark.parametrize("env_id", dexenvs.ENV_IDS)
+def test_expert_runs_within_the_limits(env_id):
+    from dexenvs.harness.safety import SafetyMonitor
+
+    env = gym.make(env_id)
+    try:
+        expert = Expert(env.unwrapped)
+        monitor = SafetyMonitor(env.unwrapped)
+        env.reset(seed=1_000_000)
+        expert.reset()
+        monitor.reset()
+        for _ in range(40):
+            _obs, _r, term, trunc, info = env.step(expert.act())
+            monitor.check()
+            assert not info["sim_unstable"]
+            if term or trunc:
+                break
+        assert expert.last_plan is not None and expert.last_plan.targets.shape == (6, 3)
+        assert monitor.violation is None, monitor.violation.describe()
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("env_id", sorted(SOLVED))
+def test_expert_solves_known_seeds(env_id):
+    env = gym.make(env_id)
+    try:
+        expert = Expert(env.unwrapped)
+        for seed in SOLVED[env_id]:
+            info, _ = _rollout(env, expert, seed)
+            assert info["is_success"], f"{env_id} seed {seed}: {info}"
+    finally:
+        env.close()
+
+
+def test_expert_is_deterministic():
+    env = gym.make("dexenvs/CubeGrasp-v0")
+    try:
+        expert = Expert(env.unwrapped)
+        np.testing.assert_array_equal(_actions(env, expert, 5), _actions(env, expert, 5))
+    finally:
+        env.close()
+
+
+def _actions(env, expert, seed, n=30):
+    env.reset(seed=seed)
+    expert.reset()
+    out = []
+    for _ in range(n):
+        a = expert.act()
+        out.append(a)
+        env.step(a)
+    return np.array(out)
+
+
+def test_expert_needs_joint_pos_and_a_known_task():
+    env = gym.make("dexenvs/CubeGrasp-v0", action_mode="joint_delta")
+    try:
+        with pytest.raises(ValueError, match="joint_pos"):
+            Expert(env.unwrapped)
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="no scripted expert"):
+        script_class("Juggle")
+    env = gym.make("dexenvs/CubeGrasp-v0")
+    try:
+        with pytest.raises(ValueError, match="speed"):
+            Expert(env.unwrapped, speed=0.0)
+    finally:
+        env.close()
+
+
+def test_speed_factor_shortens_the_script():
+    env = gym.make("dexenvs/CubeGrasp-v0")
+    try:
+        slow, fast = Expert(env.unwrapped, speed=1.0), Expert(env.unwrapped, speed=2.0)
+        a_fast = _actions(env, fast, 3, n=20)
+        a_slow = _actions(env, slow, 3, n=40)
+        assert not np.array_equal(a_fast, a_slow[:20])
+    finally:
+        env.close()
+
+
+# ------------------------------------------------------------------ trainer and harness
+def test_expert_trainer_policy_round_trip(tmp_path):
+    trainer = trainers.make("expert", speed=1.0)
+    policy = trainer.fit("dexenvs/CubeGrasp-v0", trainers.Budget(steps=1))
+    assert isinstance(policy, ExpertPolicy) and policy.action_mode == "joint_pos"
+    with pytest.raises(RuntimeError, match="bind"):
+        policy.act(None)
+    path = policy.save(tmp_path / "expert")
+    loaded = trainers.load_policy(path)
+    assert isinstance(loaded, ExpertPolicy) and loaded.speed == 1.0
+    env = gym.make("dexenvs/CubeGrasp-v0")
+    try:
+        for p in (policy, loaded):
+            p.bind(env)
+        env.reset(seed=7)
+        policy.reset(7)
+        a = policy.act(None)
+        env.reset(seed=7)
+        loaded.reset(7)
+        np.testing.assert_array_equal(a, loaded.act(None))
+    finally:
+        env.close()
+
+
+def test_expert_manifest_is_checked(tmp_path):
+    import json
+
+    policy = trainers.make("expert").fit("dexenvs/CubeGrasp-v0", trainers.Budget(steps=1))
+    path = policy.save(tmp_path / "expert")
+    manifest = json.loads((path / "manifest.json").read_text())
+    manifest["extra"]["solver"] = "magic"
+    (path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(CheckpointError, match="solver"):
+        trainers.load_policy(path)
+
+
+def test_harness_binds_the_expert_and_workers_agree(tmp_path):
+    policy = trainers.make("expert").fit("dexenvs/CubeGrasp-v0", trainers.Budget(steps=1))
+    one = evaluate(policy, "dexenvs/CubeGrasp-v0", episodes=2, max_steps=60)
+    path = policy.save(tmp_path / "expert")
+    two = evaluate(str(path), "dexenvs/CubeGrasp-v0", episodes=2, max_steps=60, workers=2)
+    assert one.trainer == two.trainer == "expert"
+    assert [e["return"] for e in one.episodes] == [e["return"] for e in two.episodes]
+    assert one.safe_deploy_rate == 1.0
