@@ -427,9 +427,16 @@ def cmd_eval(args) -> int:
     _print_err(f"evaluating on {env_id}: {n} episodes"
                + (f" (seeds {seeds[0]}..{seeds[-1]})" if seeds else " (frozen evaluation seeds)")
                + (f", {args.workers} workers" if args.workers > 1 else ""))
+    demos = None
+    if args.demos:
+        from dexenvs import demos as demo_io
+
+        demos = demo_io.harness_demos(demo_io.load(env_id, split="heldout", name=args.demos))
+        _print_err(f"imitation error against the {len(demos)} held-out demos of "
+                   f"{demo_io.dataset_id(env_id, args.demos)}")
     result = evaluate(policy_ref, env_id, episodes=n, seeds=seeds, workers=args.workers,
                       video=args.video, log=args.log, training=training,
-                      max_steps=args.max_steps)
+                      max_steps=args.max_steps, demos=demos)
     if command and isinstance(getattr(result, "trainer_config", None), dict):
         result.trainer_config.setdefault("command", command)
     saved = None
@@ -547,6 +554,34 @@ def cmd_sweep(args) -> int:
     return 1 if failed else 0
 
 
+def cmd_demos(args) -> int:
+    from dexenvs import demos
+
+    if args.action == "generate":
+        env_id = resolve_env_id(args.env)
+        report = demos.generate(env_id, args.episodes, seed=args.seed,
+                                speed_jitter=args.speed_jitter, name=args.name,
+                                overwrite=args.overwrite,
+                                env_kwargs=parse_kv(args.env_kwarg, "--env-kwarg"),
+                                progress=_print_err)
+        print(f"{report.dataset_id}: {report.episodes} episodes ({report.steps} steps) written "
+              f"to {report.path}; {report.dropped} failed episode(s) dropped; "
+              f"{report.seconds:.1f} s")
+        return 0
+    if args.action == "list":
+        root = demos.data_root()
+        found = sorted(p.parent.parent.relative_to(root)
+                       for p in root.glob("dexenvs/*/*/data/metadata.json"))
+        if not found:
+            print(f"no dexenvs datasets under {root}")
+        for did in found:
+            meta = json.loads((root / did / "data" / "metadata.json").read_text())
+            print(f"{did}  episodes={meta.get('total_episodes')}  "
+                  f"steps={meta.get('total_steps')}")
+        return 0
+    raise UserError(f"unknown demos action {args.action!r}; use generate or list")
+
+
 def cmd_leaderboard(args) -> int:
     if args.action != "build":
         raise UserError(f"unknown leaderboard action {args.action!r}")
@@ -617,6 +652,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--log", metavar="PATH", help="per-episode log (.csv or .json)")
     p.add_argument("--max-steps", type=int, metavar="N",
                    help="cap episodes at N steps (smoke tests only; recorded in env_kwargs)")
+    p.add_argument("--demos", metavar="NAME",
+                   help="report the imitation error against the held-out split of the env's "
+                        "demo dataset NAME (e.g. expert; see 'demos generate')")
     p.add_argument("--json", action="store_true", help="print the result JSON on stdout")
     p.add_argument("--no-save", action="store_true", help="do not write the result file")
     p.add_argument("--results", default="leaderboards/results", metavar="DIR",
@@ -666,6 +704,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--results", default="leaderboards/results", metavar="DIR",
                    help="where results are written (default leaderboards/results)")
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("demos", help="record scripted-expert demonstrations (Minari datasets)",
+                       description="Demonstration datasets in Minari format, recorded from the "
+                                   "scripted experts; stored under $MINARI_DATASETS_PATH or "
+                                   "~/.minari/datasets.")
+    dsub = p.add_subparsers(dest="action", metavar="ACTION", parser_class=_Parser)
+    g = dsub.add_parser("generate", help="roll the expert out and keep the successful episodes",
+                        description="Roll the env's scripted expert out on seeds SEED.. and "
+                                    "write the successful episodes as the Minari dataset "
+                                    "dexenvs/<Env>/<name>-v0 (failed ones are dropped and "
+                                    "counted). Same arguments, same data.")
+    g.add_argument("--env", required=True, metavar="ID", help="env id, e.g. CubeGrasp")
+    g.add_argument("--episodes", required=True, type=int, metavar="N",
+                   help="episodes to roll out (seeds SEED .. SEED+N-1)")
+    g.add_argument("--seed", type=int, default=0, help="first seed (default 0; < 1,000,000)")
+    g.add_argument("--speed-jitter", type=float, default=0.0, metavar="F",
+                   help="play each episode at a constant speed drawn log-uniformly from "
+                        "[1/(1+F), 1+F] (default 0: speed 1)")
+    g.add_argument("--name", metavar="NAME",
+                   help="dataset name (default expert, or expert-jitter with --speed-jitter)")
+    g.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    g.add_argument("--env-kwarg", action="append", default=[], metavar="KEY=VALUE",
+                   help="env keyword argument (repeatable), e.g. mount=floating")
+    dsub.add_parser("list", help="the dexenvs datasets in the data folder",
+                    description="List the dexenvs demonstration datasets in the data folder.")
+    p.set_defaults(func=cmd_demos)
 
     p = sub.add_parser("leaderboard", help="build the leaderboard README and plots",
                        description="Leaderboard tools.")
@@ -725,9 +789,12 @@ def main(argv: list[str] | None = None) -> int:
             setattr(args, dest, [*getattr(args, dest), *extra])
         if args.command is None:
             raise UserError("no command given; choose one of: list, info, train, eval, render, "
-                            "sweep, leaderboard (see 'dexenvs --help')")
+                            "sweep, demos, leaderboard (see 'dexenvs --help')")
         if args.command == "leaderboard" and args.action is None:
             raise UserError("leaderboard needs an action: build (see 'dexenvs leaderboard "
+                            "--help')")
+        if args.command == "demos" and args.action is None:
+            raise UserError("demos needs an action: generate or list (see 'dexenvs demos "
                             "--help')")
         return int(args.func(args) or 0)
     except KeyboardInterrupt:

@@ -1,0 +1,186 @@
+"""Demonstration datasets: Minari round trip, env recovery, replay determinism, splits, safety."""
+
+from __future__ import annotations
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import dexenvs  # noqa: F401
+from dexenvs import demos
+
+minari = pytest.importorskip("minari")
+pytest.importorskip("h5py")
+pytest.importorskip("jax")
+
+ENV = "dexenvs/CubeGrasp-v0"
+N_EPISODES = 4
+
+
+@pytest.fixture(scope="module")
+def root(tmp_path_factory):
+    path = tmp_path_factory.mktemp("minari")
+    mp = pytest.MonkeyPatch()
+    mp.setenv("MINARI_DATASETS_PATH", str(path))
+    yield path
+    mp.undo()
+
+
+@pytest.fixture(scope="module")
+def report(root):
+    return demos.generate(ENV, N_EPISODES, seed=0)
+
+
+def test_generate_reports_kept_and_dropped(report, root):
+    assert report.dataset_id == "dexenvs/CubeGrasp/expert-v0"
+    assert report.path == root / report.dataset_id
+    assert report.episodes + report.dropped == N_EPISODES
+    assert report.episodes >= 1
+    assert report.steps == 100 * report.episodes  # CubeGrasp never ends early on success
+    # no temporary folders left beside the dataset
+    assert not [p for p in root.iterdir() if p.name.startswith(".")]
+
+
+def test_round_trip_through_minari(report):
+    ds = minari.load_dataset(report.dataset_id)
+    assert ds.total_episodes == report.episodes
+    loaded = demos.load(ENV, split="all")
+    assert len(loaded) == report.episodes
+    metas = list(ds.storage.get_episode_metadata(range(ds.total_episodes)))
+    for ep, meta, demo in zip(ds.iterate_episodes(), metas, loaded, strict=True):
+        assert meta["seed"] == demo.seed and meta["env_id"] == ENV
+        assert meta["seed"] not in report.dropped_seeds
+        np.testing.assert_array_equal(ep.observations, demo.observations)
+        np.testing.assert_array_equal(ep.actions, demo.actions)
+        t = len(ep.actions)
+        assert demo.observations.shape[0] == t + 1
+        assert demo.keypoint_targets.shape == (t + 1, 6, 3)
+        assert demo.robot_qpos.shape == (t + 1, 30) and demo.robot_qvel.shape == (t + 1, 30)
+        assert demo.object_pose.shape == (t + 1, 1, 7)
+        assert demo.touch.shape == (t + 1, 5) and demo.joint_targets.shape == (t + 1, 26)
+        assert np.asarray(ep.infos["is_success"])[-1]  # only successful episodes are kept
+        assert np.all((demo.actions >= -1) & (demo.actions <= 1))
+        # quaternions are unit, object poses finite
+        np.testing.assert_allclose(np.linalg.norm(demo.object_pose[..., 3:], axis=-1), 1.0,
+                                   atol=1e-9)
+
+
+def test_recover_environment_makes_a_working_env(report):
+    ds = minari.load_dataset(report.dataset_id)
+    env = ds.recover_environment()
+    try:
+        assert env.spec.id == ENV
+        assert env.unwrapped.action_mode == "joint_pos"
+        obs, _ = env.reset(seed=0)
+        ep = next(ds.iterate_episodes())
+        obs, *_ = env.step(ep.actions[0])
+        assert obs.shape == ep.observations.shape[1:]
+    finally:
+        env.close()
+
+
+def test_replaying_actions_reproduces_the_states(report):
+    env = gym.make(ENV, action_mode="joint_pos")
+    u = env.unwrapped
+    try:
+        for demo in demos.load(ENV, split="all"):
+            obs, _ = env.reset(seed=demo.seed)
+            np.testing.assert_array_equal(obs, demo.observations[0])
+            for t, action in enumerate(demo.actions):
+                obs, *_ = env.step(action)
+                np.testing.assert_array_equal(obs, demo.observations[t + 1])
+                np.testing.assert_array_equal(u.data.qpos[u.robot_qadr], demo.robot_qpos[t + 1])
+    finally:
+        env.close()
+
+
+def test_same_arguments_give_identical_data(report, root):
+    again = demos.generate(ENV, N_EPISODES, seed=0, name="again")
+    assert again.episodes == report.episodes
+    for a, b in zip(demos.load(ENV, split="all"), demos.load(ENV, split="all", name="again"),
+                    strict=True):
+        assert a.seed == b.seed
+        for field in ("observations", "actions", "keypoint_targets", "robot_qpos",
+                      "object_pose", "touch"):
+            np.testing.assert_array_equal(getattr(a, field), getattr(b, field))
+
+
+def test_existing_dataset_is_never_replaced_silently(report):
+    with pytest.raises(FileExistsError, match="already exists"):
+        demos.generate(ENV, 1, seed=0)
+
+
+def test_splits_are_disjoint_and_deterministic(report):
+    train = demos.load(ENV, split="train")
+    held = demos.load(ENV, split="heldout")
+    n = report.episodes
+    if n > 1:
+        assert len(held) == min(max(1, math.ceil(0.1 * n)), n - 1)
+    assert {d.seed for d in train}.isdisjoint({d.seed for d in held})
+    assert [d.seed for d in train + held] == [d.seed for d in demos.load(ENV, split="all")]
+    assert [d.seed for d in demos.load(ENV, split="train", episodes=1)] == [train[0].seed]
+
+
+def test_interrupted_generation_leaves_no_dataset(root, monkeypatch):
+    from dexenvs.experts import Expert
+
+    calls = {"n": 0}
+    real_act = Expert.act
+
+    def flaky_act(self):
+        calls["n"] += 1
+        if calls["n"] == 150:  # in the recording pass (the first pass takes 100 steps)
+            raise KeyboardInterrupt
+        return real_act(self)
+
+    monkeypatch.setattr(Expert, "act", flaky_act)
+    with pytest.raises(KeyboardInterrupt):
+        demos.generate(ENV, 1, seed=0, name="interrupted")
+    assert not (root / "dexenvs/CubeGrasp/interrupted-v0").exists()
+    assert not [p for p in root.iterdir() if p.name.startswith(".")]
+
+
+def test_speed_jitter(root):
+    speeds = [demos.speed_factor(s, 0.4) for s in range(200)]
+    assert speeds == [demos.speed_factor(s, 0.4) for s in range(200)]
+    assert min(speeds) >= 1 / 1.4 - 1e-12 and max(speeds) <= 1.4 + 1e-12
+    assert max(speeds) - min(speeds) > 0.5  # spread over the range
+    assert demos.speed_factor(3, 0.0) == 1.0
+    rep = demos.generate(ENV, 2, seed=0, speed_jitter=0.3)
+    assert rep.dataset_id.endswith("expert-jitter-v0")
+    for d in demos.load(ENV, split="all", name="expert-jitter"):
+        assert d.speed == pytest.approx(demos.speed_factor(d.seed, 0.3))
+        assert np.all(d.robot_qpos.shape[0] == len(d.actions) + 1)
+
+
+def test_bad_arguments_say_what_is_expected(root):
+    with pytest.raises(ValueError, match="evaluation seeds"):
+        demos.generate(ENV, 10, seed=999_995)
+    with pytest.raises(ValueError, match="unknown env id"):
+        demos.generate("dexenvs/Nope-v0", 1)
+    with pytest.raises(ValueError, match="dataset name"):
+        demos.generate(ENV, 1, name="Bad Name")
+    with pytest.raises(ValueError, match="speed_jitter"):
+        demos.generate(ENV, 1, speed_jitter=2.0)
+    with pytest.raises(ValueError, match="episodes"):
+        demos.generate(ENV, 0)
+    with pytest.raises(ValueError, match="split"):
+        demos.load(ENV, split="test")
+    with pytest.raises(FileNotFoundError, match="dexenvs demos generate"):
+        demos.load("dexenvs/Wipe-v0")
+
+
+def test_expert_imitation_error_on_its_own_heldout_demos_is_zero(report):
+    """The harness rolls the held-out demos' seeds (training seeds) out for the imitation
+    error; the expert is deterministic, so against its own demos the error is exactly 0."""
+    from dexenvs.harness import evaluate
+    from trainers.expert import ExpertPolicy
+
+    held = demos.harness_demos(demos.load(ENV, split="heldout"))
+    policy = ExpertPolicy(env_id=ENV, action_mode="joint_pos")
+    result = evaluate(policy, ENV, episodes=1, demos=held)
+    assert result.imitation_episodes == len(held)
+    assert result.imitation_error == 0.0
+    assert len(result.episodes) == 1  # the demo rollouts count in no other figure
