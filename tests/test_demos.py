@@ -184,3 +184,19 @@ def test_expert_imitation_error_on_its_own_heldout_demos_is_zero(report):
     assert result.imitation_episodes == len(held)
     assert result.imitation_error == 0.0
     assert len(result.episodes) == 1  # the demo rollouts count in no other figure
+
+
+def test_cli_generate_and_list(root, capsys):
+    from dexenvs.cli import main
+
+    assert main(["demos", "generate", "--env", "CubeGrasp", "--episodes", "1", "--seed", "0",
+                 "--name", "cli"]) == 0
+    out = capsys.readouterr().out
+    assert "dexenvs/CubeGrasp/cli-v0: 1 episodes" in out and "0 failed episode(s) dropped" in out
+    assert main(["demos", "list"]) == 0
+    assert "dexenvs/CubeGrasp/cli-v0  episodes=1" in capsys.readouterr().out
+    # a second run refuses to replace it, with a one-line error and exit status 2
+    assert main(["demos", "generate", "--env", "CubeGrasp", "--episodes", "1", "--name",
+                 "cli"]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert main(["demos"]) == 2

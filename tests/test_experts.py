@@ -9,7 +9,7 @@ import pytest
 
 import dexenvs
 import trainers
-from dexenvs.experts import SCRIPTS, Expert, script_class
+from dexenvs.experts import NO_EXPERT, SCRIPTS, Expert, script_class
 from dexenvs.harness import evaluate
 from trainers.api import CheckpointError
 from trainers.expert import ExpertPolicy
@@ -35,16 +35,32 @@ def _rollout(env, expert, seed):
             return info, steps
 
 
-def test_every_env_has_an_expert():
+def _task_name(env_id: str) -> str:
+    env = gym.make(env_id)
+    try:
+        return type(env.unwrapped.task).__name__
+    finally:
+        env.close()
+
+
+WITH_EXPERT = [e for e in dexenvs.ENV_IDS if _task_name(e) not in NO_EXPERT]
+
+
+def test_every_env_has_an_expert_or_says_why_not():
     for env_id in dexenvs.ENV_IDS:
-        env = gym.make(env_id)
-        try:
-            assert type(env.unwrapped.task).__name__ in SCRIPTS, env_id
-        finally:
-            env.close()
+        name = _task_name(env_id)
+        assert (name in SCRIPTS) != (name in NO_EXPERT), env_id
+        if name in NO_EXPERT:
+            env = gym.make(env_id)
+            try:
+                with pytest.raises(ValueError, match="no scripted expert"):
+                    Expert(env.unwrapped)
+            finally:
+                env.close()
+    assert set(NO_EXPERT) == {"CubeReorient", "CubeFlip"}
 
 
-@pytest.mark.parametrize("env_id", dexenvs.ENV_IDS)
+@pytest.mark.parametrize("env_id", WITH_EXPERT)
 def test_expert_runs_within_the_limits(env_id):
     from dexenvs.harness.safety import SafetyMonitor
 

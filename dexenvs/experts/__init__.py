@@ -40,8 +40,6 @@ if TYPE_CHECKING:
 SCRIPTS: dict[str, tuple[str, str]] = {
     "CubeGrasp": ("dexenvs.experts.cube", "GraspScript"),
     "CubeTwoFinger": ("dexenvs.experts.cube", "TwoFingerScript"),
-    "CubeReorient": ("dexenvs.experts.cube", "ReorientScript"),
-    "CubeFlip": ("dexenvs.experts.cube", "ReorientScript"),
     "WheelTurn": ("dexenvs.experts.wheel", "WheelScript"),
     "BottleOpen": ("dexenvs.experts.bottle", "BottleScript"),
     "BottleCap": ("dexenvs.experts.bottle", "BottleScript"),
@@ -49,10 +47,22 @@ SCRIPTS: dict[str, tuple[str, str]] = {
     "Wipe": ("dexenvs.experts.wipe", "WipeScript"),
 }
 
-__all__ = ["KEYPOINTS", "SCRIPTS", "Expert", "Plan", "Script", "script_class"]
+__all__ = ["KEYPOINTS", "NO_EXPERT", "SCRIPTS", "Expert", "Plan", "Script", "script_class"]
+
+
+#: task families without a scripted expert, and why
+NO_EXPERT: dict[str, str] = {
+    "CubeReorient": "in-hand reorientation to an arbitrary goal needs finger gaiting, which "
+                    "no hand-written script here achieves (learn it, e.g. with the RL "
+                    "baselines)",
+    "CubeFlip": "in-hand quarter turns in the upturned palm: the scripted couple-turn and a "
+                "predictive-sampling planner both stayed far below a usable success rate",
+}
 
 
 def script_class(task_name: str) -> type[Script]:
+    if task_name in NO_EXPERT:
+        raise ValueError(f"no scripted expert for task {task_name!r}: {NO_EXPERT[task_name]}")
     if task_name not in SCRIPTS:
         raise ValueError(f"no scripted expert for task {task_name!r}; experts exist for: "
                          f"{', '.join(SCRIPTS)}")

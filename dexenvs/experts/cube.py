@@ -89,13 +89,16 @@ class TwoFingerScript(Script):
 
     RADIUS = 0.021  # closed targets this far from the centre along the face normal (m): the
     # fingertip sites sit ~8.5 mm behind the pad surface, so ~4 mm into the face
-    LEVER = 0.012  # ...and this far along the face, opposite ways: the normal forces make a couple
+    #: ...and this far along the face, opposite ways (the normal forces make a couple); each
+    #: stroke picks the lever that puts the fingertip line nearest the start of the range
+    LEVERS = (0.006, 0.009, 0.012, 0.015)
     OPEN = 0.045  # open targets this far from the centre
     Z = -0.004  # targets this far below the cube centre (keeps the pinch from lifting it)
     RANGE = (-0.6, 0.5)  # rad about the home direction the fingertip line can turn through
+    REACH_BELOW = 0.35  # a stroke may start this far below the range (the tips catch up)
     DONE = 0.04  # rad of yaw error at which the turning stops
     LAG = 0.3  # rad the pinch may lag its target before the stroke ends
-    T_CLOSE, TURN_RATE, T_OPEN, SWING_RATE = 6.0, 0.06, 4.0, 0.15  # steps; rad per step
+    T_CLOSE, TURN_RATE, T_OPEN, SWING_RATE = 4.0, 0.1, 3.0, 0.25  # steps; rad per step
 
     def start(self) -> None:
         kp = self.keypoints()
@@ -106,6 +109,7 @@ class TwoFingerScript(Script):
         self.centre = self.task.cube_pos(self.env).copy()
         self.done = False
         self.r = self.OPEN
+        self.lever = self.LEVERS[0]
         self._swing_to_next(0.0)
 
     def _yaw_error(self) -> float:
@@ -119,24 +123,35 @@ class TwoFingerScript(Script):
         return float(np.arctan2(d[1], d[0]))
 
     def _swing_to_next(self, t: float) -> None:
-        """Open, then swing round to the face normal at the start of the range."""
+        """Open, then swing round to the face pair (and lever) whose fingertip line starts
+        nearest the low end of the range, leaving the longest stroke."""
         yaw = float(quat_yaw(self.task.cube_quat(self.env)))
-        low = self.pinch_dir + self.RANGE[0] - self._skew()
-        k = np.ceil((low - yaw) / (np.pi / 2))
-        self.next_angle = yaw + k * np.pi / 2
+        low, high = self.pinch_dir + self.RANGE[0], self.pinch_dir + self.RANGE[1]
+        best = None
+        for k in range(-4, 5):
+            f = yaw + k * np.pi / 2
+            for lever in self.LEVERS:
+                line = f + float(np.arctan2(lever, self.RADIUS))
+                if line < low - self.REACH_BELOW:
+                    continue
+                room = high - max(line, low)  # below the range the tips start late
+                room -= 0.5 * max(low - line, 0.0)
+                if best is None or room > best[0]:
+                    best = (room, f, lever)
+        self.next_angle, self.lever = best[1], best[2]
         self.swing_from = self.angle
         self.r_from = self.r
         self.phase, self.t0 = "swing", t
 
     def _skew(self) -> float:
         """Angle between the fingertip line and the face normal (from the lever)."""
-        return float(np.arctan2(self.LEVER, self.RADIUS))
+        return float(np.arctan2(self.lever, self.RADIUS))
 
     def _tips(self, angle: float, radius: float) -> tuple[np.ndarray, np.ndarray]:
         n = np.array([np.cos(angle), np.sin(angle), 0.0])
         tau = np.array([-n[1], n[0], 0.0])
         c = self.centre + np.array([0.0, 0.0, self.Z])
-        off = radius * n + self.LEVER * tau
+        off = radius * n + self.lever * tau
         return c + off, c - off
 
     def plan(self, t: float) -> Plan:
