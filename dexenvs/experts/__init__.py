@@ -102,6 +102,8 @@ class Expert:
             short = name.split("_A_", 1)[1] if "_A_" in name else None
             if short is not None:
                 self._joint_act[short] = i
+        self._hand_act = np.array([i for i, n in enumerate(env.actuator_names) if "_A_" in n],
+                                  dtype=int)
         self._low, self._span = env._act_low, env._act_span
         self._active = env.active_actuators
         self._t = 0
@@ -130,6 +132,10 @@ class Expert:
                 quat = self.script.palm_quat() if plan.palm_quat is None else plan.palm_quat
             cmd = KeypointCommand(targets[self._rows], quat, horizon=self.env.control_dt)
             ctrl, _info = self.ik.solve(cmd)
+            if plan.lead != 1.0:
+                q = self.ik.config.q[self.ik.robot.actuator_dof]
+                hand = self._hand_act
+                ctrl[hand] = q[hand] + plan.lead * (ctrl[hand] - q[hand])
         else:
             ctrl = self.env.data.ctrl.copy()
         for joint, value in plan.joints.items():

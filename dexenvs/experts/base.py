@@ -40,6 +40,9 @@ class Plan:
     targets: np.ndarray
     palm_quat: np.ndarray | None = None
     joints: dict[str, float] = field(default_factory=dict)
+    #: hand joints are commanded ``lead`` times as far past their measured positions as the IK
+    #: step goes (> 1: the weak finger servos push harder along the planned motion)
+    lead: float = 1.0
 
 
 class Script:

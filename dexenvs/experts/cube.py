@@ -97,8 +97,9 @@ class TwoFingerScript(Script):
     RANGE = (-0.6, 0.5)  # rad about the home direction the fingertip line can turn through
     REACH_BELOW = 0.35  # a stroke may start this far below the range (the tips catch up)
     DONE = 0.04  # rad of yaw error at which the turning stops
+    LEAD = 2.0  # the fingers' commands lead the IK step this much while turning
     LAG = 0.3  # rad the pinch may lag its target before the stroke ends
-    T_CLOSE, TURN_RATE, T_OPEN, SWING_RATE = 4.0, 0.1, 3.0, 0.25  # steps; rad per step
+    T_CLOSE, TURN_RATE, T_OPEN, SWING_RATE = 6.0, 0.08, 4.0, 0.2  # steps; rad per step
 
     def start(self) -> None:
         kp = self.keypoints()
@@ -109,6 +110,7 @@ class TwoFingerScript(Script):
         self.centre = self.task.cube_pos(self.env).copy()
         self.done = False
         self.r = self.OPEN
+        self.grip = 0.0
         self.lever = self.LEVERS[0]
         self._swing_to_next(0.0)
 
@@ -141,6 +143,7 @@ class TwoFingerScript(Script):
         self.next_angle, self.lever = best[1], best[2]
         self.swing_from = self.angle
         self.r_from = self.r
+        self.grip_from = self.grip
         self.phase, self.t0 = "swing", t
 
     def _skew(self) -> float:
@@ -179,7 +182,7 @@ class TwoFingerScript(Script):
             if abs(err) < self.DONE:
                 self.done = True
                 self.next_angle = self.angle
-                self.swing_from, self.r_from = self.angle, self.r
+                self.swing_from, self.r_from, self.grip_from = self.angle, self.r, self.grip
                 self.phase, self.t0 = "swing", t
             elif self.angle + self._skew() > self.pinch_dir + self.RANGE[1] or lag > self.LAG:
                 self._swing_to_next(t)
@@ -189,4 +192,13 @@ class TwoFingerScript(Script):
         ff, th = self._tips(self.angle, r)
         targets = self.kp0.copy()
         targets[1], targets[5] = ff, th
-        return Plan(targets)
+        # the lead eases in while closing and out while opening (no jolts)
+        if self.phase == "swing":
+            grip = 1.0 - ramp(t, self.t0, self.t0 + self.T_OPEN)
+            grip *= self.grip_from
+        elif self.phase == "close":
+            grip = ramp(t, self.t0, self.t0 + self.T_CLOSE)
+        else:
+            grip = 1.0
+        self.grip = grip
+        return Plan(targets, lead=1.0 + (self.LEAD - 1.0) * grip)
