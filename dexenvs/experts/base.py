@@ -35,7 +35,9 @@ class Plan:
     """What a script wants this step: keypoint targets (6, 3) in :data:`KEYPOINTS` order, an
     optional palm orientation (w-x-y-z), and optional hand-joint targets ``{joint: rad}`` (names
     without the ``rh_`` prefix, e.g. ``"FFJ3"``) that override the IK's result for those
-    joints."""
+    joints. ``"FFJ1"`` (and MF/RF/LF) is the actuator of the coupled middle and distal joints,
+    which the hand model keeps near ``J0 = 1.142 J1``: above ``J1 = 1.376`` the distal joint
+    hits its 1.571 limit and the next IK step has no solution (it then holds its command)."""
 
     targets: np.ndarray
     palm_quat: np.ndarray | None = None
