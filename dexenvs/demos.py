@@ -7,8 +7,9 @@ records with a deterministic train / held-out split.
 
 **Where.** Datasets live under :func:`data_root`: ``$MINARI_DATASETS_PATH`` when set, else
 Minari's default ``~/.minari/datasets`` (never inside the package). The dataset id is
-``dexenvs/<EnvName>/<name>-v0`` (name ``expert`` by default, ``expert-jitter`` when speed
-jitter is on), e.g. ``dexenvs/CubeGrasp/expert-v0``; ``minari.load_dataset`` opens it.
+``dexenvs/<EnvName>/<name>-v<env version>`` (name ``expert`` by default, ``expert-jitter`` when
+speed jitter is on), e.g. ``dexenvs/CubeGrasp/expert-v1`` for ``dexenvs/CubeGrasp-v1``;
+``minari.load_dataset`` opens it.
 
 **What each step stores** (Minari arrays, one row per step; ``infos`` and ``observations`` have
 one more row than ``actions``: row 0 is the state right after ``reset``):
@@ -63,7 +64,6 @@ SPLITS = ("train", "heldout", "all")
 HELDOUT_FRACTION = 0.1
 #: episode seeds must stay below the harness's frozen evaluation seeds
 SEED_LIMIT = 1_000_000
-DATASET_VERSION = 0
 
 
 def data_root() -> Path:
@@ -84,11 +84,13 @@ def _env_name(env_id: str) -> str:
 
 
 def dataset_id(env_id: str, name: str = "expert") -> str:
-    """The Minari dataset id for ``env_id`` and dataset ``name``."""
+    """The Minari dataset id for ``env_id`` and dataset ``name``; the dataset's version is the
+    env's, so data recorded on an older env version is never mistaken for the current one."""
     if not re.fullmatch(r"[a-z][a-z0-9_-]*", name or ""):
         raise ValueError(f"dataset name must be lower-case letters, digits, _ or - (starting "
                          f"with a letter), got {name!r}")
-    return f"dexenvs/{_env_name(env_id)}/{name}-v{DATASET_VERSION}"
+    version = int(env_id.rsplit("-v", 1)[1])
+    return f"dexenvs/{_env_name(env_id)}/{name}-v{version}"
 
 
 def speed_factor(seed: int, jitter: float) -> float:

@@ -241,11 +241,28 @@ def _sort_key(d: dict):
     return (-d["success_at_end"], -d["success_once"], -d["mean_return"], str(date), d["_path"])
 
 
+def _version(env_id: str) -> tuple[str, int]:
+    base, _, ver = env_id.rpartition("-v")
+    return (base, int(ver)) if base and ver.isdigit() else (env_id, -1)
+
+
 def _by_env(results: Iterable[dict]) -> dict[str, list[dict]]:
     groups: dict[str, list[dict]] = {}
     for d in results:
         groups.setdefault(d["env_id"], []).append(d)
     return {k: sorted(v, key=_sort_key) for k, v in sorted(groups.items())}
+
+
+def latest_versions(groups: dict[str, list[dict]]) -> tuple[dict[str, list[dict]], int]:
+    """Only the newest version of each env (an id's version is bumped when its dynamics,
+    reward, observation or success rule change, so older rows are not comparable); returns
+    the kept groups and how many result files were left out."""
+    newest: dict[str, int] = {}
+    for env_id in groups:
+        base, ver = _version(env_id)
+        newest[base] = max(newest.get(base, ver), ver)
+    kept = {k: v for k, v in groups.items() if _version(k)[1] == newest[_version(k)[0]]}
+    return kept, sum(len(v) for k, v in groups.items() if k not in kept)
 
 
 def _table(rows: list[dict]) -> list[str]:
@@ -279,7 +296,7 @@ def _table(rows: list[dict]) -> list[str]:
 
 
 def render_readme(groups: dict[str, list[dict]], plots: dict[str, dict[str, str]],
-                  results_dir: str, overview: str | None) -> str:
+                  results_dir: str, overview: str | None, superseded: int = 0) -> str:
     n = sum(len(v) for v in groups.values())
     lines = ["# Leaderboard", "", HEADER, "",
              f"Generated from {n} result file{'s' if n != 1 else ''} in `{results_dir}`; rebuild "
@@ -289,7 +306,10 @@ def render_readme(groups: dict[str, list[dict]], plots: dict[str, dict[str, str]
              "run says otherwise) with 95% bootstrap confidence intervals; *safe deploy* is the "
              "share of episodes that broke no safety rule (joint range, table penetration, joint "
              "speed and acceleration); *train time*, *env steps* and *CPU threads* are the "
-             f"training budget the run used. {MISSING} means not reported.", ""]
+             f"training budget the run used. {MISSING} means not reported."
+             + (f" {superseded} result file{'s' if superseded != 1 else ''} for older versions "
+                "of an env id (not comparable) stay in the results folder but are not shown."
+                if superseded else ""), ""]
     if not groups:
         lines += ["No results yet: evaluate a policy with `dexenvs eval` to add one.", ""]
         return "\n".join(lines)
@@ -426,7 +446,7 @@ def build(results_dir: str | Path = "leaderboards/results",
     only reported."""
     results_dir, out_dir = Path(results_dir), Path(out_dir)
     results, skipped = read_results(results_dir)
-    groups = _by_env(results)
+    groups, superseded = latest_versions(_by_env(results))
     plot_dir = out_dir / "plots"
     written: list[Path] = []
     plots: dict[str, dict[str, str]] = {}
@@ -458,12 +478,13 @@ def build(results_dir: str | Path = "leaderboards/results",
         shown = results_dir.resolve().relative_to(out_dir.resolve().parent).as_posix()
     except ValueError:
         shown = results_dir.as_posix()
-    text = render_readme(groups, plots, shown, overview) + "\n"
+    text = render_readme(groups, plots, shown, overview, superseded) + "\n"
     readme = atomic_write(out_dir / "README.md", lambda p: p.write_text(text, encoding="utf-8"))
     return {"results_dir": str(results_dir), "out_dir": str(out_dir),
             "files": len(results) + len(skipped), "results": len(results),
             "envs": len(groups), "trainers": len({d["trainer"] for d in results}),
-            "skipped": skipped, "readme": str(readme), "plots": [str(p) for p in written],
+            "skipped": skipped, "superseded": superseded, "readme": str(readme),
+            "plots": [str(p) for p in written],
             "removed_plots": removed}
 
 

@@ -75,7 +75,7 @@ def test_list_shows_every_registered_id_with_a_description(tmp_path):
 
 
 def test_info_shows_spaces_observation_layout_reward_terms_and_success_rule(tmp_path):
-    env_id = "dexenvs/CubeGrasp-v0"
+    env_id = "dexenvs/CubeGrasp-v1"
     proc = run("info", env_id, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout
@@ -97,14 +97,14 @@ def test_info_shows_spaces_observation_layout_reward_terms_and_success_rule(tmp_
 def test_info_takes_short_names_and_env_kwargs(tmp_path):
     proc = run("info", "CubeGrasp", "mount=floating", "touch=true", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.startswith("dexenvs/CubeGrasp-v0\n")
+    assert proc.stdout.startswith("dexenvs/CubeGrasp-v1\n")
     assert "mount: floating" in proc.stdout and "touch " in proc.stdout
 
 
 @pytest.mark.parametrize(("args", "needles"), [
     ([], ("no command given",)),
     (["info", "dexenvs/Nope-v0"], ("unknown env id", "Nope")),
-    (["info", "dexenvs/CubeGrasp-v1"], ("unknown env id", "did you mean dexenvs/CubeGrasp-v0")),
+    (["info", "dexenvs/CubeGrasp-v2"], ("unknown env id", "did you mean dexenvs/CubeGrasp-v1")),
     (["info", ENV, "mount=moon"], ("mount",)),  # ValueError from the env
     (["info", ENV, "notakeyvalue"], ("key=value",)),
     (["info", ENV, "no_such_kwarg=1"], ("no_such_kwarg",)),  # TypeError from gym.make

@@ -43,7 +43,7 @@ from dexenvs.harness.safety import (
 # the package attribute `evaluate` is the function; this is its module
 evaluate_mod = importlib.import_module("dexenvs.harness.evaluate")
 TWO = "dexenvs/CubeTwoFinger-v0"
-GRASP = "dexenvs/CubeGrasp-v0"
+GRASP = "dexenvs/CubeGrasp-v1"
 REPO = Path(__file__).resolve().parents[1]
 
 

@@ -192,3 +192,18 @@ def test_python_m_leaderboards_build(tmp_path):
                            str(tmp_path / "missing"), "--out", str(tmp_path / "out")], cwd=REPO,
                           capture_output=True, text=True, check=False, timeout=300)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_only_the_newest_version_of_an_env_is_shown(tmp_path):
+    results = tmp_path / "results"
+    results.mkdir()
+    name = next(n for n in VALID if n.startswith("cubegrasp"))
+    old = json.loads((FIXTURES / name).read_text())
+    new = dict(old, env_id=old["env_id"].replace("-v0", "-v1"))
+    (results / "old.json").write_text(json.dumps(old))
+    (results / "new.json").write_text(json.dumps(new))
+    summary = lb.build(results, tmp_path / "out")
+    text = (tmp_path / "out" / "README.md").read_text()
+    assert summary["superseded"] == 1 and summary["envs"] == 1
+    assert "## dexenvs/CubeGrasp-v1" in text and "CubeGrasp-v0" not in text
+    assert "1 result file for older versions" in text

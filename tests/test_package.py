@@ -67,4 +67,4 @@ def test_committed_leaderboard_has_reference_rows_for_every_id():
             assert files, f"no {trainer} result for {env_id}: run leaderboards/run_reference.sh"
             result = read_result(files[-1])
             assert result.env_id == env_id and len(result.episodes) == 100
-    assert "dexenvs/Wipe-v0" in (REPO / "leaderboards" / "README.md").read_text()
+    assert "dexenvs/Wipe-v1" in (REPO / "leaderboards" / "README.md").read_text()

@@ -13,7 +13,7 @@ import dexenvs  # noqa: F401
 from dexenvs.scene.world import TABLE_TOP
 from dexenvs.tasks.wheel_turn import WHEEL
 
-ENV_ID = "dexenvs/WheelTurn-v0"
+ENV_ID = "dexenvs/WheelTurn-v1"
 
 
 def _env(**kw):

@@ -24,7 +24,7 @@ def _settle_check(base):
 
 @pytest.mark.parametrize("mount", ["ur5e", "ur10e", "floating"])
 def test_cube_grasp_success_rule(mount):
-    env, base = _env("dexenvs/CubeGrasp-v0", mount=mount)
+    env, base = _env("dexenvs/CubeGrasp-v1", mount=mount)
     _, info = env.reset(seed=4)
     task = base.task
     assert not info["is_success"] and info["lift_height"] == pytest.approx(0.0, abs=1e-3)
@@ -105,7 +105,7 @@ def test_robot_geoms_cover_mount_and_hand():
         base = gym.make("dexenvs/CubeReorient-v0", mount=mount).unwrapped
         names = {base.model.geom(i).name for i in np.flatnonzero(base.robot_geoms)}
         assert "rh_C_palm0" in names and "cube_geom" not in names and "table_top" not in names
-    base = gym.make("dexenvs/CubeGrasp-v0", mount="ur10e").unwrapped
+    base = gym.make("dexenvs/CubeGrasp-v1", mount="ur10e").unwrapped
     names = {base.model.geom(i).name for i in np.flatnonzero(base.robot_geoms)}
     assert "ur10e/upper_arm_collision" in names or any(n.startswith("ur10e/") for n in names)
 
@@ -123,7 +123,7 @@ def test_two_finger_only_drives_thumb_and_first_finger():
 
 
 def test_randomization_changes_the_model_and_is_seeded():
-    env, base = _env("dexenvs/CubeGrasp-v0", randomize=True)
+    env, base = _env("dexenvs/CubeGrasp-v1", randomize=True)
     env.reset(seed=1)
     mass1 = base.model.body_mass[base.task.cube_body]
     size1 = base.model.geom_size[base.task.cube_geom, 0]
@@ -132,14 +132,14 @@ def test_randomization_changes_the_model_and_is_seeded():
     env.reset(seed=1)
     assert base.model.body_mass[base.task.cube_body] == mass1
     assert base.model.geom_size[base.task.cube_geom, 0] == size1
-    nominal = gym.make("dexenvs/CubeGrasp-v0").unwrapped
+    nominal = gym.make("dexenvs/CubeGrasp-v1").unwrapped
     nominal_mass = nominal.model.body_mass[nominal.task.cube_body]
     assert 0.8 * nominal_mass <= mass1 <= 1.2 * nominal_mass
 
 
 @pytest.mark.parametrize("mount", ["ur5e", "ur10e", "floating"])
 def test_mount_holds_and_tracks_at_the_control_rate(mount):
-    env, base = _env("dexenvs/CubeGrasp-v0", mount=mount, action_mode="joint_delta")
+    env, base = _env("dexenvs/CubeGrasp-v1", mount=mount, action_mode="joint_delta")
     env.reset(seed=0)
     palm0 = base.data.site_xpos[base.palm_site].copy()
     hold = np.zeros(env.action_space.shape)

@@ -699,7 +699,7 @@ def test_resume_refuses_mismatches(clock, tmp_path, caplog):
     with pytest.raises(CheckpointError, match=r"another config: chunk=10 \(here 5\)"):
         trainers.make("count-test", chunk=5).fit(ENV, Budget(steps=40), seed=1, resume=ckpt)
     with pytest.raises(CheckpointError, match="was trained on dexenvs/CubeTwoFinger-v0"):
-        trainers.make("count-test", chunk=10).fit("dexenvs/CubeGrasp-v0", Budget(steps=40),
+        trainers.make("count-test", chunk=10).fit("dexenvs/CubeGrasp-v1", Budget(steps=40),
                                                   seed=1, resume=ckpt)
     with pytest.raises(CheckpointError, match="expected 'nostate-test'"):
         NoStateTrainer(chunk=10).fit(ENV, Budget(steps=40), resume=ckpt)

@@ -54,7 +54,7 @@ class WindowExecutor:
     def __init__(self, env, keypoints: str = "default", solver: str = "clarabel",
                  orientation: bool = False, n_keyframes: int = 10, sqp_iters: int = 2,
                  prior: PosturePrior | None = None, posture_weight: float = 1e-4,
-                 smooth_weight: float = 1e-3, trust: float = 0.3, slack_weight: float = 1e4,
+                 smooth_weight: float = 1e-3, trust: float = 0.15, slack_weight: float = 1e4,
                  robot: RobotModel | None = None, solver_options: dict | None = None) -> None:
         if solver not in SOLVERS:
             raise ValueError(f"unknown solver {solver!r}; valid solvers: {', '.join(SOLVERS)}")

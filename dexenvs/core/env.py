@@ -261,8 +261,11 @@ class DexEnv(gym.Env):
 
     def _solve_home(self, home: np.ndarray) -> np.ndarray:
         """Mount joint values that put the palm at the task's palm pose: the first seed (in the
-        mount's order of preference) whose solution converges with the robot touching nothing.
-        Cached per scene, so only the first env of a kind pays for the search."""
+        mount's order of preference) whose solution converges with the robot touching nothing
+        and clear above the table (every robot link's frame and geom centre above the table
+        top: MuJoCo reports no contact for a capsule that passes right through the thin table
+        slab, so contacts alone let an elbow-down posture through). Cached per scene, so only
+        the first env of a kind pays for the search."""
         key = (type(self.task).__name__, self.mount, self.palm_home,
                tuple(np.round(home, 6)), self.model.nq, self.model.ngeom)
         if key in _HOME_CACHE:
@@ -289,7 +292,7 @@ class DexEnv(gym.Env):
                 mujoco.mj_forward(m, d)
                 touching = any(int(g1) in robot_geoms or int(g2) in robot_geoms
                                for g1, g2 in d.contact.geom[:d.ncon])
-                if not touching:
+                if not touching and self._above_table(robot_bodies, robot_geoms):
                     best = q
                     break
         else:
@@ -298,6 +301,31 @@ class DexEnv(gym.Env):
                                    f"(residual {best_res:.3g})")
         _HOME_CACHE[key] = best
         return best
+
+    def _above_table(self, bodies: np.ndarray, geoms: set[int]) -> bool:
+        """Whether every robot body frame (but the arm's base, which stands on the table) and
+        every robot geom centre lies above the table top, where the table is below them."""
+        from dexenvs.scene.world import TABLE_TOP
+
+        m, d = self.model, self.data
+        table = m.geom("table_top").id
+        half = m.geom_size[table, :2]
+        centre = d.geom_xpos[table, :2]
+
+        def over_table(p) -> bool:
+            return bool(np.all(np.abs(p[:2] - centre) <= half))
+
+        base = {m.body(n).id for n in (f"{self.mount}/base", f"{self.mount}/shoulder_link")
+                if self.mount in ARMS}
+        for b in set(bodies.tolist()) - base:
+            p = d.xpos[b]
+            if over_table(p) and p[2] < TABLE_TOP:
+                return False
+        for g in geoms:
+            p = d.geom_xpos[g]
+            if m.geom_bodyid[g] not in base and over_table(p) and p[2] < TABLE_TOP:
+                return False
+        return True
 
     def _palm_site_offset(self) -> np.ndarray:
         from dexenvs.scene.hand import palm_in_mount

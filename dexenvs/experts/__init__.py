@@ -6,7 +6,7 @@
     import dexenvs
     from dexenvs.experts import Expert
 
-    env = gym.make("dexenvs/CubeGrasp-v0")          # joint_pos, the expert's action mode
+    env = gym.make("dexenvs/CubeGrasp-v1")          # joint_pos, the expert's action mode
     expert = Expert(env.unwrapped)                  # reads the true state of this env
     obs, info = env.reset(seed=0)
     expert.reset()
@@ -35,6 +35,10 @@ from dexenvs.experts.base import KEYPOINTS, Plan, Script
 
 if TYPE_CHECKING:
     from dexenvs.core.env import DexEnv
+
+#: rad/s^2: the most the expert lets an arm joint's command velocity change per second (the
+#: harness's safety rule allows 15 for the measured acceleration)
+MOUNT_ACCELERATION = 8.0
 
 #: task class name -> (module, script class) of its expert
 SCRIPTS: dict[str, tuple[str, str]] = {
@@ -104,6 +108,8 @@ class Expert:
                 self._joint_act[short] = i
         self._hand_act = np.array([i for i, n in enumerate(env.actuator_names) if "_A_" in n],
                                   dtype=int)
+        self._mount_act = np.array([i for i, n in enumerate(env.actuator_names)
+                                    if n in env.mount_info.joints], dtype=int)
         self._low, self._span = env._act_low, env._act_span
         self._active = env.active_actuators
         self._t = 0
@@ -112,6 +118,8 @@ class Expert:
     def reset(self) -> None:
         """Call after every ``env.reset``: re-reads the initial state."""
         self.ik.reset()
+        self._prev_ctrl = self.env.data.ctrl.copy()
+        self._prev_vel = np.zeros_like(self._prev_ctrl)
         self._t = 0
         self.script.start()
         self.last_plan = None
@@ -144,7 +152,23 @@ class Expert:
                 raise ValueError(f"plan names joint {joint!r}, which has no actuator; hand "
                                  f"actuators: {', '.join(self._joint_act)}")
             ctrl[i] = value
-        ctrl = np.clip(ctrl, self.env.ctrl_low, self.env.ctrl_high)
+        ctrl = self._smooth_mount(np.clip(ctrl, self.env.ctrl_low, self.env.ctrl_high))
         self.ik.hold(ctrl)  # a later QP failure holds this, overrides included
         a = 2.0 * (ctrl[self._active] - self._low) / self._span - 1.0
         return np.clip(a, -1.0, 1.0).astype(np.float32)
+
+    def _smooth_mount(self, ctrl: np.ndarray) -> np.ndarray:
+        """Limit how fast the mount's (arm's) command velocity may change, to
+        :data:`MOUNT_ACCELERATION` (the IK bounds joint speed, not acceleration; without this a
+        joint stopping at its command window's edge jolts its neighbours)."""
+        dt = self.env.control_dt
+        m = self._mount_act
+        if len(m):
+            vel = (ctrl[m] - self._prev_ctrl[m]) / dt
+            dv = MOUNT_ACCELERATION * dt
+            vel = np.clip(vel, self._prev_vel[m] - dv, self._prev_vel[m] + dv)
+            ctrl[m] = np.clip(self._prev_ctrl[m] + vel * dt, self.env.ctrl_low[m],
+                              self.env.ctrl_high[m])
+            self._prev_vel[m] = (ctrl[m] - self._prev_ctrl[m]) / dt
+        self._prev_ctrl = ctrl.copy()
+        return ctrl

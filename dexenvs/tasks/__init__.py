@@ -24,7 +24,7 @@ class TaskEntry(NamedTuple):
 
 #: task name -> registration entry; ``dexenvs/__init__.py`` registers one id per entry.
 TASKS: dict[str, TaskEntry] = {
-    "cube_grasp": TaskEntry("CubeGrasp", "dexenvs.tasks.cube_grasp", "CubeGrasp", {}, 100),
+    "cube_grasp": TaskEntry("CubeGrasp", "dexenvs.tasks.cube_grasp", "CubeGrasp", {}, 100, 1),
     "cube_reorient": TaskEntry("CubeReorient", "dexenvs.tasks.cube_reorient", "CubeReorient",
                                {}, 100),
     "cube_flip_x": TaskEntry("CubeFlipX", "dexenvs.tasks.cube_reorient", "CubeFlip",
@@ -35,11 +35,11 @@ TASKS: dict[str, TaskEntry] = {
                              {"axis": "z"}, 100),
     "cube_two_finger": TaskEntry("CubeTwoFinger", "dexenvs.tasks.cube_two_finger",
                                  "CubeTwoFinger", {}, 100),
-    "wheel_turn": TaskEntry("WheelTurn", "dexenvs.tasks.wheel_turn", "WheelTurn", {}, 150),
-    "bottle_open": TaskEntry("BottleOpen", "dexenvs.tasks.bottle_open", "BottleOpen", {}, 400),
-    "bottle_cap": TaskEntry("BottleCap", "dexenvs.tasks.bottle_cap", "BottleCap", {}, 300),
-    "pick_place": TaskEntry("PickPlace", "dexenvs.tasks.pick_place", "PickPlace", {}, 200),
-    "wipe": TaskEntry("Wipe", "dexenvs.tasks.wipe", "Wipe", {}, 300),
+    "wheel_turn": TaskEntry("WheelTurn", "dexenvs.tasks.wheel_turn", "WheelTurn", {}, 150, 1),
+    "bottle_open": TaskEntry("BottleOpen", "dexenvs.tasks.bottle_open", "BottleOpen", {}, 400, 1),
+    "bottle_cap": TaskEntry("BottleCap", "dexenvs.tasks.bottle_cap", "BottleCap", {}, 300, 1),
+    "pick_place": TaskEntry("PickPlace", "dexenvs.tasks.pick_place", "PickPlace", {}, 200, 1),
+    "wipe": TaskEntry("Wipe", "dexenvs.tasks.wipe", "Wipe", {}, 300, 1),
 }
 
 

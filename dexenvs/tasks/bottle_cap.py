@@ -27,7 +27,7 @@ CAP_GOAL_MIN = 0.02  # goal reached: at least this far above the seat
 
 
 class BottleCap(ThreadedLidTask):
-    """``dexenvs/BottleCap-v0``: unscrew the 3 cm cap of a beverage bottle fixed on the table
+    """``dexenvs/BottleCap-v1``: unscrew the 3 cm cap of a beverage bottle fixed on the table
     (one and a half turns counter-clockwise) and take it off.
 
     The bottle (6.4 cm across, 17.9 cm to the cap top; fixed: a mocap body) stands within +-3 cm

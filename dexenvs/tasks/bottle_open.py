@@ -30,7 +30,7 @@ SPOT_HEIGHT_TOLERANCE = 0.01  # ... and within this of its resting height
 
 
 class BottleOpen(ThreadedLidTask):
-    """``dexenvs/BottleOpen-v0``: unscrew the wide lid of a chemical bottle fixed on the table
+    """``dexenvs/BottleOpen-v1``: unscrew the wide lid of a chemical bottle fixed on the table
     (one full turn counter-clockwise), lift it off and put it down on the table beside the
     bottle.
 

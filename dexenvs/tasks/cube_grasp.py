@@ -23,7 +23,7 @@ LIFT_GOAL = 0.10  # the desired goal sits this far above the start
 
 
 class CubeGrasp(CubeTask):
-    """``dexenvs/CubeGrasp-v0``: grasp a 5 cm cube on the table and lift it.
+    """``dexenvs/CubeGrasp-v1``: grasp a 5 cm cube on the table and lift it.
 
     The hand (default mount ``ur5e``; also ``ur10e``, ``floating``) starts palm down with the
     fingers open, its palm centre 10-15 cm above the cube; the cube lies on the table within

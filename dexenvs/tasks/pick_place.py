@@ -38,7 +38,7 @@ def _yaw_quat(yaw: float) -> list[float]:
 
 
 class PickPlace(Task):
-    """``dexenvs/PickPlace-v0``: pick a 12 x 4 x 4 cm box up from the table and put it down on
+    """``dexenvs/PickPlace-v1``: pick a 12 x 4 x 4 cm box up from the table and put it down on
     a 15 x 15 cm plate.
 
     The box (about 96 g) and the plate (1 cm thick, a mocap body fixed to the table: it never

@@ -25,7 +25,7 @@ PALM_ABOVE = (0.07, 0.09)  # m, palm centre above the wheel plane at reset
 
 
 class WheelTurn(Task):
-    """``dexenvs/WheelTurn-v0``: turn a valve-like hand wheel on a fixed stand by a quarter turn
+    """``dexenvs/WheelTurn-v1``: turn a valve-like hand wheel on a fixed stand by a quarter turn
     (+90 degrees) about its vertical hinge.
 
     The wheel (9 cm rim radius, a 7 mm rim tube, three spokes and a hub) lies horizontally 15 cm

@@ -49,7 +49,7 @@ CONTACT_SLOTS = 64
 
 
 class Wipe(Task):
-    """``dexenvs/Wipe-v0``: pick up a brush lying beside a tile and scrub at least 80% of the 30
+    """``dexenvs/Wipe-v1``: pick up a brush lying beside a tile and scrub at least 80% of the 30
     dirt markers off the tile.
 
     The scene: an 18 x 18 cm tile, 6 mm thick, lies fixed on the table (centre x = 0.06,
