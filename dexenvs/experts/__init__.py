@@ -167,6 +167,11 @@ class Expert:
             vel = (ctrl[m] - self._prev_ctrl[m]) / dt
             dv = MOUNT_ACCELERATION * dt
             vel = np.clip(vel, self._prev_vel[m] - dv, self._prev_vel[m] + dv)
+            # slow down ahead of the command window's edges, so a joint never stops dead there
+            room_hi = np.maximum(self.env.ctrl_high[m] - self._prev_ctrl[m], 0.0)
+            room_lo = np.maximum(self._prev_ctrl[m] - self.env.ctrl_low[m], 0.0)
+            vel = np.clip(vel, -np.sqrt(2.0 * MOUNT_ACCELERATION * room_lo),
+                          np.sqrt(2.0 * MOUNT_ACCELERATION * room_hi))
             ctrl[m] = np.clip(self._prev_ctrl[m] + vel * dt, self.env.ctrl_low[m],
                               self.env.ctrl_high[m])
             self._prev_vel[m] = (ctrl[m] - self._prev_ctrl[m]) / dt
