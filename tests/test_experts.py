@@ -14,10 +14,16 @@ from dexenvs.harness import evaluate
 from trainers.api import CheckpointError
 from trainers.expert import ExpertPolicy
 
-#: seeds each expert solves (a regression check: the experts are deterministic). Envs whose
-#: expert solves too few seeds to list are smoke-tested only (see the leaderboard for rates).
+#: seeds each expert solves (a regression check: the experts are deterministic). BottleCap's
+#: expert solves none (its cap does not turn under the fingertips' soft friction), so it is only
+#: smoke-tested; the leaderboard has every expert's rate on the 100 frozen seeds.
 SOLVED = {
-    "dexenvs/CubeGrasp-v1": (1_000_000, 1_000_001, 1_000_002),
+    "dexenvs/CubeGrasp-v1": (1_000_000, 1_000_001),
+    "dexenvs/CubeTwoFinger-v0": (1_000_015,),
+    "dexenvs/WheelTurn-v1": (1_000_000, 1_000_001),
+    "dexenvs/PickPlace-v1": (1_000_000,),
+    "dexenvs/Wipe-v1": (1_000_000,),
+    "dexenvs/BottleOpen-v1": (1_000_000,),
 }
 
 

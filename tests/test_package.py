@@ -68,3 +68,24 @@ def test_committed_leaderboard_has_reference_rows_for_every_id():
             result = read_result(files[-1])
             assert result.env_id == env_id and len(result.episodes) == 100
     assert "dexenvs/Wipe-v1" in (REPO / "leaderboards" / "README.md").read_text()
+
+
+def test_committed_leaderboard_has_an_expert_row_for_every_id_with_an_expert():
+    import gymnasium as gym
+
+    import dexenvs
+    from dexenvs.experts import NO_EXPERT
+    from dexenvs.harness import read_result
+
+    root = REPO / "leaderboards" / "results"
+    for env_id in dexenvs.ENV_IDS:
+        env = gym.make(env_id)
+        task = type(env.unwrapped.task).__name__
+        env.close()
+        files = sorted((root / env_id.rsplit("/", maxsplit=1)[-1] / "expert").glob("*.json"))
+        if task in NO_EXPERT:
+            assert not files, f"{env_id} has expert rows but is listed in NO_EXPERT"
+            continue
+        assert files, f"no expert result for {env_id}: run leaderboards/run_experts.sh"
+        result = read_result(files[-1])
+        assert result.env_id == env_id and len(result.episodes) == 100
