@@ -14,7 +14,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from trainers.api import BasePolicy, CheckpointError, Trainer, register
+from trainers.api import BasePolicy, CheckpointError, register
+from trainers.reference import NoTraining
 
 SOLVERS = ("daqp", "quadprog", "clarabel", "osqp")
 
@@ -102,7 +103,7 @@ class ExpertConfig:
 
 
 @register
-class ExpertTrainer(Trainer):
+class ExpertTrainer(NoTraining):
     """The task's scripted expert (keypoint plans through the IK); trains for zero steps."""
 
     name: ClassVar[str] = "expert"
@@ -117,18 +118,6 @@ class ExpertTrainer(Trainer):
             script_class(type(env.unwrapped.task).__name__)  # fails early with the valid tasks
         finally:
             env.close()
-
-    def _done(self) -> bool:
-        return True
-
-    def _update(self) -> int:  # never called: _done() is True from the start
-        return 0
-
-    def _state(self) -> tuple[dict, dict]:
-        return {}, {}
-
-    def _load_state(self, arrays: dict, meta: dict) -> None:
-        pass
 
     def _policy(self) -> ExpertPolicy:
         cfg = self.config

@@ -97,8 +97,9 @@ class ZeroPolicy(BasePolicy):
         return cls(_vector(arrays, "action", manifest), **cls._common(manifest))
 
 
-class _NoTraining(Trainer):
-    """Reads the env's action space in ``_setup``; takes no env steps."""
+class NoTraining(Trainer):
+    """A trainer that takes no env steps (``fit`` returns at once); ``_setup`` reads the env's
+    action space into ``_low`` / ``_high``. Base of the reference and expert trainers."""
 
     def _setup(self, env_id: str, seed: int) -> None:
         env = self.make_env()
@@ -132,7 +133,7 @@ class RandomConfig:
 
 
 @register
-class RandomTrainer(_NoTraining):
+class RandomTrainer(NoTraining):
     """Uniform random actions; trains for zero steps."""
 
     name: ClassVar[str] = "random"
@@ -155,7 +156,7 @@ class ZeroConfig:
 
 
 @register
-class ZeroTrainer(_NoTraining):
+class ZeroTrainer(NoTraining):
     """Zero actions (hold the initial targets); trains for zero steps."""
 
     name: ClassVar[str] = "zero"

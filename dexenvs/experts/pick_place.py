@@ -85,7 +85,57 @@ def grasp_yaw(axis: float, lo: float, hi: float) -> tuple[float, float]:
     return yaw, abs(want - yaw)
 
 
-class PickPlaceScript(Script):
+def reachable_grasp(script, centre: np.ndarray, long_yaw: float
+                    ) -> tuple[float, float, tuple[float, float], np.ndarray]:
+    """The palm yaw for a pinch across an object whose long axis has yaw ``long_yaw``: the
+    reachable yaw (:class:`YawReach` at the palm's grasp position ``centre + PALM_CLOSED``, the
+    palm tilted by ``TILT``) nearest the object's short axis. Returns the yaw, how far it misses
+    the short axis, the reachable interval and the palm orientation at that yaw. ``script``
+    supplies ``reach`` (built on first
+    use), ``WRIST``, ``YAW_MARGIN``, ``TILT``, ``PALM_CLOSED`` and ``quat0``."""
+    if script.reach is None:
+        free = tuple(j for j in ("WRJ1", "WRJ0") if j not in script.WRIST)
+        script.reach = YawReach(script.env, script.YAW_MARGIN, free)
+    tilted = quat_mul(np.array(script.TILT) / np.linalg.norm(script.TILT), script.quat0)
+
+    def quat_of(yaw: float) -> np.ndarray:
+        return quat_mul(quat_from_axis_angle([0.0, 0.0, 1.0], yaw), tilted)
+
+    lo, hi = script.reach.interval(centre + np.array(script.PALM_CLOSED), quat_of)
+    yaw, miss = grasp_yaw(long_yaw + np.pi / 2, lo, hi)
+    return yaw, miss, (lo, hi), quat_of(yaw)
+
+
+class PinchScript(Script):
+    """What the pinch-grasp scripts share: keypoint rows for a pinch in the grasp frame
+    ``rot`` (palm ``PALM_OPEN`` -> ``PALM_CLOSED``, fingertips ``open`` -> ``closed``) and the
+    finger-curl joint targets (``CURL`` x closure, plus the held ``WRIST`` joints)."""
+
+    def _pinch_frame(self, h: float) -> None:
+        """Open and closed fingertip offsets for a pinch across a width ``2 h`` (thumb on the
+        near side), and the grasp frame ``rot`` at ``yaw``."""
+        self.open, self.closed = {}, {}
+        for k, (y, z) in self.SPREAD.items():
+            side = -1.0 if k == "th_tip" else 1.0
+            self.open[k] = np.array((side * (h + self.OPEN_GAP), y, z))
+            self.closed[k] = np.array((side * (h - self.DEPTH), y, z))
+        self.rot = rot_z(self.yaw)
+
+    def _rows(self, base: np.ndarray, s_close: float, turn: np.ndarray | None = None
+              ) -> np.ndarray:
+        r = self.rot if turn is None else turn @ self.rot
+        rows = [base + r @ lerp(self.PALM_OPEN, self.PALM_CLOSED, s_close)]
+        for k in TIPS:
+            rows.append(base + r @ lerp(self.open[k], self.closed[k], s_close))
+        return np.array(rows)
+
+    def _joints(self, s: float) -> dict[str, float]:
+        out = {f"{f}J1": self.CURL * s for f in ("FF", "MF", "RF", "LF")}
+        out.update(self.WRIST)
+        return out
+
+
+class PickPlaceScript(PinchScript):
     """PickPlace: a fingertip pinch across the box's 4 cm width, turned with the box's yaw.
 
     At reset the script finds the palm yaws the arm can hold above the box (:class:`YawReach`)
@@ -137,26 +187,10 @@ class PickPlaceScript(Script):
         half = self.task.box_half()
         self.kp0 = self.keypoints()
         self.quat0 = self.palm_quat()
-        if self.reach is None:
-            free = tuple(j for j in ("WRJ1", "WRJ0") if j not in self.WRIST)
-            self.reach = YawReach(self.env, self.YAW_MARGIN, free)
-        tilted = quat_mul(np.array(self.TILT) / np.linalg.norm(self.TILT), self.quat0)
-
-        def quat_of(yaw: float) -> np.ndarray:
-            return quat_mul(quat_from_axis_angle([0.0, 0.0, 1.0], yaw), tilted)
-
-        lo, hi = self.reach.interval(self.box0 + np.array(self.PALM_CLOSED), quat_of)
-        self.yaw_range = (lo, hi)
-        box_yaw = float(quat_yaw(box.quat(d)))
-        self.yaw, self.miss = grasp_yaw(box_yaw + np.pi / 2, lo, hi)
+        self.yaw, self.miss, self.yaw_range, self.quat = reachable_grasp(
+            self, self.box0, float(quat_yaw(box.quat(d))))
         h = float(half[1])  # the box's half width, along the pinch
-        self.open, self.closed = {}, {}
-        for k, (y, z) in self.SPREAD.items():
-            side = -1.0 if k == "th_tip" else 1.0
-            self.open[k] = np.array((side * (h + self.OPEN_GAP), y, z))
-            self.closed[k] = np.array((side * (h - self.DEPTH), y, z))
-        self.rot = rot_z(self.yaw)
-        self.quat = quat_of(self.yaw)
+        self._pinch_frame(h)
         self.goal = self.task.plate_top + np.array([0.0, 0.0, float(half[2]) + self.PLACE_GAP])
         self.turn = self._place_turn()
         self.offset = None  # box centre minus the planned grasp base, measured after the lift
@@ -183,19 +217,6 @@ class PickPlaceScript(Script):
                    for dz in (0.0, up)):
                 return q
         return np.array([1.0, 0.0, 0.0, 0.0])
-
-    def _rows(self, base: np.ndarray, s_close: float, turn: np.ndarray | None = None
-              ) -> np.ndarray:
-        r = self.rot if turn is None else turn @ self.rot
-        rows = [base + r @ lerp(self.PALM_OPEN, self.PALM_CLOSED, s_close)]
-        for k in TIPS:
-            rows.append(base + r @ lerp(self.open[k], self.closed[k], s_close))
-        return np.array(rows)
-
-    def _joints(self, s: float) -> dict[str, float]:
-        out = {f"{f}J1": self.CURL * s for f in ("FF", "MF", "RF", "LF")}
-        out.update(self.WRIST)
-        return out
 
     def plan(self, t: float) -> Plan:
         s_open = ramp(t, 0.0, self.T_OPEN)

@@ -4,12 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from dexenvs.core.rotations import quat_from_axis_angle, quat_mul, quat_yaw
-from dexenvs.experts.base import Plan, Script, lerp, ramp, rot_z, slerp
-from dexenvs.experts.pick_place import TIPS, YawReach, grasp_yaw
+from dexenvs.core.rotations import quat_yaw
+from dexenvs.experts.base import Plan, lerp, ramp, slerp
+from dexenvs.experts.pick_place import PinchScript, YawReach, reachable_grasp
 
 
-class WipeScript(Script):
+class WipeScript(PinchScript):
     """Wipe: a fingertip pinch across the brush's handle bar, then a scrubbing path over the
     tile that passes the brush's bristle head over the dirty markers.
 
@@ -64,25 +64,11 @@ class WipeScript(Script):
         self.brush_z0 = float(task.brush.pos(d)[2])  # the bottom of the bristles at reset
         self.kp0 = self.keypoints()
         self.quat0 = self.palm_quat()
-        if self.reach is None:
-            free = tuple(j for j in ("WRJ1", "WRJ0") if j not in self.WRIST)
-            self.reach = YawReach(self.env, self.YAW_MARGIN, free)
-        tilted = quat_mul(np.array(self.TILT) / np.linalg.norm(self.TILT), self.quat0)
-
-        def quat_of(yaw: float) -> np.ndarray:
-            return quat_mul(quat_from_axis_angle([0.0, 0.0, 1.0], yaw), tilted)
-
-        lo, hi = self.reach.interval(self.grip0 + np.array(self.PALM_CLOSED), quat_of)
-        brush_yaw = float(quat_yaw(task.brush.quat(d)))  # the handle lies along the brush's x
-        self.yaw, self.miss = grasp_yaw(brush_yaw + np.pi / 2, lo, hi)
+        # the handle lies along the brush's x
+        self.yaw, self.miss, _, self.quat = reachable_grasp(
+            self, self.grip0, float(quat_yaw(task.brush.quat(d))))
         h = float(self.env.model.geom_size[self.grip_geom][1])  # half width, along the pinch
-        self.open, self.closed = {}, {}
-        for k, (y, z) in self.SPREAD.items():
-            side = -1.0 if k == "th_tip" else 1.0
-            self.open[k] = np.array((side * (h + self.OPEN_GAP), y, z))
-            self.closed[k] = np.array((side * (h - self.DEPTH), y, z))
-        self.rot = rot_z(self.yaw)
-        self.quat = quat_of(self.yaw)
+        self._pinch_frame(h)
         self.path = self._path()
         self.offset = None  # brush origin minus the planned grasp base, measured after the lift
 
@@ -106,18 +92,6 @@ class WipeScript(Script):
             seg = [(x0, y), (x1, y)] if i % 2 == 0 else [(x1, y), (x0, y)]
             pts.extend(seg)
         return np.array(pts) + c
-
-    def _rows(self, base: np.ndarray, s_close: float) -> np.ndarray:
-        r = self.rot
-        rows = [base + r @ lerp(self.PALM_OPEN, self.PALM_CLOSED, s_close)]
-        for k in TIPS:
-            rows.append(base + r @ lerp(self.open[k], self.closed[k], s_close))
-        return np.array(rows)
-
-    def _joints(self, s: float) -> dict[str, float]:
-        out = {f"{f}J1": self.CURL * s for f in ("FF", "MF", "RF", "LF")}
-        out.update(self.WRIST)
-        return out
 
     def _along(self, t: float) -> np.ndarray:
         """The brush centre (x, y) on the scrubbing path at time ``t``: equal time per metre,
