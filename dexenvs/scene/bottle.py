@@ -74,6 +74,10 @@ class BottleSpec:
     turn_friction: float  # N m, the thread's dry friction about the axis
     turn_damping: float  # N m s / rad
     lid_friction: tuple[float, float, float] = (1.2, 0.01, 0.0001)
+    #: contact softness of the lid's geom (None: MuJoCo's defaults); a small stiff cap needs a
+    #: stiffer contact, or its grip creeps (soft contacts slip at a rate set by the force)
+    lid_solref: tuple[float, float] | None = None
+    lid_solimp: tuple[float, float, float] | None = None
     body_rgba: tuple[float, float, float, float] = (0.55, 0.35, 0.2, 0.8)
     lid_rgba: tuple[float, float, float, float] = (0.15, 0.3, 0.75, 1.0)
 
@@ -164,9 +168,13 @@ def add_bottle(spec: mujoco.MjSpec, b: BottleSpec, pos=(0.0, 0.0, 0.0)) -> None:
             joint.solref_limit = list(LOCK_SOLREF)
             joint.solimp_limit = list(LOCK_SOLIMP)
     h = 0.5 * b.lid_height
-    body.add_geom(name=f"{lid}_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
-                  size=[b.lid_radius, h, 0.0], mass=b.lid_mass, rgba=list(b.lid_rgba),
-                  condim=4, friction=list(b.lid_friction), priority=1)
+    geom = body.add_geom(name=f"{lid}_geom", type=mujoco.mjtGeom.mjGEOM_CYLINDER,
+                         size=[b.lid_radius, h, 0.0], mass=b.lid_mass, rgba=list(b.lid_rgba),
+                         condim=4, friction=list(b.lid_friction), priority=1)
+    if b.lid_solref is not None:
+        geom.solref = list(b.lid_solref)
+    if b.lid_solimp is not None:
+        geom.solimp = [*b.lid_solimp, 0.5, 2.0]
     # a white stripe across the top shows how far the lid has turned
     mark = body.add_geom(name=f"{lid}_mark", type=mujoco.mjtGeom.mjGEOM_BOX,
                          size=[0.8 * b.lid_radius, 0.12 * b.lid_radius, 0.0005],

@@ -21,7 +21,7 @@ BEVERAGE_BOTTLE = BottleSpec(
     neck_radius=0.0125, neck_height=0.012, thread_radius=0.012, thread_length=0.010,
     lid_radius=0.015, lid_height=0.016, lid_mass=0.004, release_angle=3.0 * math.pi,
     turn_friction=0.01, turn_damping=0.0005, lid_rgba=(0.85, 0.15, 0.15, 1.0),
-    body_rgba=(0.6, 0.8, 0.9, 0.6))
+    body_rgba=(0.6, 0.8, 0.9, 0.6), lid_solref=(0.004, 1.0), lid_solimp=(0.95, 0.99, 0.001))
 CAP_GOAL_LIFT = 0.04  # the desired goal: the cap this far above its seat
 CAP_GOAL_MIN = 0.02  # goal reached: at least this far above the seat
 
