@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from dexenvs.control.keypoints import KeypointCommand
 from dexenvs.experts.base import KEYPOINTS, Plan, Script
 
 if TYPE_CHECKING:
@@ -106,8 +107,7 @@ class Expert:
             short = name.split("_A_", 1)[1] if "_A_" in name else None
             if short is not None:
                 self._joint_act[short] = i
-        self._hand_act = np.array([i for i, n in enumerate(env.actuator_names) if "_A_" in n],
-                                  dtype=int)
+        self._hand_act = np.array(sorted(self._joint_act.values()), dtype=int)
         self._mount_act = np.array([i for i, n in enumerate(env.actuator_names)
                                     if n in env.mount_info.joints], dtype=int)
         self._low, self._span = env._act_low, env._act_span
@@ -128,8 +128,6 @@ class Expert:
         plan = self.script.plan(self._t * self.speed)
         self._t += 1
         self.last_plan = plan
-        from dexenvs.control.keypoints import KeypointCommand
-
         targets = np.asarray(plan.targets, dtype=float)
         if targets.shape != (len(KEYPOINTS), 3):
             raise ValueError(f"a plan has one target per keypoint {KEYPOINTS}: shape "
