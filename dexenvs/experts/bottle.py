@@ -2,9 +2,12 @@
 hanging finger, then (BottleOpen) grip it between the first and little fingers, lift it off,
 carry it beside the bottle and put it down on the table.
 
-BottleOpen: 100/100 frozen seeds succeed, all safe. BottleCap: the roll does not turn the 3 cm
-cap at all (MuJoCo's soft friction gives about 2.4 N per m/s of slip at a fingertip, against
-a 4 g cap whose thread needs 0.67 N), so that script only rolls, safely, and gives up."""
+BottleOpen: 100/100 frozen seeds succeed, all safe. BottleCap: 0/100 (87/100 safe). With the
+cap's stiffer contact the roll does turn the 3 cm cap, but only about 6 rad in 250 steps (the
+fingertip creeps on the 4 g cap and keeps losing contact: the arm lags the fast small orbit
+and the cap pushes the compliant finger about), short of the 1.5 turns (3 pi) the thread
+needs; on some seeds the cap also kicks the finger past its FFJ2 speed limit mid-roll. There
+is no cap grip or lift yet: after the roll the script backs off and rises."""
 
 from __future__ import annotations
 
@@ -21,7 +24,7 @@ HOME = {"FFJ3": 0.0, "FFJ2": 0.0, "FFJ1": 0.0, "MFJ3": 0.0, "MFJ2": 0.0, "MFJ1":
         "LFJ1": 0.0, "THJ4": 0.4, "THJ3": 0.3, "THJ2": 0.0, "THJ1": 0.0, "THJ0": 0.0}
 #: the rolling posture: the first finger hangs down (its MCP flexion ``FFJ2`` follows the
 #: finger round the lid, see :meth:`BottleScript._hang`), the others stay straight
-HANG = dict(HOME, FFJ2=1.52)
+HANG = dict(HOME, FFJ2=1.52)  # FFJ2 replaced by Params.hang
 #: the grip: first and little fingers bent down (distal phalanges about vertical) either side
 #: of the lid, spread apart (open) or pressed together (closed) by their abduction
 GRIP_OPEN = dict(HOME, FFJ2=0.8, FFJ1=0.35, FFJ3=0.3, LFJ2=0.8, LFJ1=0.35, LFJ3=-0.3)
@@ -37,11 +40,19 @@ class Params:
     tip_dz: float  # m, fingertip site height from the lid centre while rolling
     margin: float  # rad, keep rolling this far past the release angle
     place: bool  # take the lid off and put it down (BottleOpen)
+    hang: float = 1.52  # rad, the hanging finger's FFJ2 (less the dip)
+    t_in: float = 40.0  # steps: the fingertip is pressed in by then (see BottleScript.T_DOWN)
+    #: the flexion dip and press easing (rad, m) round the commanded angle ``flex_phase``
+    #: round the lid (see :meth:`BottleScript._window`)
+    flex_dip: float = 0.35
+    depth_dip: float = 0.003
+    flex_phase: float = 4.4
 
 
 PARAMS = {
     "BottleOpen": Params(omega=6.0, depth=0.006, tip_dz=-0.006, margin=0.3, place=True),
-    "BottleCap": Params(omega=9.0, depth=0.006, tip_dz=-0.005, margin=0.3, place=False),
+    "BottleCap": Params(omega=9.0, depth=0.006, tip_dz=-0.005, margin=0.3, place=False,
+                        hang=1.25, t_in=48.0),
 }
 
 
@@ -68,15 +79,16 @@ class BottleScript(Script):
        lowering it; once the lid touches the table (measured), open the fingers and rise.
 
     All joint targets are rate-limited (1.6 rad/s): they bypass the IK's velocity limits.
-    BottleCap's cap does not turn under the rolling finger, so for it the script rolls until
-    :attr:`T_GIVE_UP`, then backs off and rises.
+    BottleCap: the cap turns too slowly for the thread to let go within the episode (see
+    the module docstring), so for it the script rolls until :attr:`T_GIVE_UP`, then backs
+    off and rises.
     """
 
     orientation = True
     palm_cost = (0.2, 0.1)
 
     RHO = 0.008  # fingertip radius (distal capsule plus a mm)
-    T_SHAPE, T_DOWN, T_IN = 22.0, 32.0, 40.0
+    T_SHAPE, T_DOWN = 22.0, 32.0  # and Params.t_in
     T_STOP, T_OUT, T_UP = 8.0, 6.0, 10.0  # after the release: slow down, back off, rise
     T_GIVE_UP = 250.0  # stop rolling at this time if the thread has not let go
     JOINT_RATE = 1.6  # rad/s, the most any joint target moves
@@ -94,11 +106,6 @@ class BottleScript(Script):
     PLACE_ANGLE = (1.15, 1.75)  # ... in this direction (rad from +x; the thumb's side)
     PLACE_DZ = 0.005  # lowered lid centre this far above its resting height
     RISE = 0.06  # the open hand rises this much at the end
-    #: FF flexion while rolling: HANG's FFJ2 less up to FLEX_DIP round FLEX_PHASE (the
-    #: commanded angle round the lid, ahead of the place where the lid's push and drag both
-    #: drive the finger towards its stop by the finger's lag)
-    FLEX_DIP, FLEX_PHASE = 0.35, 4.4
-    DEPTH_DIP = 0.003  # m, and press this much less there
 
     def start(self) -> None:
         task = self.task
@@ -109,8 +116,8 @@ class BottleScript(Script):
         self.quat0 = self.palm_quat()
         self.palm0 = self.palm()
         self._scratch = mujoco.MjData(self.env.model)
-        self.hang_off = [self._offset(dict(HANG, FFJ2=HANG["FFJ2"] - d), ("ff_tip",))
-                         for d in (0.0, self.FLEX_DIP)]
+        self.hang_off = [self._offset(dict(HANG, FFJ2=self.p.hang - d), ("ff_tip",))
+                         for d in (0.0, self.p.flex_dip)]
         self.grip_off = self._offset(GRIP_OPEN, ("ff_tip", "lf_tip"))
         self.phi = 0.0
         self.started = False
@@ -183,22 +190,24 @@ class BottleScript(Script):
         return plan
 
     def _window(self) -> float:
-        """0..1, peaking where the finger's angle round the lid is FLEX_PHASE."""
-        return float((0.5 * (1.0 + np.cos(self.phi - self.FLEX_PHASE))) ** 2)
+        """0..1, peaking where the finger's commanded angle round the lid is
+        ``Params.flex_phase`` (ahead of the place where the lid's push and drag both drive the
+        finger towards its flexion stop, by the finger's lag)."""
+        return float((0.5 * (1.0 + np.cos(self.phi - self.p.flex_phase))) ** 2)
 
     def _hang(self) -> tuple[dict[str, float], np.ndarray]:
         """The rolling posture and its fingertip offset at the finger's angle round the lid:
         less flexion where the lid pushes the finger towards its flexion stop."""
         c = self._window()
-        flex = HANG["FFJ2"] - self.FLEX_DIP * c
+        flex = self.p.hang - self.p.flex_dip * c
         return dict(HANG, FFJ2=flex), lerp(self.hang_off[0], self.hang_off[1], c)
 
     def _roll(self, t: float) -> Plan:
         p, lid = self.p, self.task.bottle
         s_shape = ramp(t, 0.0, self.T_SHAPE)
         s_down = ramp(t, self.T_SHAPE, self.T_DOWN)
-        s_in = ramp(t, self.T_DOWN, self.T_IN)
-        w = p.omega * ramp(t, self.T_DOWN, self.T_IN + 5)
+        s_in = ramp(t, self.T_DOWN, p.t_in)
+        w = p.omega * ramp(t, self.T_DOWN, p.t_in + 5)
         s_out = s_up = 0.0
         if self.t_rel is not None:
             w *= 1.0 - ramp(t, self.t_rel, self.t_rel + self.T_STOP)
@@ -209,7 +218,7 @@ class BottleScript(Script):
         self.t_roll = t
         hang, off = self._hang()
         r_touch = self.r + self.RHO
-        depth = p.depth - self.DEPTH_DIP * self._window()
+        depth = p.depth - p.depth_dip * self._window()
         radius = lerp(r_touch + 0.012, r_touch - depth, s_in - s_out)
         dz = lerp(0.5 * lid.lid_height + 0.03, p.tip_dz, s_down - s_up)
         tip = self.seat + np.array([radius * np.cos(self.phi), radius * np.sin(self.phi), dz])
