@@ -183,7 +183,7 @@ def generate(env_id: str, episodes: int, seed: int = 0, speed_jitter: float = 0.
     Episodes are run twice: once to find the successful seeds, once under Minari's
     ``DataCollector`` (the expert is deterministic, so the second run is the first one)."""
     import gymnasium as gym
-    import minari
+    import minari  # noqa: F401  (fail before the rollouts, not after, if it is missing)
 
     from dexenvs.experts import Expert
 
@@ -211,9 +211,10 @@ def generate(env_id: str, episodes: int, seed: int = 0, speed_jitter: float = 0.
     # pass 1: which seeds succeed
     env = gym.make(env_id, action_mode="joint_pos", **kwargs)
     kept, dropped = [], []
+    expert = Expert(env.unwrapped)
     try:
         for i, s in enumerate(range(seed, seed + episodes)):
-            expert = _expert_for(env, s, speed_jitter, Expert)
+            expert.speed = speed_factor(s, speed_jitter)
             (kept if _rollout(env, expert, s) else dropped).append(s)
             if (i + 1) % 10 == 0 or i + 1 == episodes:
                 say(f"{i + 1}/{episodes} episodes rolled out, {len(dropped)} failed")
@@ -228,7 +229,7 @@ def generate(env_id: str, episodes: int, seed: int = 0, speed_jitter: float = 0.
     tmp_root = Path(tempfile.mkdtemp(prefix=".dexenvs-demos-", dir=root))
     try:
         with _datasets_path(tmp_root):
-            steps = _record(env_id, kwargs, kept, speed_jitter, did, minari, Expert)
+            steps = _record(env_id, kwargs, kept, speed_jitter, did)
         built = tmp_root / did
         final.parent.mkdir(parents=True, exist_ok=True)
         if final.exists():  # overwrite=True: move the old one aside, then drop it
@@ -246,24 +247,16 @@ def generate(env_id: str, episodes: int, seed: int = 0, speed_jitter: float = 0.
                           time.perf_counter() - t0)
 
 
-def _expert_for(env, seed: int, jitter: float, expert_cls):
-    u = env.unwrapped
-    cached = getattr(u, "_demo_expert", None)
-    speed = speed_factor(seed, jitter)
-    if cached is None:
-        cached = expert_cls(u, speed=speed)
-        u._demo_expert = cached
-    cached.speed = speed
-    return cached
-
-
-def _record(env_id, kwargs, seeds, jitter, did, minari, expert_cls) -> int:
+def _record(env_id, kwargs, seeds, jitter, did) -> int:
     import gymnasium as gym
+    import minari
     from minari.data_collector.callbacks import EpisodeMetadataCallback, StepDataCallback
+
+    from dexenvs.experts import Expert
 
     env = gym.make(env_id, action_mode="joint_pos", **kwargs)
     u = env.unwrapped
-    expert = expert_cls(u)
+    expert = Expert(u)
     recorder = _Recorder(u, expert)
     meta = {"env_id": env_id, "env_kwargs": json.dumps(kwargs, sort_keys=True)}
 
