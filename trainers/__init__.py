@@ -11,9 +11,13 @@
 
 ``trainers.names()`` lists the registered trainers; importing this package registers the
 reference trainers ``random`` and ``zero`` (:mod:`trainers.reference`) and the scripted
-experts' ``expert`` (:mod:`trainers.expert`).
+experts' ``expert`` (:mod:`trainers.expert`) and the RL baselines ``sb3_ppo``, ``sb3_sac``,
+``sb3_td3``, ``sb3_her`` (:mod:`baselines.sb3`) and ``torchrl_ppo`` (:mod:`baselines.torchrl`),
+whose heavy libraries load only when they train.
 """
 
+import baselines.sb3  # noqa: E402,F401,I001  (registers the sb3_* baselines)
+import baselines.torchrl  # noqa: E402,F401,I001  (registers torchrl_ppo)
 from trainers import expert, reference  # noqa: F401  (register "expert", "random", "zero")
 from trainers.api import (
     FORMAT,

@@ -481,12 +481,15 @@ class Trainer:
       ``self.config``, ``self.rng`` and :meth:`make_env` are ready).
     * ``_update() -> int``: one chunk of training; returns the env steps it took. It should
       take at most ``self.remaining_steps`` steps (None: no step budget) so that a step budget
-      is honoured exactly. It may put numbers into ``self.metrics`` for the progress output.
+      is honoured exactly; ``self.remaining_seconds`` is the wall-clock budget left (None: no
+      time budget), for updates long enough to need stopping early. It may put numbers into
+      ``self.metrics`` for the progress output.
     * ``_policy() -> BasePolicy``: the current policy (build it with ``**self.policy_info()``).
     * ``_state() -> (arrays, meta)`` and ``_load_state(arrays, meta)``: everything needed to
       continue training (optimiser state, RNG state, buffers); without them checkpoints hold
       the policy only and ``resume=`` is refused.
     * ``_done() -> bool`` (optional): True when the trainer has nothing left to do.
+    * ``_teardown()`` (optional): release worker processes or envs made by ``_setup``.
     """
 
     name: ClassVar[str]
@@ -513,6 +516,7 @@ class Trainer:
         self.seed: int = 0
         self.rng: np.random.Generator = np.random.default_rng(0)
         self.remaining_steps: int | None = None
+        self.remaining_seconds: float | None = None
 
     # -- to implement
     def _setup(self, env_id: str, seed: int) -> None:
@@ -532,6 +536,10 @@ class Trainer:
 
     def _done(self) -> bool:
         return False
+
+    def _teardown(self) -> None:
+        """Release what ``_setup`` made (worker processes, envs); called once after the
+        loop, also after an error or Ctrl-C (the final checkpoint is written first)."""
 
     # -- helpers for subclasses
     @property
@@ -604,9 +612,14 @@ class Trainer:
         self.usage = {"env_steps": steps, "wall_seconds": seconds_before,
                       "cpu_threads": self._cpu_threads()}
         start = _clock()
-        self._setup(env_id, seed)
-        if ckpt_state is not None:
-            self._load_state(ckpt_state["arrays"], ckpt_state["meta"])
+        try:
+            self._setup(env_id, seed)
+            if ckpt_state is not None:
+                self._load_state(ckpt_state["arrays"], ckpt_state["meta"])
+        except BaseException:
+            self._teardown()
+            raise
+        self.usage["cpu_threads"] = self._cpu_threads()
         bar = _Progress(self.name, budget, progress, log_every)
         ckpt_dir = Path(out) / "checkpoints" if out is not None else None
         last_ckpt_steps, last_ckpt_time = steps, _clock()
@@ -617,6 +630,8 @@ class Trainer:
                 if budget.spent(steps, seconds) or self._done():
                     break
                 self.remaining_steps = None if budget.steps is None else budget.steps - steps
+                self.remaining_seconds = (None if budget.seconds is None
+                                          else budget.seconds - seconds)
                 n = self._update()
                 if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 0:
                     raise TypeError(f"{type(self).__name__}._update() must return the number "
@@ -649,13 +664,17 @@ class Trainer:
             seconds = seconds_before + (_clock() - start)
             self.usage.update(env_steps=steps, wall_seconds=seconds)
             bar.close(steps, seconds)
-            if ckpt_dir is not None and (interrupted or completed):
-                path = self._checkpoint(ckpt_dir, steps, seconds, updates)
-                if interrupted:
-                    logger.warning("%s: interrupted; checkpoint written to %s (continue with "
-                                   "resume=)", self.name, path)
+            try:
+                if ckpt_dir is not None and (interrupted or completed):
+                    path = self._checkpoint(ckpt_dir, steps, seconds, updates)
+                    if interrupted:
+                        logger.warning("%s: interrupted; checkpoint written to %s (continue "
+                                       "with resume=)", self.name, path)
+                if completed:
+                    policy = self._checked_policy()
+            finally:
+                self._teardown()
         self.remaining_steps = None
-        policy = self._checked_policy()
         policy.usage = dict(self.usage)
         return policy
 
