@@ -13,11 +13,10 @@
 reference trainers ``random`` and ``zero`` (:mod:`trainers.reference`) and the scripted
 experts' ``expert`` (:mod:`trainers.expert`) and the RL baselines ``sb3_ppo``, ``sb3_sac``,
 ``sb3_td3``, ``sb3_her`` (:mod:`baselines.sb3`) and ``torchrl_ppo`` (:mod:`baselines.torchrl`),
-whose heavy libraries load only when they train.
+which the registry imports on first use (``names()``, ``get()``); their heavy libraries load
+only when they train.
 """
 
-import baselines.sb3  # noqa: E402,F401,I001  (registers the sb3_* baselines)
-import baselines.torchrl  # noqa: E402,F401,I001  (registers torchrl_ppo)
 from trainers import expert, reference  # noqa: F401  (register "expert", "random", "zero")
 from trainers.api import (
     FORMAT,

@@ -1100,12 +1100,21 @@ def unregister(name: str) -> None:
     _REGISTRY.pop(name, None)
 
 
+#: Modules of the project's own trainers beyond the reference ones, imported by the registry
+#: on first use (not by ``import trainers``, which they import themselves).
+BUILTIN_MODULES = ("baselines.sb3", "baselines.torchrl")
+
+
 def _load_entry_points() -> None:
     global _entry_points_loaded  # noqa: PLW0603
     if _entry_points_loaded:
         return
     _entry_points_loaded = True
+    import importlib
     from importlib import metadata
+
+    for module in BUILTIN_MODULES:
+        importlib.import_module(module)
 
     for ep in metadata.entry_points(group=ENTRY_POINT_GROUP):
         try:

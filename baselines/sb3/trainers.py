@@ -258,6 +258,15 @@ class SB3Trainer(Trainer):
         self._chunk_steps = self._chunk(cfg, n_envs)
         self._curve: list[dict] = []
 
+    def _cpu_threads(self) -> int:
+        """Cores the run kept busy: the env workers plus the learner's threads, at most the
+        cores available (what the leaderboard's CPU threads column reports)."""
+        import torch
+
+        n = getattr(self, "_n_envs", 1)
+        workers = n if n > 1 else 0
+        return min(available_cores(), workers + torch.get_num_threads())
+
     def _net(self, cfg) -> dict:
         net = {"net_arch": [int(n) for n in cfg.net_arch], "activation": cfg.activation}
         if self.algo == "ppo":

@@ -257,6 +257,7 @@ class TorchRLPPOTrainer(Trainer):
         self.config = cfg
         self.env_kwargs = {"reward_type": cfg.reward_type, **self.env_kwargs}
         n_envs = cfg.n_envs or available_cores()
+        self._n_envs = n_envs
         torch.set_num_threads(cfg.torch_threads or (1 if n_envs > 1 else available_cores()))
         torch.manual_seed(seed)
         kwargs = {"action_mode": cfg.action_mode, **self.env_kwargs}
@@ -317,6 +318,13 @@ class TorchRLPPOTrainer(Trainer):
         be cut short without wasting it), so the budget is not overrun by a whole batch."""
         duration = self._timing["collect"] + self._timing["learn"]
         return self._deadline is not None and time.perf_counter() + duration > self._deadline
+
+    def _cpu_threads(self) -> int:
+        """Cores the run kept busy (env workers + learner threads, at most those available)."""
+        import torch
+
+        n = getattr(self, "_n_envs", 1)
+        return min(available_cores(), (n if n > 1 else 0) + torch.get_num_threads())
 
     def _update(self) -> int:
         import torch
