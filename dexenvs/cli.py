@@ -155,6 +155,9 @@ def config_help(name: str) -> str:
     cls = _trainer_class(name)
     fields = _config_fields(cls)
     lines = [f"config fields of trainer {name!r} (override as key=value after the options):"]
+    note = getattr(cls, "config_note", "")
+    if note:
+        lines.append(f"  ({note.format(name=name)})")
     if not fields:
         lines.append("  (none)")
     for fname, ftype, default, fhelp in fields:
@@ -330,6 +333,8 @@ def cmd_train(args) -> int:
     if not args.env:
         raise UserError("train needs --env ID (see 'dexenvs list')")
     env_id = resolve_env_id(args.env)
+    if args.eval < 0 or args.workers < 1:
+        raise UserError("--eval must be >= 0 and --workers >= 1")
     trainer, overrides = _make_trainer(args)
     budget = _budget(args, DEFAULT_BUDGET_SECONDS)
     out = Path(args.out) if args.out else _out_path(args.trainer, env_id, args.seed)
@@ -357,7 +362,18 @@ def cmd_train(args) -> int:
     used = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
                      for k, v in usage.items())
     print(f"saved policy to {saved}" + (f" ({used})" if used else ""))
-    print(f"evaluate it with: {PROG} eval --policy {shlex.quote(str(saved))}")
+    if not args.eval:
+        print(f"evaluate it with: {PROG} eval --policy {shlex.quote(str(saved))}")
+        return 0
+    from dexenvs.harness import evaluate, write_result
+
+    _print_err(f"evaluating on {env_id}: {args.eval} episodes (frozen evaluation seeds)")
+    result = evaluate(str(saved), env_id, episodes=args.eval, workers=args.workers)
+    if isinstance(getattr(result, "trainer_config", None), dict):
+        result.trainer_config.setdefault("command", command)
+    for line in _result_lines(result):
+        print(line)
+    print(f"wrote {write_result(result, root=args.results)}")
     return 0
 
 
@@ -630,6 +646,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", metavar="DIR", help="continue from this checkpoint folder")
     p.add_argument("--env-kwarg", action="append", default=[], metavar="KEY=VALUE",
                    help="env keyword argument (repeatable), e.g. --env-kwarg mount=floating")
+    p.add_argument("--eval", type=int, default=0, metavar="N",
+                   help="after training, evaluate the saved policy with the harness on the "
+                        "first N frozen evaluation seeds and write the result (default 0: no)")
+    p.add_argument("--workers", type=int, default=1, metavar="W",
+                   help="evaluation worker processes with --eval (default 1)")
+    p.add_argument("--results", default="leaderboards/results", metavar="DIR",
+                   help="where the --eval result is written (default leaderboards/results)")
     p.add_argument("overrides", nargs="*", metavar="key=value", help="config overrides")
     p.set_defaults(func=cmd_train, parser=p)
 

@@ -306,7 +306,10 @@ def render_readme(groups: dict[str, list[dict]], plots: dict[str, dict[str, str]
              "run says otherwise) with 95% bootstrap confidence intervals; *safe deploy* is the "
              "share of episodes that broke no safety rule (joint range, table penetration, joint "
              "speed and acceleration); *train time*, *env steps* and *CPU threads* are the "
-             f"training budget the run used. {MISSING} means not reported."
+             f"training budget the run used. {MISSING} means not reported. *reproduce* reruns "
+             "the training (then `dexenvs eval --policy <out>/policy --episodes 100`); for a "
+             "longer run change `--budget-seconds`, or use `bash leaderboards/run_baselines.sh "
+             "SECONDS TRAINER:ENV` for the RL baselines."
              + (f" {superseded} result file{'s' if superseded != 1 else ''} for older versions "
                 "of an env id (not comparable) stay in the results folder but are not shown."
                 if superseded else ""), ""]

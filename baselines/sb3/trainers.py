@@ -208,6 +208,8 @@ class SB3Trainer(Trainer):
 
     algo: ClassVar[str]
     goal_env: ClassVar[bool] = False
+    config_note: ClassVar[str] = ("fields at None take the task's value from "
+                                  "baselines/configs/{name}.toml")
 
     # -- pieces subclasses provide
     def _algo_kwargs(self, cfg) -> dict:

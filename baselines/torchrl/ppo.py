@@ -215,6 +215,8 @@ class TorchRLPPOTrainer(Trainer):
     name: ClassVar[str] = "torchrl_ppo"
     Config: ClassVar[type] = TorchRLPPOConfig
     policy_class: ClassVar[type] = TorchRLPPOPolicy
+    config_note: ClassVar[str] = ("fields at None take the task's value from "
+                                  "baselines/configs/{name}.toml")
 
     def __init__(self, config=None, **overrides) -> None:
         super().__init__(config, **overrides)
