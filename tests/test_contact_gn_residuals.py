@@ -1,0 +1,160 @@
+"""Residual terms of the contact-proposal trainer (:mod:`trainers.contact_gn.residuals`): each is
+zero on a hand-built physically consistent configuration and positive on one violating it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import dexenvs  # noqa: E402,F401
+from trainers.contact_gn.residuals import (  # noqa: E402
+    Contacts,
+    Weights,
+    orientation_error,
+    step_residuals,
+)
+from trainers.contact_gn.template import State, TemplateModel  # noqa: E402
+
+LINKS = ["rh_ffdistal", "rh_thdistal"]
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def parts():
+    env = gym.make("dexenvs/CubeTwoFinger-v0")
+    env.reset(seed=0)
+    m = env.unwrapped.model
+    joints = [m.joint(j).name for j in range(m.njnt) if m.joint(j).name.startswith("rh_")]
+    probe = TemplateModel(m, joints, LINKS, "cube", table_z=None)
+    q0 = 0.5 * (probe.q_low + probe.q_high)
+    link_pos, _ = probe.link_poses(q0[None])
+    table_z = float(link_pos[0, :, 2].min()) - 0.2  # well below every link
+    t = TemplateModel(m, joints, LINKS, "cube", table_z=table_z)
+    t.dt = 0.04
+    env.close()
+    return t, q0, link_pos[0]
+
+
+def _resting(t, q0, link_pos):
+    """The cube resting on the table 0.5 m from the links, the table carrying its weight,
+    the links proposing points on their surfaces with zero force."""
+    h = float(t.object_half[0])
+    centre = link_pos.mean(0) + torch.tensor([0.5, 0.0, 0.0], dtype=F64)
+    pos = torch.stack([centre[0], centre[1], torch.tensor(t.table_z + h, dtype=F64)])[None]
+    state = State(q=q0[None].clone(), pos=pos, quat=torch.tensor([[1.0, 0, 0, 0]], dtype=F64),
+                  vel=torch.zeros(1, 3, dtype=F64), omega=torch.zeros(1, 3, dtype=F64))
+    obj = torch.tensor([[[h, 0, 0], [-h, 0, 0], [0, 0, -h]]], dtype=F64)
+    partner = []
+    for shapes in t.link_shapes:
+        s = shapes[0]  # the distal capsule: a point on its side
+        partner.append(s.pos + s.mat @ np.array([s.size[0], 0.0, 0.0]))
+    partner.append([float(pos[0, 0]), float(pos[0, 1]), t.table_z])
+    forces = torch.zeros(1, 3, 3, dtype=F64)
+    forces[0, 2, 2] = -t.mass * float(t.gravity[2])
+    contacts = Contacts(obj, torch.tensor(np.array(partner), dtype=F64)[None], forces)
+    return state, contacts, torch.zeros(1, t.n_joints, dtype=F64)
+
+
+DEFAULT = Weights()
+
+
+def _terms(t, state, contacts, qdot, goal_pos=None, goal_quat=None, weights=DEFAULT):
+    pts = state.pos.unsqueeze(1) + contacts.obj_points  # identity orientation in these tests
+    nxt = t.step(state, qdot, pts, contacts.forces)
+    gp = nxt.pos.detach() if goal_pos is None else goal_pos
+    gq = nxt.quat.detach() if goal_quat is None else goal_quat
+    return step_residuals(t, state, nxt, qdot, contacts, gp, gq, weights)
+
+
+def _norms(terms):
+    return {k: float(v.abs().max()) for k, v in terms.items()}
+
+
+def test_every_term_vanishes_on_a_consistent_configuration(parts):
+    t, q0, link_pos = parts
+    state, contacts, qdot = _resting(t, q0, link_pos)
+    norms = _norms(_terms(t, state, contacts, qdot))
+    assert set(norms) == {"gap_force", "force", "overlap", "table", "cone", "outside", "slip",
+                          "joint_limit", "command", "task_pos", "task_rot"}
+    for name, value in norms.items():
+        if name == "force":  # the table carries the weight: only the regulariser is non-zero
+            assert value == pytest.approx(Weights().force * t.mass * 9.81, rel=1e-6)
+        else:
+            assert value < 1e-9, (name, value)
+    # with no forces at all (free flight) the force term vanishes too
+    free = Contacts(contacts.obj_points, contacts.partner_points,
+                    torch.zeros_like(contacts.forces))
+    assert _norms(_terms(t, state, free, qdot))["force"] == 0.0
+
+
+def _violate(name, t, state, contacts, qdot, link_pos):
+    obj, partner, forces = (contacts.obj_points.clone(), contacts.partner_points.clone(),
+                            contacts.forces.clone())
+    q, pos = state.q.clone(), state.pos.clone()
+    if name == "gap_force":
+        partner[0, 2, 0] += 0.01             # the table point 1 cm off the cube's point
+    elif name == "force":
+        forces[0, 0] = torch.tensor([0.0, 0.0, 0.5])
+    elif name == "overlap":
+        pos = link_pos[0:1].clone()          # the cube around the first fingertip
+    elif name == "cone":
+        forces[0, 2, 0] = 2.0 * forces[0, 2, 2]  # far more tangential than the cone allows
+    elif name == "outside":
+        obj[0, 0, 0] = 0.05                  # 3 cm outside the 2 cm half-size cube
+    elif name == "slip":
+        obj[0, 0] = torch.tensor([0.0, 0.0, -float(t.object_half[2])])
+        forces[0, 0] = torch.tensor([0.0, 0.0, 0.3])  # the finger pushes while it moves
+        qdot = torch.full_like(qdot, 0.5)
+    elif name == "joint_limit":
+        q = t.q_high[None] + 0.2
+    elif name == "command":
+        qdot = torch.full_like(qdot, 0.3)
+    state = dataclasses.replace(state, q=q, pos=pos)
+    return state, Contacts(obj, partner, forces), qdot
+
+
+@pytest.mark.parametrize("name", ["gap_force", "force", "overlap", "table", "cone", "outside",
+                                  "slip", "joint_limit", "command", "task_pos", "task_rot"])
+def test_each_term_is_positive_on_a_configuration_violating_it(parts, name):
+    t, q0, link_pos = parts
+    state, contacts, qdot = _resting(t, q0, link_pos)
+    state, contacts, qdot = _violate(name, t, state, contacts, qdot, link_pos)
+    goal_pos = goal_quat = None
+    old = t.table_z
+    if name == "table":
+        t.table_z = float(link_pos[:, 2].max()) + 0.01  # the table top above the fingertips
+    try:
+        if name == "task_pos":
+            goal_pos = state.pos + torch.tensor([[0.05, 0.0, 0.0]], dtype=F64)
+        if name == "task_rot":
+            goal_quat = torch.tensor([[np.cos(0.3), 0.0, 0.0, np.sin(0.3)]], dtype=F64)
+        norms = _norms(_terms(t, state, contacts, qdot, goal_pos, goal_quat))
+    finally:
+        t.table_z = old
+    assert norms[name] > 1e-3, norms
+
+
+def test_orientation_error_is_sign_invariant_and_zero_only_at_the_goal():
+    q = torch.tensor([[np.cos(0.2), np.sin(0.2), 0.0, 0.0]], dtype=F64)
+    assert torch.allclose(orientation_error(q, q), torch.zeros(1, 3, dtype=F64), atol=1e-15)
+    assert torch.allclose(orientation_error(-q, q), torch.zeros(1, 3, dtype=F64), atol=1e-15)
+    ident = torch.tensor([[1.0, 0, 0, 0]], dtype=F64)
+    assert float(orientation_error(q, ident).norm()) == pytest.approx(np.sin(0.2))
+
+
+def test_the_consistency_scale_multiplies_only_the_physical_terms(parts):
+    t, q0, link_pos = parts
+    state, contacts, qdot = _resting(t, q0, link_pos)
+    state, contacts, qdot = _violate("outside", t, state, contacts, qdot, link_pos)
+    qdot = torch.full_like(qdot, 0.3)
+    pts = state.pos.unsqueeze(1) + contacts.obj_points
+    nxt = t.step(state, qdot, pts, contacts.forces)
+    full = step_residuals(t, state, nxt, qdot, contacts, None, None, Weights(), 1.0)
+    tenth = step_residuals(t, state, nxt, qdot, contacts, None, None, Weights(), 0.1)
+    assert torch.allclose(tenth["outside"], 0.1 * full["outside"])
+    assert torch.equal(tenth["command"], full["command"])

@@ -1,0 +1,238 @@
+"""Residuals of the contact-proposal method: task goals and physical consistency, per step.
+
+A contact pair ``k`` is proposed as a point ``p_k`` on the object (object frame), a point ``q_k``
+on its partner (the link's frame; for the table, a world point) and a force ``f_k`` (world
+frame, acting on the object; its reaction acts on the partner). With ``P_k``, ``Q_k`` the world
+points, the terms are (each a tensor ``(B, ...)``, already multiplied by its weight):
+
+* ``gap_force``  ``(P_k - Q_k) ⊗ f_k``, the 9 products of the paper's Eq. (1): zero when the
+  points meet *or* the force vanishes, so the optimiser may choose either;
+* ``force``      ``f_k`` (the force magnitude term of Eq. (1); a small regulariser);
+* ``overlap``    depth by which link shapes sink into the object box, and the object box
+  into the table (the overlap ``o`` of Eq. (1));
+* ``table``      depth by which link shapes sink below the table top;
+* ``cone``       ``relu(|f_t| - mu f_n)``: deviation from the friction cone around the inward
+  surface normal (pulling forces included: ``f_n < 0`` is outside the cone);
+* ``outside``    object points outside the box (relu of the face-plane distances), link points
+  outside their link's collision shapes, table points off the table plane;
+* ``slip``       ``(v_P - v_Q) dt ⊗ f_k``: relative motion of the two contact points while a
+  force is transmitted;
+* ``joint_limit`` ``relu(q - q_high) + relu(q_low - q)``;
+* ``command``    the commanded joint velocities (a small regulariser);
+* ``task_pos`` / ``task_rot`` the object's position error and orientation error (the vector
+  part of ``q_goal^-1 ⊗ q``, sign-fixed) to the goal pose.
+
+:class:`Weights` documents the defaults; ``consistency`` multiplies every physical term (the
+continuation schedule ramps it up during training so the optimiser does not settle on
+"no contact" early).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import torch
+
+from trainers.contact_gn.template import (
+    State,
+    TemplateModel,
+    box_normal,
+    box_sdf,
+    capsule_distance,
+    quat_mul,
+    quat_to_mat,
+    rotate,
+)
+
+PHYSICAL = ("gap_force", "force", "overlap", "table", "cone", "outside", "slip")
+
+
+@dataclass(frozen=True)
+class Weights:
+    """Residual weights (each multiplies its term before squaring, i.e. sqrt of the loss
+    weight). Lengths are in metres, forces in newtons, so e.g. ``gap_force`` 100 turns a
+    1 cm gap under 1 N into a residual of 1."""
+
+    task_pos: float = 10.0
+    """Object position error (per metre)."""
+    task_rot: float = 1.0
+    """Object orientation error (per unit of the error quaternion's vector part)."""
+    gap_force: float = 100.0
+    """The gap-force products (per metre-newton)."""
+    force: float = 0.03
+    """Force magnitude (per newton)."""
+    overlap: float = 300.0
+    """Penetration of links into the object and of the object into the table (per metre)."""
+    table: float = 300.0
+    """Penetration of links into the table (per metre)."""
+    cone: float = 3.0
+    """Friction-cone violation (per newton)."""
+    outside: float = 300.0
+    """Contact points off their shapes (per metre)."""
+    slip: float = 100.0
+    """Slip products: relative displacement of the contact points per step times force."""
+    joint_limit: float = 10.0
+    """Joint-limit violation (per radian)."""
+    command: float = 0.01
+    """Commanded joint velocity (per rad/s)."""
+    friction: float = 0.8
+    """Friction coefficient of the cone (not a weight)."""
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass
+class Contacts:
+    """One step's proposed contacts (batch-first)."""
+
+    obj_points: torch.Tensor    #: (B, K, 3) points on the object, object frame
+    partner_points: torch.Tensor  #: (B, K, 3) link frame for links; world for the table
+    forces: torch.Tensor        #: (B, K, 3) world forces on the object
+
+
+def _link_samples(template: TemplateModel):
+    """Sample points (link frame) with radii per link, for overlap and table penetration."""
+    cache = getattr(template, "_samples", None)
+    if cache is not None:
+        return cache
+    out = []
+    for shapes in template.link_shapes:
+        pts, radii = [], []
+        for s in shapes:
+            mat = torch.as_tensor(s.mat, dtype=template.dtype)
+            pos = torch.as_tensor(s.pos, dtype=template.dtype)
+            if s.kind == "capsule":
+                local = [[0, 0, -s.size[1]], [0, 0, 0], [0, 0, s.size[1]]]
+                r = float(s.size[0])
+            elif s.kind == "sphere":
+                local, r = [[0, 0, 0]], float(s.size[0])
+            else:  # box: its corners
+                h = s.size
+                local = [[x * h[0], y * h[1], z * h[2]] for x in (-1, 1) for y in (-1, 1)
+                         for z in (-1, 1)]
+                r = 0.0
+            local = torch.as_tensor(local, dtype=template.dtype)
+            pts.append(pos + rotate(mat, local))
+            radii += [r] * len(local)
+        out.append((torch.cat(pts), torch.as_tensor(radii, dtype=template.dtype)))
+    template._samples = out
+    return out
+
+
+def _link_point_distance(template: TemplateModel, link: int, q_local: torch.Tensor):
+    """Signed distance of link-frame points (B, 3) to the nearest of the link's shapes."""
+    dists = []
+    for s in template.link_shapes[link]:
+        mat = torch.as_tensor(s.mat, dtype=template.dtype)
+        pos = torch.as_tensor(s.pos, dtype=template.dtype)
+        local = rotate(mat.T, q_local - pos)
+        if s.kind == "capsule":
+            dists.append(capsule_distance(local, float(s.size[0]), float(s.size[1])))
+        elif s.kind == "sphere":
+            dists.append(local.pow(2).sum(-1).add(1e-18).sqrt() - float(s.size[0]))
+        else:
+            dists.append(box_sdf(local, torch.as_tensor(s.size, dtype=template.dtype)))
+    return torch.stack(dists, -1).min(-1).values
+
+
+def orientation_error(quat: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """Vector part of ``goal^-1 ⊗ quat``, sign-fixed so w >= 0 (zero iff the same rotation;
+    its norm is sin(angle / 2))."""
+    inv = goal * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=goal.dtype)
+    err = quat_mul(inv, quat)
+    sign = torch.where(err[..., :1] < 0, -1.0, 1.0).to(err.dtype)
+    return err[..., 1:] * sign
+
+
+def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torch.Tensor,
+                   contacts: Contacts, goal_pos: torch.Tensor | None,
+                   goal_quat: torch.Tensor | None, weights: Weights,
+                   consistency: float = 1.0) -> dict[str, torch.Tensor]:
+    """The weighted residual terms of one step (``state`` -> ``nxt`` under ``qdot`` and
+    ``contacts``), each of shape (B, ...). The physical terms are also scaled by
+    ``consistency``; the task terms are measured on ``nxt``."""
+    w, c = weights, consistency
+    n_links = len(template.link_names)
+    rot = quat_to_mat(state.quat)
+    link_pos, link_mat = template.link_poses(state.q)
+    P = state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), contacts.obj_points)
+    q_links = link_pos + rotate(link_mat, contacts.partner_points[:, :n_links])
+    has_table = template.table_z is not None
+    Q = torch.cat([q_links, contacts.partner_points[:, n_links:]], 1) if has_table else q_links
+    f = contacts.forces
+    out: dict[str, torch.Tensor] = {}
+    out["gap_force"] = (w.gap_force * c) * ((P - Q).unsqueeze(-1) * f.unsqueeze(-2)).flatten(1)
+    out["force"] = (w.force * c) * f.flatten(1)
+
+    # points on their shapes
+    outside = [torch.relu(contacts.obj_points.abs() - template.object_half).flatten(1)]
+    outside.append(torch.relu(torch.stack(
+        [_link_point_distance(template, i, contacts.partner_points[:, i])
+         for i in range(n_links)], -1)))
+    if has_table:
+        outside.append(contacts.partner_points[:, n_links:, 2] - template.table_z)
+    out["outside"] = (w.outside * c) * torch.cat(outside, -1)
+
+    # penetration: link shapes into the object and the table; the object into the table
+    samples = _link_samples(template)
+    overlap, below = [], []
+    for i, (pts, radii) in enumerate(samples):
+        world = link_pos[:, i:i + 1] + rotate(link_mat[:, i:i + 1], pts)
+        in_obj = rotate(rot.transpose(-1, -2).unsqueeze(1), world - state.pos.unsqueeze(1))
+        overlap.append(torch.relu(radii - box_sdf(in_obj, template.object_half)))
+        if has_table:
+            below.append(torch.relu(template.table_z + radii - world[..., 2]))
+    if has_table:
+        h = template.object_half
+        corners = torch.stack([torch.stack([x * h[0], y * h[1], z * h[2]])
+                               for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+        cz = state.pos[:, 2:3] + rotate(rot.unsqueeze(1), corners)[..., 2]
+        overlap.append(torch.relu(template.table_z - cz))
+        out["table"] = (w.table * c) * torch.cat(below, -1)
+    out["overlap"] = (w.overlap * c) * torch.cat(overlap, -1)
+
+    # friction cone around the inward normal (object surface for links, +z for the table)
+    normals = -rotate(rot.unsqueeze(1), box_normal(contacts.obj_points[:, :n_links],
+                                                   template.object_half))
+    if has_table:
+        up = torch.zeros_like(normals[:, :1])
+        up = up + torch.tensor([0.0, 0.0, 1.0], dtype=up.dtype)
+        normals = torch.cat([normals, up], 1)
+    fn = (f * normals).sum(-1)
+    ft = f - fn.unsqueeze(-1) * normals
+    ft_norm = ft.pow(2).sum(-1).add(1e-12).sqrt() - 1e-6  # smooth |f_t|, zero at zero
+    out["cone"] = (w.cone * c) * torch.relu(ft_norm - w.friction * fn)
+
+    # slip: displacement of the object point relative to the partner point over the step
+    rot_n = quat_to_mat(nxt.quat)
+    P_next = nxt.pos.unsqueeze(1) + rotate(rot_n.unsqueeze(1), contacts.obj_points)
+    link_pos_n, link_mat_n = template.link_poses(nxt.q)
+    Q_next = link_pos_n + rotate(link_mat_n, contacts.partner_points[:, :n_links])
+    if has_table:
+        Q_next = torch.cat([Q_next, contacts.partner_points[:, n_links:]], 1)
+    rel = (P_next - P) - (Q_next - Q)
+    out["slip"] = (w.slip * c) * (rel.unsqueeze(-1) * f.unsqueeze(-2)).flatten(1)
+
+    out["joint_limit"] = w.joint_limit * (torch.relu(nxt.q - template.q_high)
+                                          + torch.relu(template.q_low - nxt.q))
+    out["command"] = w.command * qdot
+    if goal_pos is not None:
+        out["task_pos"] = w.task_pos * (nxt.pos - goal_pos)
+    if goal_quat is not None:
+        out["task_rot"] = w.task_rot * orientation_error(nxt.quat, goal_quat)
+    return out
+
+
+def stack(terms: list[dict[str, torch.Tensor]]) -> torch.Tensor:
+    """One 1-D residual vector from per-step term dicts (the order is fixed by the dicts)."""
+    return torch.cat([t.reshape(-1) for step in terms for t in step.values()])
+
+
+def term_losses(terms: list[dict[str, torch.Tensor]]) -> dict[str, float]:
+    """0.5 * sum of squares per term name, summed over steps (for logging)."""
+    out: dict[str, float] = {}
+    for step in terms:
+        for name, t in step.items():
+            out[name] = out.get(name, 0.0) + 0.5 * float(t.detach().pow(2).sum())
+    return out

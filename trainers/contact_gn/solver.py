@@ -1,0 +1,190 @@
+"""Matrix-free Gauss-Newton / Levenberg-Marquardt for a stacked residual vector ``r(theta)``.
+
+The loss is ``L(theta) = 0.5 * |r(theta)|^2`` with ``theta`` the parameters of a torch module
+(a list of tensors). A Gauss-Newton step solves
+
+    (J^T J + lambda I) delta = -J^T r
+
+by conjugate gradient without ever forming ``J``: each product ``(J^T J + lambda I) v`` is one
+forward-mode-equivalent product ``J v`` and one reverse-mode product ``J^T (J v)``. ``J v``
+comes from double backward (``g(u) = J^T u`` is built once per step with ``create_graph``; it is
+linear in ``u``, so ``d(g . v)/du = J v``), which on CPU was 10-50x faster than
+``torch.func.jvp`` for rollouts of many small operations (FACTS.md). The damping ``lambda`` is
+adapted by the ratio of the actual to the predicted loss reduction (Levenberg-Marquardt), kept
+within ``[min_damping, max_damping]`` (an unclamped halving rule drove it to 1e-67 on a toy).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import torch
+
+Tensors = list[torch.Tensor]
+
+
+def _dot(a: Sequence[torch.Tensor], b: Sequence[torch.Tensor]) -> torch.Tensor:
+    return sum((x * y).sum() for x, y in zip(a, b, strict=True))
+
+
+def _axpy(alpha, x: Sequence[torch.Tensor], y: Sequence[torch.Tensor]) -> Tensors:
+    return [alpha * xi + yi for xi, yi in zip(x, y, strict=True)]
+
+
+class GaussNewtonProduct:
+    """``v -> (J^T J + damping * I) v`` at the current parameters, matrix-free.
+
+    Built from one evaluation of the residual (``r = residual()``, a 1-D tensor depending on
+    ``params``); ``gradient`` is ``J^T r``. Each call of the object costs one double-backward
+    product and one backward product through the residual's graph."""
+
+    def __init__(self, residual: Callable[[], torch.Tensor], params: Sequence[torch.Tensor],
+                 damping: float = 0.0) -> None:
+        self.params = list(params)
+        r = residual()
+        if r.ndim != 1:
+            raise ValueError(f"the residual must be a 1-D tensor, got shape {tuple(r.shape)}")
+        self.r = r
+        self.damping = float(damping)
+        # g(u) = J^T u, differentiable w.r.t. u (it is linear in u)
+        self._u = torch.zeros_like(r, requires_grad=True)
+        self._g = torch.autograd.grad(r, self.params, grad_outputs=self._u, create_graph=True,
+                                      allow_unused=True)
+        self._g = [torch.zeros_like(p) if g is None else g
+                   for g, p in zip(self._g, self.params, strict=True)]
+        grad = torch.autograd.grad(r, self.params, grad_outputs=r.detach(), retain_graph=True,
+                                   allow_unused=True)
+        self.gradient = [torch.zeros_like(p) if g is None else g
+                         for g, p in zip(grad, self.params, strict=True)]
+
+    def jvp(self, v: Sequence[torch.Tensor]) -> torch.Tensor:
+        """``J v`` (one double-backward product)."""
+        live = [(g, vi) for g, vi in zip(self._g, v, strict=True) if g.requires_grad]
+        if not live:
+            return torch.zeros_like(self.r)
+        (jv,) = torch.autograd.grad([g for g, _ in live], [self._u],
+                                    grad_outputs=[vi for _, vi in live], retain_graph=True)
+        return jv
+
+    def vjp(self, w: torch.Tensor) -> Tensors:
+        """``J^T w`` (one backward product)."""
+        out = torch.autograd.grad(self.r, self.params, grad_outputs=w, retain_graph=True,
+                                  allow_unused=True)
+        return [torch.zeros_like(p) if g is None else g
+                for g, p in zip(out, self.params, strict=True)]
+
+    def __call__(self, v: Sequence[torch.Tensor]) -> Tensors:
+        jtjv = self.vjp(self.jvp(v))
+        if self.damping:
+            jtjv = _axpy(self.damping, v, jtjv)
+        return [x.detach() for x in jtjv]
+
+
+@dataclass
+class CGResult:
+    x: Tensors
+    iterations: int
+    residual_norm: float
+
+
+def conjugate_gradient(matvec: Callable[[Tensors], Tensors], b: Sequence[torch.Tensor],
+                       x0: Sequence[torch.Tensor] | None = None, max_iter: int = 20,
+                       tol: float = 1e-10) -> CGResult:
+    """Solve ``A x = b`` for a symmetric positive (semi)definite ``A`` given as ``matvec``.
+
+    Stops after ``max_iter`` iterations or when ``|r| <= tol * |b|``; a direction of
+    non-positive curvature ends the iteration (the iterate so far is returned)."""
+    b = [bi.detach() for bi in b]
+    x = [torch.zeros_like(bi) for bi in b] if x0 is None else [xi.detach().clone() for xi in x0]
+    r = list(b) if x0 is None else _axpy(-1.0, matvec(x), b)
+    p = list(r)
+    rs = _dot(r, r)
+    bnorm = float(torch.sqrt(_dot(b, b)))
+    it = 0
+    while it < max_iter and float(torch.sqrt(rs)) > tol * max(bnorm, 1e-300):
+        ap = matvec(p)
+        curvature = _dot(p, ap)
+        if float(curvature) <= 0:
+            break
+        alpha = rs / curvature
+        x = _axpy(alpha, p, x)
+        r = _axpy(-alpha, ap, r)
+        rs_new = _dot(r, r)
+        p = _axpy(rs_new / rs, p, r)
+        rs = rs_new
+        it += 1
+    return CGResult(x=x, iterations=it, residual_norm=float(torch.sqrt(rs)))
+
+
+@dataclass
+class StepInfo:
+    loss: float
+    new_loss: float
+    predicted: float
+    ratio: float
+    accepted: bool
+    damping: float
+    cg_iterations: int
+
+
+class LevenbergMarquardt:
+    """Levenberg-Marquardt on ``0.5 |r(theta)|^2`` with matrix-free CG inner solves.
+
+    ``step(residual)`` evaluates ``residual()`` (which must read the current parameter values),
+    solves for the step with ``cg_iterations`` CG iterations (warm-started from the previous
+    step when ``warm_start``), tries it, and keeps it if the loss fell; the damping then moves
+    by the actual/predicted reduction ratio: divided by ``decrease`` when the ratio is above
+    0.75, multiplied by ``increase`` when it is below 0.25 (or the step was rejected)."""
+
+    def __init__(self, params: Sequence[torch.Tensor], damping: float = 0.1,
+                 cg_iterations: int = 10, warm_start: bool = True, step_scale: float = 1.0,
+                 min_damping: float = 1e-6, max_damping: float = 1e6, decrease: float = 3.0,
+                 increase: float = 2.0) -> None:
+        if not damping > 0 or not 0 < min_damping <= damping <= max_damping:
+            raise ValueError(f"need 0 < min_damping <= damping <= max_damping, got "
+                             f"{min_damping}, {damping}, {max_damping}")
+        if cg_iterations < 1 or not step_scale > 0:
+            raise ValueError("cg_iterations must be >= 1 and step_scale > 0")
+        self.params = list(params)
+        self.damping = float(damping)
+        self.cg_iterations = int(cg_iterations)
+        self.warm_start = warm_start
+        self.step_scale = float(step_scale)
+        self.min_damping, self.max_damping = float(min_damping), float(max_damping)
+        self.decrease, self.increase = float(decrease), float(increase)
+        self._previous: Tensors | None = None
+
+    def step(self, residual: Callable[[], torch.Tensor]) -> StepInfo:
+        op = GaussNewtonProduct(residual, self.params, self.damping)
+        loss = 0.5 * float((op.r.detach() ** 2).sum())
+        neg_grad = [-g.detach() for g in op.gradient]
+        x0 = self._previous if (self.warm_start and self._previous is not None) else None
+        cg = conjugate_gradient(op, neg_grad, x0=x0, max_iter=self.cg_iterations)
+        delta = [self.step_scale * d for d in cg.x]
+        # predicted reduction of the quadratic model (undamped J^T J)
+        jd = op.jvp(delta).detach()
+        predicted = -(float(_dot(op.gradient, delta)) + 0.5 * float((jd ** 2).sum()))
+        del op
+        with torch.no_grad():
+            saved = [p.detach().clone() for p in self.params]
+            for p, d in zip(self.params, delta, strict=True):
+                p.add_(d)
+            new_loss = 0.5 * float((residual().detach() ** 2).sum())
+        accepted = new_loss < loss
+        ratio = (loss - new_loss) / predicted if predicted > 0 else -1.0
+        if not accepted:
+            with torch.no_grad():  # exactly the old values (p + d - d may differ in the ulp)
+                for p, q in zip(self.params, saved, strict=True):
+                    p.copy_(q)
+            self._previous = None
+        else:
+            self._previous = [d / self.step_scale for d in delta]
+        if accepted and ratio > 0.75:
+            self.damping /= self.decrease
+        elif not accepted or ratio < 0.25:
+            self.damping *= self.increase
+        self.damping = min(max(self.damping, self.min_damping), self.max_damping)
+        return StepInfo(loss=loss, new_loss=new_loss if accepted else loss,
+                        predicted=predicted, ratio=ratio, accepted=accepted,
+                        damping=self.damping, cg_iterations=cg.iterations)
