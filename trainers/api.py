@@ -1102,7 +1102,7 @@ def unregister(name: str) -> None:
 
 #: Modules of the project's own trainers beyond the reference ones, imported by the registry
 #: on first use (not by ``import trainers``, which they import themselves).
-BUILTIN_MODULES = ("baselines.sb3", "baselines.torchrl")
+BUILTIN_MODULES = ("baselines.sb3", "baselines.torchrl", "trainers.contact_gn.trainer")
 
 
 def _load_entry_points() -> None:

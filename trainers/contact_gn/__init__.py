@@ -1,5 +1,11 @@
-"""The contact-proposal trainer (issue 8), in progress: the matrix-free Gauss-Newton solver
-(:mod:`.solver`), the differentiable template model (:mod:`.template`) and the residual terms
-(:mod:`.residuals`). The policy network, the training loop and the MuJoCo deployment that make
-it the registered trainer ``contact_gn`` are not written yet, so nothing is registered.
+"""The contact-proposal trainer ``contact_gn`` (issue 8; in progress).
+
+* :mod:`.solver`: matrix-free Gauss-Newton / Levenberg-Marquardt with conjugate gradient;
+* :mod:`.template`: the differentiable template model (kinematic robot, rigid object, table);
+* :mod:`.residuals`: the task and physical-consistency residual terms;
+* :mod:`.trainer`: the policy network, the randomised rollouts, the training loop (GN, Adam,
+  GD) and the MuJoCo deployment (:class:`~trainers.contact_gn.trainer.ContactGNPolicy`).
+
+Status: it trains and deploys end to end, but its speed and success targets have not been
+measured yet, and the soft-contact baseline and WheelTurn's hinged wheel are not written.
 """

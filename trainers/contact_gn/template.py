@@ -138,7 +138,9 @@ class TemplateModel:
 
     def __init__(self, model: mujoco.MjModel, robot_joints: Sequence[str], links: Sequence[str],
                  object_body: str, table_z: float | None, qpos0=None,
-                 dtype: torch.dtype = torch.float64) -> None:
+                 dtype: torch.dtype = torch.float64,
+                 couplings: Sequence[tuple[str, str, float]] = (),
+                 extra_bodies: Sequence[str] = ()) -> None:
         self.dtype = dtype
         self.dt = float(model.opt.timestep)  # overwritten by the trainer to the control dt
         jids = [model.joint(j).id for j in robot_joints]
@@ -147,8 +149,16 @@ class TemplateModel:
         self.q_low = self._t(model.jnt_range[jids, 0])
         self.q_high = self._t(model.jnt_range[jids, 1])
         self.qpos0 = self._t(model.qpos0 if qpos0 is None else qpos0)
-        self.kin = TorchKinematics(model, bodies=list(links), sites=[], dtype=dtype)
+        # coupled joints (follower, driver, ratio): q_follower = ratio * q_driver
+        self.coupled_index = torch.as_tensor(
+            [int(model.jnt_qposadr[model.joint(f).id]) for f, _, _ in couplings], dtype=torch.long)
+        self.coupled_driver = torch.as_tensor(
+            [list(robot_joints).index(d) for _, d, _ in couplings], dtype=torch.long)
+        self.coupled_ratio = self._t([r for _, _, r in couplings])
+        self.kin = TorchKinematics(model, bodies=list(links) + list(extra_bodies), sites=[],
+                                   dtype=dtype)
         self.link_names = tuple(links)
+        self.extra_names = tuple(extra_bodies)
         self.link_shapes = [_shapes(model, model.body(b).id) for b in links]
         for name, shapes in zip(links, self.link_shapes, strict=True):
             if not shapes:
@@ -186,11 +196,26 @@ class TemplateModel:
         return len(self.link_names) + (self.table_z is not None)
 
     # ------------------------------------------------------------------ kinematics
+    def full_qpos(self, q: torch.Tensor) -> torch.Tensor:
+        """The model qpos (B, nq) of commanded joints ``q`` (B, n): ``qpos0`` elsewhere, the
+        coupled joints following their drivers."""
+        qpos = self.qpos0.expand(q.shape[0], -1).index_copy(1, self.qpos_index, q)
+        if len(self.coupled_index):
+            qpos = qpos.index_copy(1, self.coupled_index,
+                                   q[:, self.coupled_driver] * self.coupled_ratio)
+        return qpos
+
+    def body_poses(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """World positions (B, L + E, 3) and rotations (B, L + E, 3, 3): the contact links,
+        then the extra bodies."""
+        fk = self.kin.forward(self.full_qpos(q))
+        return fk.body_pos, fk.body_mat
+
     def link_poses(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """World positions (B, L, 3) and rotation matrices (B, L, 3, 3) of the contact links."""
-        qpos = self.qpos0.expand(q.shape[0], -1).index_copy(1, self.qpos_index, q)
-        fk = self.kin.forward(qpos)
-        return fk.body_pos, fk.body_mat
+        pos, mat = self.body_poses(q)
+        n = len(self.link_names)
+        return pos[:, :n], mat[:, :n]
 
     def initial_state(self, qpos: np.ndarray, qvel: np.ndarray) -> State:
         """The template state of MuJoCo ``qpos`` / ``qvel`` (arrays of shape (B, nq) and

@@ -1,0 +1,89 @@
+"""The ``contact_gn`` trainer end to end at smoke scale: training lowers the residual loss, and
+the saved policy loads and acts in the MuJoCo env through the harness."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import trainers  # noqa: E402
+from trainers.api import CheckpointError  # noqa: E402
+
+ENV = "dexenvs/CubeTwoFinger-v0"
+
+
+@pytest.fixture(scope="module")
+def trained():
+    trainer = trainers.make("contact_gn", solver="adam", learning_rate=3e-3, pool=32, batch=8,
+                            horizon=10, consistency_ramp=0.0)
+    before = {}
+
+    def callback(info):
+        if not before:
+            before["loss"] = trainer._curve[0]["loss"]
+
+    policy = trainer.fit(ENV, trainers.Budget(seconds=15), seed=0, callback=callback,
+                         progress=False)
+    return trainer, policy, before
+
+
+def _loss(trainer, idx):
+    with torch.no_grad():
+        r = trainer.residual_fn(idx, 1.0)()
+    return 0.5 * float((r * r).sum())
+
+
+def test_smoke_training_lowers_the_loss(trained):
+    trainer, _, before = trained
+    assert len(trainer._curve) >= 5
+    idx = np.arange(8)
+    late = np.mean([p["loss"] for p in trainer._curve[-3:]])
+    assert late < 0.5 * before["loss"], (before, late)
+    assert _loss(trainer, idx) < before["loss"]
+
+
+def test_gauss_newton_steps_lower_the_loss():
+    trainer = trainers.make("contact_gn", solver="gn", pool=8, batch=4, horizon=4,
+                            cg_iterations=4, hidden=(16,), consistency_ramp=0.0)
+    trainer.fit(ENV, trainers.Budget(seconds=8), seed=1, progress=False)
+    curve = trainer._curve
+    assert curve and all(p["loss"] <= p["loss_before"] for p in curve)
+    assert any(p["loss"] < p["loss_before"] for p in curve)  # at least one step accepted
+    lm = trainer.opt
+    assert lm.min_damping <= lm.damping <= lm.max_damping
+
+
+def test_the_saved_policy_loads_and_runs_in_the_env(trained, tmp_path):
+    from dexenvs.harness import evaluate
+
+    _, policy, _ = trained
+    folder = policy.save(tmp_path / "p")
+    loaded = trainers.load_policy(folder)
+    result = evaluate(loaded, ENV, episodes=1, max_steps=5)
+    assert len(result.episodes) == 1
+    with pytest.raises(RuntimeError, match="bind"):
+        trainers.load_policy(folder).act(np.zeros(101, np.float32))
+
+
+def test_bad_config_and_budget_are_refused():
+    with pytest.raises(ValueError, match="solver"):
+        trainers.make("contact_gn", solver="lbfgs")
+    with pytest.raises(ValueError, match="time budget"):
+        trainers.make("contact_gn").fit(ENV, trainers.Budget(steps=10))
+
+
+def test_weights_of_another_shape_are_refused(trained, tmp_path):
+    import gymnasium as gym
+
+    _, policy, _ = trained
+    policy.save(tmp_path / "p")
+    loaded = trainers.load_policy(tmp_path / "p")
+    loaded.weights = {k: v[..., :-1] if v.ndim == 2 else v for k, v in loaded.weights.items()}
+    env = gym.make(ENV)
+    try:
+        with pytest.raises(CheckpointError, match="do not fit"):
+            loaded.bind(env.unwrapped)
+    finally:
+        env.close()

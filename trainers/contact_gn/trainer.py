@@ -1,0 +1,439 @@
+"""Trainer ``contact_gn``: a policy network that proposes contacts, trained on the template model
+for task goals and physical consistency together (the contact-proposal method).
+
+Per template step the network maps the state features (commanded joint positions, the object's
+position relative to the palm and its rotation in the 6-D continuous representation, its
+velocity, the goal rotation and the goal offset) to joint velocity commands and, for every
+contact pair (each contact link with the object, the object with the table), a point on the
+object (object frame), a point on the partner (link frame; for the table an offset from the
+object point, projected onto the table plane) and a force on the object (world frame), each
+output scaled by ``output_scale``. A batch of randomised rollouts from the env's own reset
+distribution (training seeds) runs on :class:`~trainers.contact_gn.template.TemplateModel`;
+their residuals (:mod:`trainers.contact_gn.residuals`) are stacked into one vector and
+minimised with matrix-free Levenberg-Marquardt (``solver="gn"``), Adam or gradient descent.
+The consistency weight ramps from ``consistency_start`` to 1 over the first
+``consistency_ramp`` of the budget (continuation). No MuJoCo call is made in the loop.
+
+Deployment (:class:`ContactGNPolicy`, acting in ``joint_pos``): each env step the policy reads
+the true state from the env (``bind``), integrates the commanded velocities into joint
+targets, and turns each proposed link force into a small position offset of that link into
+the object (``f / stiffness``, mapped to joint offsets by the link's Jacobian), because a
+kinematic policy never squeezes on its own.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import ClassVar
+
+import numpy as np
+
+from trainers.api import BasePolicy, CheckpointError, Trainer, register
+
+LINKS = {
+    "CubeTwoFinger": ("rh_ffdistal", "rh_thdistal"),
+    "CubeGrasp": ("rh_ffdistal", "rh_mfdistal", "rh_rfdistal", "rh_lfdistal", "rh_thdistal",
+                  "rh_palm"),
+}
+DEFAULT_LINKS = LINKS["CubeGrasp"]
+
+
+def _task_name(env_id: str) -> str:
+    return env_id.rsplit("/", maxsplit=1)[-1].rsplit("-v", 1)[0]
+
+
+@dataclass(frozen=True)
+class ContactGNConfig:
+    solver: str = "gn"
+    """Optimiser: gn (matrix-free Levenberg-Marquardt + CG), adam or gd."""
+    learning_rate: float = 1e-3
+    """Step size of adam / gd."""
+    damping: float = 0.1
+    """Initial Levenberg-Marquardt damping (gn)."""
+    cg_iterations: int = 10
+    """Conjugate-gradient iterations per Gauss-Newton step (gn)."""
+    batch: int = 16
+    """Randomised rollouts per optimisation step."""
+    horizon: int = 20
+    """Template steps per rollout."""
+    hidden: tuple[int, ...] = (64, 64)
+    """Hidden layer sizes of the policy network (tanh)."""
+    output_scale: float = 0.1
+    """Scale of the contact outputs (metres, newtons)."""
+    velocity_scale: float = 2.0
+    """Scale of the joint velocity outputs (rad/s)."""
+    consistency_start: float = 0.01
+    """Initial weight of the physical-consistency terms (continuation)."""
+    consistency_ramp: float = 0.5
+    """Fraction of the time budget over which the consistency weight ramps to 1."""
+    pool: int = 256
+    """Reset states drawn from the env (training seeds) to sample rollouts from."""
+    dtype: str = "float64"
+    """float64 or float32 for the network and the template model."""
+    threads: int = 1
+    """torch threads (the method's claim is one CPU core)."""
+    stiffness: float = 100.0
+    """Deployment: N/m turning a proposed force into a position offset of the link."""
+
+    def __post_init__(self) -> None:
+        if self.solver not in ("gn", "adam", "gd"):
+            raise ValueError(f"solver must be gn, adam or gd, got {self.solver!r}")
+        if self.dtype not in ("float64", "float32"):
+            raise ValueError(f"dtype must be float64 or float32, got {self.dtype!r}")
+        for name in ("batch", "horizon", "pool", "threads", "cg_iterations"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if not self.hidden or any(h < 1 for h in self.hidden):
+            raise ValueError(f"hidden must be positive layer sizes, got {self.hidden!r}")
+        if not 0 < self.consistency_start <= 1 or not 0 <= self.consistency_ramp <= 1:
+            raise ValueError("need 0 < consistency_start <= 1 and 0 <= consistency_ramp <= 1")
+
+
+# ------------------------------------------------------------------------ env -> template
+def template_for(env, links, dtype):
+    """The template model of an env (unwrapped DexEnv) with the given contact links."""
+    import torch
+
+    from dexenvs.control.robot import build_robot_model
+    from dexenvs.scene.world import TABLE_TOP
+    from trainers.contact_gn.template import TemplateModel
+
+    m = env.model
+    act_joint = [m.joint(int(j)).name for j in m.actuator_trnid[env.active_actuators, 0]]
+    robot = build_robot_model(env)
+    couplings = []
+    for dofs, coefs in robot.couplings:
+        follower, driver = (env.robot_joints[int(d)] for d in dofs)
+        if driver in act_joint and follower not in act_joint:
+            couplings.append((follower, driver, float(-coefs[1] / coefs[0])))
+    palm = m.body(m.site_bodyid[env.palm_site]).name
+    t = TemplateModel(m, act_joint, list(links), "cube", TABLE_TOP,
+                      qpos0=env.data.qpos.copy(),
+                      dtype=torch.float64 if dtype == "float64" else torch.float32,
+                      couplings=couplings, extra_bodies=[palm])
+    t.dt = float(env.control_dt)
+    t.act_low = env.ctrl_low[env.active_actuators].copy()
+    t.act_high = env.ctrl_high[env.active_actuators].copy()
+    return t
+
+
+def goal_of(task, env) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(goal position, goal quaternion) of the task at its current reset."""
+    g = np.asarray(task.desired_goal(env), dtype=float)
+    if g.shape == (7,):
+        return g[:3], g[3:]
+    if g.shape == (3,):
+        return g, None
+    raise ValueError(f"contact_gn supports goals of a position (3) or a pose (7), got {g.shape}")
+
+
+def n_features(template) -> int:
+    return template.n_joints + 3 + 6 + 6 + 6 + 3
+
+
+def features(template, state, goal_pos, goal_quat):
+    """Network input (B, F) of a template state and goal (torch)."""
+    import torch
+
+    from trainers.contact_gn.template import quat_to_mat
+
+    pos, _ = template.body_poses(state.q)
+    palm = pos[:, -1]
+    rot = quat_to_mat(state.quat)
+    six = torch.cat([rot[..., 0], rot[..., 1]], -1)
+    if goal_quat is not None:
+        grot = quat_to_mat(goal_quat)
+        gsix = torch.cat([grot[..., 0], grot[..., 1]], -1)
+    else:
+        gsix = torch.zeros_like(six)
+    goff = (goal_pos - state.pos) if goal_pos is not None else torch.zeros_like(state.pos)
+    return torch.cat([state.q, state.pos - palm, six, state.vel, state.omega * 0.1, gsix,
+                      goff], -1)
+
+
+def make_network(n_in: int, n_out: int, hidden, dtype):
+    import torch
+
+    layers, size = [], n_in
+    for h in hidden:
+        layers += [torch.nn.Linear(size, h), torch.nn.Tanh()]
+        size = h
+    layers.append(torch.nn.Linear(size, n_out))
+    net = torch.nn.Sequential(*layers).to(dtype)
+    with torch.no_grad():  # start near "no motion, no force"
+        net[-1].weight.mul_(0.1)
+        net[-1].bias.zero_()
+    return net
+
+
+def decode(template, out, state, output_scale, velocity_scale):
+    """Network output -> (joint velocities, Contacts)."""
+    import torch
+
+    from trainers.contact_gn.residuals import Contacts
+    from trainers.contact_gn.template import quat_to_mat, rotate
+
+    n, k = template.n_joints, template.n_pairs
+    qdot = velocity_scale * out[:, :n]
+    c = output_scale * out[:, n:].reshape(-1, k, 9)
+    obj, partner, force = c[..., 0:3], c[..., 3:6], c[..., 6:9] * 10.0
+    n_links = len(template.link_names)
+    if template.table_z is not None:
+        # table point: the object point's world position plus an offset, on the table plane
+        rot = quat_to_mat(state.quat)
+        p_world = state.pos + rotate(rot, obj[:, n_links])
+        xy = p_world[:, :2] + partner[:, n_links, :2]
+        z = torch.full_like(xy[:, :1], template.table_z) + partner[:, n_links, 2:3]
+        partner = torch.cat([partner[:, :n_links], torch.cat([xy, z], -1).unsqueeze(1)], 1)
+    return qdot, Contacts(obj, partner, force)
+
+
+# ------------------------------------------------------------------------ the trainer
+class ContactGNPolicy(BasePolicy):
+    """Deploys a trained contact-proposal network in the env (``joint_pos`` actions)."""
+
+    def __init__(self, *, weights: dict[str, np.ndarray], links, hidden, output_scale: float,
+                 velocity_scale: float, stiffness: float, loss_curve=None, **info) -> None:
+        super().__init__(**info)
+        self.weights = {k: np.asarray(v) for k, v in weights.items()}
+        self.links = tuple(links)
+        self.hidden = tuple(int(h) for h in hidden)
+        self.output_scale, self.velocity_scale = float(output_scale), float(velocity_scale)
+        self.stiffness = float(stiffness)
+        self.loss_curve = list(loss_curve or [])  # training loss, not success: kept out of the
+        self._env = None                           # result's learning_curve
+        self._targets = None
+
+    def bind(self, env) -> None:
+        import torch
+
+        self._env = env
+        self.template = template_for(env, self.links, "float64")
+        n_in = n_features(self.template)
+        n_out = self.template.n_joints + 9 * self.template.n_pairs
+        net = make_network(n_in, n_out, self.hidden, torch.float64)
+        state = net.state_dict()
+        if set(state) != set(self.weights) or any(
+                tuple(state[k].shape) != self.weights[k].shape for k in state):
+            raise CheckpointError(f"contact_gn weights do not fit a {n_in} -> {self.hidden} -> "
+                                  f"{n_out} network for {env.spec.id if env.spec else env}")
+        net.load_state_dict({k: torch.as_tensor(v) for k, v in self.weights.items()})
+        self.net = net.eval()
+        self._targets = None
+
+    def reset(self, seed: int | None = None) -> None:
+        self._targets = None
+
+    def act(self, obs) -> np.ndarray:
+        import torch
+
+        if self._env is None:
+            raise RuntimeError("ContactGNPolicy reads the simulator state: call "
+                               "policy.bind(env.unwrapped) first (the harness does)")
+        env, t = self._env, self.template
+        d = env.data
+        state = t.initial_state(d.qpos[None], d.qvel[None])
+        if self._targets is None:
+            self._targets = d.ctrl[env.active_actuators].copy()
+        goal_pos, goal_quat = goal_of(env.task, env)
+        gp = None if goal_pos is None else torch.as_tensor(goal_pos[None])
+        gq = None if goal_quat is None else torch.as_tensor(goal_quat[None])
+        with torch.no_grad():
+            out = self.net(features(t, state, gp, gq))
+            qdot, contacts = decode(t, out, state, self.output_scale, self.velocity_scale)
+        self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low, t.act_high)
+        offset = self._force_offsets(state, contacts)
+        target = np.clip(self._targets + offset, t.act_low, t.act_high)
+        return (2.0 * (target - t.act_low) / (t.act_high - t.act_low) - 1.0).astype(np.float32)
+
+    def _force_offsets(self, state, contacts) -> np.ndarray:
+        """Joint offsets pushing each link by ``f / stiffness`` (its reaction on the link is
+        ``-f``, so the link moves along ``f`` into the object)."""
+        import torch
+
+        t = self.template
+        n_links = len(t.link_names)
+        q = state.q.clone().requires_grad_(True)
+        pos, _ = t.link_poses(q)
+        offset = np.zeros(t.n_joints)
+        for i in range(n_links):
+            dx = contacts.forces[0, i].numpy() / self.stiffness
+            if not np.any(dx):
+                continue
+            jac = np.stack([torch.autograd.grad(pos[0, i, a], q, retain_graph=True)[0][0].numpy()
+                            for a in range(3)])
+            # damped least squares: dq = J^T (J J^T + eps I)^-1 dx
+            offset += jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(3), dx)
+        return offset
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        return {f"net/{k}": v for k, v in self.weights.items()}
+
+    def _extra(self) -> dict:
+        return {"links": list(self.links), "hidden": list(self.hidden),
+                "output_scale": self.output_scale, "velocity_scale": self.velocity_scale,
+                "stiffness": self.stiffness, "loss_curve": self.loss_curve}
+
+    @classmethod
+    def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
+        extra = manifest["extra"]
+        try:
+            kw = {"links": list(extra["links"]), "hidden": list(extra["hidden"]),
+                  "output_scale": float(extra["output_scale"]),
+                  "velocity_scale": float(extra["velocity_scale"]),
+                  "stiffness": float(extra["stiffness"])}
+        except (KeyError, TypeError, ValueError):
+            raise CheckpointError("contact_gn manifest: extra needs links, hidden, "
+                                  "output_scale, velocity_scale and stiffness") from None
+        weights = {k[len("net/"):]: v for k, v in arrays.items() if k.startswith("net/")}
+        return cls(weights=weights, loss_curve=extra.get("loss_curve"), **kw,
+                   **cls._common(manifest))
+
+
+@register
+class ContactGNTrainer(Trainer):
+    """Contact proposals + physical consistency, matrix-free Gauss-Newton (no env steps)."""
+
+    name: ClassVar[str] = "contact_gn"
+    Config: ClassVar[type] = ContactGNConfig
+    policy_class: ClassVar[type] = ContactGNPolicy
+
+    def action_mode(self) -> str:
+        return "joint_pos"
+
+    def fit(self, env_id, budget, seed=0, callback=None, out=None, resume=None, **kw):
+        if budget.seconds is None:
+            raise ValueError("contact_gn trains on its template model and takes no env steps: "
+                             "give it a time budget (Budget(seconds=...), --budget-seconds)")
+        self._budget_seconds = float(budget.seconds)
+        return super().fit(env_id, budget, seed, callback, out, resume, **kw)
+
+    def _setup(self, env_id: str, seed: int) -> None:
+        import torch
+
+        from trainers.contact_gn.residuals import Weights
+        from trainers.contact_gn.solver import LevenbergMarquardt
+
+        cfg = self.config
+        torch.set_num_threads(cfg.threads)
+        torch.manual_seed(seed)
+        self._dtype = torch.float64 if cfg.dtype == "float64" else torch.float32
+        env = self.make_env()
+        try:
+            base = env.unwrapped
+            env.reset(seed=self.draw_env_seed())
+            self.links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
+            self.template = template_for(base, self.links, cfg.dtype)
+            qpos, qvel, gpos, gquat = [], [], [], []
+            for _ in range(cfg.pool):
+                env.reset(seed=self.draw_env_seed())
+                qpos.append(base.data.qpos.copy())
+                qvel.append(base.data.qvel.copy())
+                gp, gq = goal_of(base.task, base)
+                gpos.append(gp)
+                gquat.append(gq)
+        finally:
+            env.close()
+        self._pool = {"qpos": np.array(qpos), "qvel": np.array(qvel), "gpos": np.array(gpos),
+                      "gquat": None if gquat[0] is None else np.array(gquat)}
+        t = self.template
+        self.net = make_network(n_features(t), t.n_joints + 9 * t.n_pairs, cfg.hidden,
+                                self._dtype)
+        self.params = list(self.net.parameters())
+        self.weights = Weights()
+        if cfg.solver == "gn":
+            self.opt = LevenbergMarquardt(self.params, damping=cfg.damping,
+                                          cg_iterations=cfg.cg_iterations)
+        elif cfg.solver == "adam":
+            self.opt = torch.optim.Adam(self.params, lr=cfg.learning_rate)
+        else:
+            self.opt = torch.optim.SGD(self.params, lr=cfg.learning_rate)
+        self._t0 = time.perf_counter()
+        self._curve: list[dict] = []
+        self._updates = 0
+
+    def consistency(self) -> float:
+        cfg = self.config
+        frac = (time.perf_counter() - self._t0) / self._budget_seconds
+        if cfg.consistency_ramp <= 0 or frac >= cfg.consistency_ramp:
+            return 1.0
+        # geometric ramp from consistency_start to 1
+        return float(cfg.consistency_start ** (1.0 - frac / cfg.consistency_ramp))
+
+    def _batch(self, rng: np.random.Generator, size: int):
+        idx = rng.integers(len(self._pool["qpos"]), size=size)
+        return idx
+
+    def residual_fn(self, idx: np.ndarray, consistency: float):
+        """A closure computing the stacked residual of the rollouts starting at pool ``idx``."""
+        import torch
+
+        from trainers.contact_gn.residuals import stack, step_residuals
+
+        t, cfg = self.template, self.config
+        pool = self._pool
+        start = t.initial_state(pool["qpos"][idx], pool["qvel"][idx])
+        gpos = torch.as_tensor(pool["gpos"][idx], dtype=t.dtype)
+        gquat = None if pool["gquat"] is None else torch.as_tensor(pool["gquat"][idx],
+                                                                   dtype=t.dtype)
+
+        def residual():
+            state, terms = start, []
+            for _ in range(cfg.horizon):
+                out = self.net(features(t, state, gpos, gquat))
+                qdot, contacts = decode(t, out, state, cfg.output_scale, cfg.velocity_scale)
+                world = state.pos.unsqueeze(1) + torch.einsum(
+                    "bij,bkj->bki", _rot(state.quat), contacts.obj_points)
+                nxt = t.step(state, qdot, world, contacts.forces)
+                terms.append(step_residuals(t, state, nxt, qdot, contacts, gpos, gquat,
+                                            self.weights, consistency))
+                state = nxt
+            return stack(terms) / math.sqrt(len(idx) * cfg.horizon)
+
+        return residual
+
+    def _update(self) -> int:
+
+        cfg = self.config
+        idx = self._batch(self.rng, cfg.batch)
+        c = self.consistency()
+        residual = self.residual_fn(idx, c)
+        extra = {}
+        if cfg.solver == "gn":
+            info = self.opt.step(residual)
+            loss = info.new_loss
+            extra = {"loss_before": info.loss, "damping": info.damping,
+                     "cg_iterations": info.cg_iterations}
+            self.metrics = {"loss": loss, "damping": info.damping}
+        else:
+            self.opt.zero_grad()
+            r = residual()
+            lossv = 0.5 * (r * r).sum()
+            lossv.backward()
+            self.opt.step()
+            loss = float(lossv.detach())
+            self.metrics = {"loss": loss}
+        self._updates += 1
+        self._curve.append({"env_steps": 0, "updates": self._updates,
+                            "wall_seconds": round(time.perf_counter() - self._t0, 3),
+                            "loss": loss, "consistency": c, **extra})
+        return 0
+
+    def _policy(self) -> ContactGNPolicy:
+        weights = {k: v.detach().cpu().double().numpy().copy()
+                   for k, v in self.net.state_dict().items()}
+        cfg = self.config
+        curve = [{k: v for k, v in p.items() if k in ("env_steps", "wall_seconds", "loss")}
+                 for p in self._curve[:: max(1, len(self._curve) // 200)]]
+        return ContactGNPolicy(weights=weights, links=self.links, hidden=cfg.hidden,
+                               output_scale=cfg.output_scale,
+                               velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
+                               loss_curve=curve, **self.policy_info())
+
+
+def _rot(quat):
+    from trainers.contact_gn.template import quat_to_mat
+
+    return quat_to_mat(quat)
