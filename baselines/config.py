@@ -32,7 +32,7 @@ DOC_KEYS = ("source",)
 
 
 def task_name(env_id: str) -> str:
-    """``"dexenvs/CubeGrasp-v1"`` -> ``"CubeGrasp"``."""
+    """``"dexenvs/CubeGrasp-v2"`` -> ``"CubeGrasp"``."""
     return env_id.rsplit("/", maxsplit=1)[-1].rsplit("-v", 1)[0]
 
 

@@ -6,7 +6,7 @@ table) and does nothing else: no torch, no MuJoCo model compiled, nothing touche
     import gymnasium as gym
     import dexenvs  # noqa: F401
 
-    env = gym.make("dexenvs/CubeGrasp-v1", render_mode="rgb_array")
+    env = gym.make("dexenvs/CubeGrasp-v2", render_mode="rgb_array")
 
 ``ENV_IDS`` lists the registered ids, read back from Gymnasium's registry.
 

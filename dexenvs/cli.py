@@ -623,7 +623,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Describe one env: action and observation spaces, the "
                                    "observation layout, reward terms and the task's docstring "
                                    "(success rule, metrics).")
-    p.add_argument("env_id", metavar="ID", help="env id, e.g. dexenvs/CubeGrasp-v1 or CubeGrasp")
+    p.add_argument("env_id", metavar="ID", help="env id, e.g. dexenvs/CubeGrasp-v2 or CubeGrasp")
     p.add_argument("env_kwargs", nargs="*", metavar="key=value",
                    help="env keyword arguments, e.g. mount=floating touch=true")
     p.set_defaults(func=cmd_info)

@@ -8,7 +8,7 @@ records with a deterministic train / held-out split.
 **Where.** Datasets live under :func:`data_root`: ``$MINARI_DATASETS_PATH`` when set, else
 Minari's default ``~/.minari/datasets`` (never inside the package). The dataset id is
 ``dexenvs/<EnvName>/<name>-v<env version>`` (name ``expert`` by default, ``expert-jitter`` when
-speed jitter is on), e.g. ``dexenvs/CubeGrasp/expert-v1`` for ``dexenvs/CubeGrasp-v1``;
+speed jitter is on), e.g. ``dexenvs/CubeGrasp/expert-v2`` for ``dexenvs/CubeGrasp-v2``;
 ``minari.load_dataset`` opens it.
 
 **What each step stores** (Minari arrays, one row per step; ``infos`` and ``observations`` have

@@ -1,6 +1,6 @@
 """The quick end-to-end run: train, evaluate, record, rank.
 
-    python -m dexenvs.quickstart [--env dexenvs/CubeGrasp-v1] [--trainer random]
+    python -m dexenvs.quickstart [--env dexenvs/CubeGrasp-v2] [--trainer random]
                                  [--episodes 10] [--workers 2] [--out outputs/quickstart]
 
 1. trains a policy with a registered trainer (``random`` by default: the suite has no learning
@@ -56,7 +56,7 @@ def run(env_id: str, trainer: str, episodes: int, workers: int, out: Path,
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description="Train, evaluate, record and rank one policy.")
-    parser.add_argument("--env", default="dexenvs/CubeGrasp-v1", help="a registered env id")
+    parser.add_argument("--env", default="dexenvs/CubeGrasp-v2", help="a registered env id")
     parser.add_argument("--trainer", default="random", help="a registered trainer")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
     parser.add_argument("--workers", type=int, default=2, help="evaluation worker processes")

@@ -36,7 +36,7 @@ from dexenvs.control.robot import apply_kinematically
 from dexenvs.control.window import SOLVERS as WINDOW_SOLVERS
 from dexenvs.control.window import WindowExecutor
 
-ENV = "dexenvs/CubeGrasp-v1"
+ENV = "dexenvs/CubeGrasp-v2"
 
 
 def _base():

@@ -2,7 +2,7 @@
 
     python -m leaderboards.bench_kinematics [--batches 1 64 1024] [--repeats R] [--dtype float64]
 
-On the UR5e + Shadow hand scene of ``dexenvs/CubeGrasp-v1`` (30 hinges and a free-jointed cube,
+On the UR5e + Shadow hand scene of ``dexenvs/CubeGrasp-v2`` (30 hinges and a free-jointed cube,
 nq=37, nv=36) and its six keypoint sites (palm centre and fingertips), one timed call is:
 
 * torch: ``TorchKinematics.forward_jacobian`` on a (B, nq) batch (site poses and site jacp/jacr);
@@ -78,7 +78,7 @@ def main(argv=None) -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
 
-    env = gym.make("dexenvs/CubeGrasp-v1", mount="ur5e")
+    env = gym.make("dexenvs/CubeGrasp-v2", mount="ur5e")
     model = env.unwrapped.model
     data = mujoco.MjData(model)
     dtype = getattr(torch, args.dtype)

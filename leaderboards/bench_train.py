@@ -1,6 +1,6 @@
 """Training throughput of the RL baselines against the env's raw single-process step rate.
 
-    python -m leaderboards.bench_train [--env dexenvs/CubeGrasp-v1] [--seconds 90]
+    python -m leaderboards.bench_train [--env dexenvs/CubeGrasp-v2] [--seconds 90]
                                        [--trainers sb3_ppo sb3_sac ...]
 
 First the env alone: ``env.step`` with uniform random actions in the baselines' action mode
@@ -57,7 +57,7 @@ def second_half_rate(curve: list[dict]) -> float | None:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--env", default="dexenvs/CubeGrasp-v1")
+    parser.add_argument("--env", default="dexenvs/CubeGrasp-v2")
     parser.add_argument("--seconds", type=float, default=90.0,
                         help="training wall time per trainer (default 90)")
     parser.add_argument("--trainers", nargs="+", default=list(DEFAULT_TRAINERS))

@@ -19,7 +19,7 @@ from baselines import config as hyper  # noqa: E402
 from trainers.api import CheckpointError  # noqa: E402
 
 BASELINES = ("sb3_ppo", "sb3_sac", "sb3_td3", "sb3_her", "torchrl_ppo")
-ENV = "dexenvs/CubeTwoFinger-v0"  # the smallest action space (8)
+ENV = "dexenvs/CubeTwoFinger-v1"  # the smallest action space (8)
 OPTIONAL = {"sb3_ppo": frozenset({"target_kl"})}
 
 # Tiny settings so each smoke run takes seconds, in-process (n_envs=1) except where noted.
@@ -85,10 +85,10 @@ def test_every_env_id_resolves_every_field(name):
 
 def test_explicit_values_win_over_the_file():
     cls = trainers.get("sb3_ppo").Config
-    cfg = hyper.resolve(cls(learning_rate=1e-5), "sb3_ppo", "dexenvs/CubeGrasp-v1",
+    cfg = hyper.resolve(cls(learning_rate=1e-5), "sb3_ppo", "dexenvs/CubeGrasp-v2",
                         OPTIONAL["sb3_ppo"])
     assert cfg.learning_rate == 1e-5
-    assert cfg.n_steps == hyper.values("sb3_ppo", "dexenvs/CubeGrasp-v1")["n_steps"]
+    assert cfg.n_steps == hyper.values("sb3_ppo", "dexenvs/CubeGrasp-v2")["n_steps"]
 
 
 def test_a_bad_config_file_is_refused(tmp_path, monkeypatch):

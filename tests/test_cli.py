@@ -21,7 +21,7 @@ import dexenvs
 
 REPO = Path(__file__).resolve().parents[1]
 FIXTURES = Path(__file__).parent / "fixtures" / "results"
-ENV = "dexenvs/CubeTwoFinger-v0"  # the smallest action space: the quickest episodes
+ENV = "dexenvs/CubeTwoFinger-v1"  # the smallest action space: the quickest episodes
 
 
 def run(*args: str, cwd: Path, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -75,7 +75,7 @@ def test_list_shows_every_registered_id_with_a_description(tmp_path):
 
 
 def test_info_shows_spaces_observation_layout_reward_terms_and_success_rule(tmp_path):
-    env_id = "dexenvs/CubeGrasp-v1"
+    env_id = "dexenvs/CubeGrasp-v2"
     proc = run("info", env_id, cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout
@@ -97,14 +97,14 @@ def test_info_shows_spaces_observation_layout_reward_terms_and_success_rule(tmp_
 def test_info_takes_short_names_and_env_kwargs(tmp_path):
     proc = run("info", "CubeGrasp", "mount=floating", "touch=true", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.startswith("dexenvs/CubeGrasp-v1\n")
+    assert proc.stdout.startswith("dexenvs/CubeGrasp-v2\n")
     assert "mount: floating" in proc.stdout and "touch " in proc.stdout
 
 
 @pytest.mark.parametrize(("args", "needles"), [
     ([], ("no command given",)),
     (["info", "dexenvs/Nope-v0"], ("unknown env id", "Nope")),
-    (["info", "dexenvs/CubeGrasp-v2"], ("unknown env id", "did you mean dexenvs/CubeGrasp-v1")),
+    (["info", "dexenvs/CubeGrasp-v1"], ("unknown env id", "did you mean dexenvs/CubeGrasp-v2")),
     (["info", ENV, "mount=moon"], ("mount",)),  # ValueError from the env
     (["info", ENV, "notakeyvalue"], ("key=value",)),
     (["info", ENV, "no_such_kwarg=1"], ("no_such_kwarg",)),  # TypeError from gym.make
@@ -164,7 +164,9 @@ def test_train_help_lists_the_trainers_config_fields_with_their_docstrings(tmp_p
             assert f"{name} (" in proc.stdout and repr(default) in proc.stdout
             assert doc.split()[0] in proc.stdout
     proc = run("train", "--help", cwd=tmp_path)
-    assert proc.returncode == 0 and "trainers: expert, random, zero" in proc.stdout, proc.stdout
+    assert proc.returncode == 0, proc.stderr
+    assert ("trainers: contact_gn, expert, random, sb3_her, sb3_ppo, sb3_sac, sb3_td3, "
+            "torchrl_ppo, zero") in proc.stdout, proc.stdout
 
 
 def test_train_eval_render_and_leaderboard_end_to_end(tmp_path):
@@ -174,7 +176,7 @@ def test_train_eval_render_and_leaderboard_end_to_end(tmp_path):
     proc = run("train", "--trainer", "random", "action_mode=joint_pos", "--env", ENV,
                "--budget-steps", "1", "--seed", "3", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
-    run_dir = Path("outputs") / "random" / "CubeTwoFinger-v0" / "seed3"
+    run_dir = Path("outputs") / "random" / "CubeTwoFinger-v1" / "seed3"
     policy = run_dir / "policy"
     assert (tmp_path / policy / "manifest.json").is_file()
     assert str(policy) in proc.stdout
@@ -190,9 +192,9 @@ def test_train_eval_render_and_leaderboard_end_to_end(tmp_path):
                "3", "--results", "res", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     files = sorted((tmp_path / "res").rglob("*.json"))
-    assert len(files) == 1 and files[0].parent.parts[-2:] == ("CubeTwoFinger-v0", "random")
+    assert len(files) == 1 and files[0].parent.parts[-2:] == ("CubeTwoFinger-v1", "random")
     assert "success at end" in proc.stdout and "safe deploy" in proc.stdout
-    assert f"wrote res/CubeTwoFinger-v0/random/{files[0].name}" in proc.stdout
+    assert f"wrote res/CubeTwoFinger-v1/random/{files[0].name}" in proc.stdout
     result = read_result(files[0])
     assert result.eval_seeds == [1_000_000, 1_000_001]
     assert result.trainer == "random" and result.env_id == ENV
@@ -219,7 +221,7 @@ def test_train_eval_render_and_leaderboard_end_to_end(tmp_path):
     assert proc.returncode == 0, proc.stderr
     readme = (tmp_path / "lb" / "README.md").read_text()
     assert f"## {ENV}" in readme and "| random" in readme
-    assert (tmp_path / "lb" / "plots" / "CubeTwoFinger-v0_success.png").is_file()
+    assert (tmp_path / "lb" / "plots" / "CubeTwoFinger-v1_success.png").is_file()
 
 
 def test_eval_a_reference_trainer_without_a_policy_folder(tmp_path):

@@ -26,7 +26,7 @@ F64 = torch.float64
 
 @pytest.fixture(scope="module")
 def parts():
-    env = gym.make("dexenvs/CubeTwoFinger-v0")
+    env = gym.make("dexenvs/CubeTwoFinger-v1")
     env.reset(seed=0)
     m = env.unwrapped.model
     joints = [m.joint(j).name for j in range(m.njnt) if m.joint(j).name.startswith("rh_")]

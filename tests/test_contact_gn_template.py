@@ -24,7 +24,7 @@ LINKS = ["rh_ffdistal", "rh_thdistal", "rh_palm"]
 
 @pytest.fixture(scope="module")
 def env():
-    e = gym.make("dexenvs/CubeTwoFinger-v0")
+    e = gym.make("dexenvs/CubeTwoFinger-v1")
     e.reset(seed=0)
     yield e.unwrapped
     e.close()

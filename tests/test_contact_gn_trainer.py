@@ -11,7 +11,7 @@ torch = pytest.importorskip("torch")
 import trainers  # noqa: E402
 from trainers.api import CheckpointError  # noqa: E402
 
-ENV = "dexenvs/CubeTwoFinger-v0"
+ENV = "dexenvs/CubeTwoFinger-v1"
 
 
 @pytest.fixture(scope="module")

@@ -15,7 +15,7 @@ from dexenvs.control.robot import apply_kinematically
 from dexenvs.control.window import ACCELERATION_LIMIT, WindowExecutor
 
 
-def _env(env_id="dexenvs/CubeGrasp-v1", **kw):
+def _env(env_id="dexenvs/CubeGrasp-v2", **kw):
     env = gym.make(env_id, **kw)
     env.reset(seed=0)
     return env.unwrapped

@@ -15,7 +15,7 @@ minari = pytest.importorskip("minari")
 pytest.importorskip("h5py")
 pytest.importorskip("jax")
 
-ENV = "dexenvs/CubeGrasp-v1"
+ENV = "dexenvs/CubeGrasp-v2"
 N_EPISODES = 4
 
 
@@ -34,7 +34,7 @@ def report(root):
 
 
 def test_generate_reports_kept_and_dropped(report, root):
-    assert report.dataset_id == "dexenvs/CubeGrasp/expert-v1"
+    assert report.dataset_id == "dexenvs/CubeGrasp/expert-v2"
     assert report.path == root / report.dataset_id
     assert report.episodes + report.dropped == N_EPISODES
     assert report.episodes >= 1
@@ -138,7 +138,7 @@ def test_interrupted_generation_leaves_no_dataset(root, monkeypatch):
     monkeypatch.setattr(Expert, "act", flaky_act)
     with pytest.raises(KeyboardInterrupt):
         demos.generate(ENV, 1, seed=0, name="interrupted")
-    assert not (root / "dexenvs/CubeGrasp/interrupted-v1").exists()
+    assert not (root / "dexenvs/CubeGrasp/interrupted-v2").exists()
     assert not [p for p in root.iterdir() if p.name.startswith(".")]
 
 
@@ -149,7 +149,7 @@ def test_speed_jitter(root):
     assert max(speeds) - min(speeds) > 0.5  # spread over the range
     assert demos.speed_factor(3, 0.0) == 1.0
     rep = demos.generate(ENV, 2, seed=0, speed_jitter=0.3)
-    assert rep.dataset_id.endswith("expert-jitter-v1")
+    assert rep.dataset_id.endswith("expert-jitter-v2")
     for d in demos.load(ENV, split="all", name="expert-jitter"):
         assert d.speed == pytest.approx(demos.speed_factor(d.seed, 0.3))
         assert np.all(d.robot_qpos.shape[0] == len(d.actions) + 1)
@@ -169,7 +169,7 @@ def test_bad_arguments_say_what_is_expected(root):
     with pytest.raises(ValueError, match="split"):
         demos.load(ENV, split="test")
     with pytest.raises(FileNotFoundError, match="dexenvs demos generate"):
-        demos.load("dexenvs/Wipe-v1")
+        demos.load("dexenvs/Wipe-v2")
 
 
 def test_expert_imitation_error_on_its_own_heldout_demos_is_zero(report):
@@ -192,9 +192,9 @@ def test_cli_generate_and_list(root, capsys):
     assert main(["demos", "generate", "--env", "CubeGrasp", "--episodes", "1", "--seed", "0",
                  "--name", "cli"]) == 0
     out = capsys.readouterr().out
-    assert "dexenvs/CubeGrasp/cli-v1: 1 episodes" in out and "0 failed episode(s) dropped" in out
+    assert "dexenvs/CubeGrasp/cli-v2: 1 episodes" in out and "0 failed episode(s) dropped" in out
     assert main(["demos", "list"]) == 0
-    assert "dexenvs/CubeGrasp/cli-v1  episodes=1" in capsys.readouterr().out
+    assert "dexenvs/CubeGrasp/cli-v2  episodes=1" in capsys.readouterr().out
     # a second run refuses to replace it, with a one-line error and exit status 2
     assert main(["demos", "generate", "--env", "CubeGrasp", "--episodes", "1", "--name",
                  "cli"]) == 2

@@ -18,12 +18,12 @@ from trainers.expert import ExpertPolicy
 #: expert solves none (its cap does not turn under the fingertips' soft friction), so it is only
 #: smoke-tested; the leaderboard has every expert's rate on the 100 frozen seeds.
 SOLVED = {
-    "dexenvs/CubeGrasp-v1": (1_000_000, 1_000_001),
-    "dexenvs/CubeTwoFinger-v0": (1_000_015,),
+    "dexenvs/CubeGrasp-v2": (1_000_000, 1_000_001),
+    "dexenvs/CubeTwoFinger-v1": (1_000_015,),
     "dexenvs/WheelTurn-v1": (1_000_000, 1_000_001),
-    "dexenvs/PickPlace-v1": (1_000_000,),
-    "dexenvs/Wipe-v1": (1_000_000,),
-    "dexenvs/BottleOpen-v1": (1_000_000,),
+    "dexenvs/PickPlace-v2": (1_000_000,),
+    "dexenvs/Wipe-v2": (1_000_000,),
+    "dexenvs/BottleOpen-v2": (1_000_000,),
 }
 
 
@@ -102,7 +102,7 @@ def test_expert_solves_known_seeds(env_id):
 
 
 def test_expert_is_deterministic():
-    env = gym.make("dexenvs/CubeGrasp-v1")
+    env = gym.make("dexenvs/CubeGrasp-v2")
     try:
         expert = Expert(env.unwrapped)
         np.testing.assert_array_equal(_actions(env, expert, 5), _actions(env, expert, 5))
@@ -122,7 +122,7 @@ def _actions(env, expert, seed, n=30):
 
 
 def test_expert_needs_joint_pos_and_a_known_task():
-    env = gym.make("dexenvs/CubeGrasp-v1", action_mode="joint_delta")
+    env = gym.make("dexenvs/CubeGrasp-v2", action_mode="joint_delta")
     try:
         with pytest.raises(ValueError, match="joint_pos"):
             Expert(env.unwrapped)
@@ -130,7 +130,7 @@ def test_expert_needs_joint_pos_and_a_known_task():
         env.close()
     with pytest.raises(ValueError, match="no scripted expert"):
         script_class("Juggle")
-    env = gym.make("dexenvs/CubeGrasp-v1")
+    env = gym.make("dexenvs/CubeGrasp-v2")
     try:
         with pytest.raises(ValueError, match="speed"):
             Expert(env.unwrapped, speed=0.0)
@@ -139,7 +139,7 @@ def test_expert_needs_joint_pos_and_a_known_task():
 
 
 def test_speed_factor_shortens_the_script():
-    env = gym.make("dexenvs/CubeGrasp-v1")
+    env = gym.make("dexenvs/CubeGrasp-v2")
     try:
         slow, fast = Expert(env.unwrapped, speed=1.0), Expert(env.unwrapped, speed=2.0)
         a_fast = _actions(env, fast, 3, n=20)
@@ -152,14 +152,14 @@ def test_speed_factor_shortens_the_script():
 # ------------------------------------------------------------------ trainer and harness
 def test_expert_trainer_policy_round_trip(tmp_path):
     trainer = trainers.make("expert", speed=1.0)
-    policy = trainer.fit("dexenvs/CubeGrasp-v1", trainers.Budget(steps=1))
+    policy = trainer.fit("dexenvs/CubeGrasp-v2", trainers.Budget(steps=1))
     assert isinstance(policy, ExpertPolicy) and policy.action_mode == "joint_pos"
     with pytest.raises(RuntimeError, match="bind"):
         policy.act(None)
     path = policy.save(tmp_path / "expert")
     loaded = trainers.load_policy(path)
     assert isinstance(loaded, ExpertPolicy) and loaded.speed == 1.0
-    env = gym.make("dexenvs/CubeGrasp-v1")
+    env = gym.make("dexenvs/CubeGrasp-v2")
     try:
         for p in (policy, loaded):
             p.bind(env)
@@ -176,7 +176,7 @@ def test_expert_trainer_policy_round_trip(tmp_path):
 def test_expert_manifest_is_checked(tmp_path):
     import json
 
-    policy = trainers.make("expert").fit("dexenvs/CubeGrasp-v1", trainers.Budget(steps=1))
+    policy = trainers.make("expert").fit("dexenvs/CubeGrasp-v2", trainers.Budget(steps=1))
     path = policy.save(tmp_path / "expert")
     manifest = json.loads((path / "manifest.json").read_text())
     manifest["extra"]["solver"] = "magic"
@@ -186,10 +186,10 @@ def test_expert_manifest_is_checked(tmp_path):
 
 
 def test_harness_binds_the_expert_and_workers_agree(tmp_path):
-    policy = trainers.make("expert").fit("dexenvs/CubeGrasp-v1", trainers.Budget(steps=1))
-    one = evaluate(policy, "dexenvs/CubeGrasp-v1", episodes=2, max_steps=60)
+    policy = trainers.make("expert").fit("dexenvs/CubeGrasp-v2", trainers.Budget(steps=1))
+    one = evaluate(policy, "dexenvs/CubeGrasp-v2", episodes=2, max_steps=60)
     path = policy.save(tmp_path / "expert")
-    two = evaluate(str(path), "dexenvs/CubeGrasp-v1", episodes=2, max_steps=60, workers=2)
+    two = evaluate(str(path), "dexenvs/CubeGrasp-v2", episodes=2, max_steps=60, workers=2)
     assert one.trainer == two.trainer == "expert"
     assert [e["return"] for e in one.episodes] == [e["return"] for e in two.episodes]
     assert one.safe_deploy_rate == 1.0

@@ -42,8 +42,8 @@ from dexenvs.harness.safety import (
 
 # the package attribute `evaluate` is the function; this is its module
 evaluate_mod = importlib.import_module("dexenvs.harness.evaluate")
-TWO = "dexenvs/CubeTwoFinger-v0"
-GRASP = "dexenvs/CubeGrasp-v1"
+TWO = "dexenvs/CubeTwoFinger-v1"
+GRASP = "dexenvs/CubeGrasp-v2"
 REPO = Path(__file__).resolve().parents[1]
 
 
@@ -282,7 +282,7 @@ def test_result_round_trip(tmp_path, small_result):
     validate_result(d)
     assert Result.from_dict(d) == small_result
     path = write_result(small_result, root=tmp_path)
-    assert path.parent == tmp_path / "CubeTwoFinger-v0" / "zero"
+    assert path.parent == tmp_path / "CubeTwoFinger-v1" / "zero"
     assert path.suffix == ".json" and len(path.stem.rsplit("-", 1)[1]) == 8
     back = read_result(path)
     assert back == small_result

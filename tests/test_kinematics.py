@@ -72,7 +72,7 @@ MODEL_NAMES = ("hand", "ur5e_hand", "handmade")
 
 @pytest.fixture(scope="module")
 def models():
-    env = gym.make("dexenvs/CubeGrasp-v1", mount="ur5e")
+    env = gym.make("dexenvs/CubeGrasp-v2", mount="ur5e")
     out = {"hand": hand_spec().compile(), "ur5e_hand": env.unwrapped.model,
            "handmade": mujoco.MjModel.from_xml_string(TEST_XML)}
     env.close()

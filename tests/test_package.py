@@ -34,7 +34,7 @@ def test_ci_runs_the_readme_test_command():
 def test_quickstart_trains_evaluates_records_and_ranks(tmp_path):
     out = tmp_path / "qs"
     proc = subprocess.run([sys.executable, "-m", "dexenvs.quickstart", "--env",
-                           "dexenvs/CubeTwoFinger-v0", "--episodes", "2", "--workers", "1",
+                           "dexenvs/CubeTwoFinger-v1", "--episodes", "2", "--workers", "1",
                            "--out", str(out)], check=True, capture_output=True, text=True,
                           cwd=tmp_path)
     from dexenvs.harness import read_result
@@ -42,13 +42,13 @@ def test_quickstart_trains_evaluates_records_and_ranks(tmp_path):
     results = list((out / "results").rglob("*.json"))
     assert len(results) == 1
     result = read_result(results[0])
-    assert result.env_id == "dexenvs/CubeTwoFinger-v0" and len(result.episodes) == 2
-    manifest = json.loads((out / "policy" / "random_CubeTwoFinger-v0" / "manifest.json")
+    assert result.env_id == "dexenvs/CubeTwoFinger-v1" and len(result.episodes) == 2
+    manifest = json.loads((out / "policy" / "random_CubeTwoFinger-v1" / "manifest.json")
                           .read_text())
     assert manifest["trainer"] == "random"
-    assert (out / "random_CubeTwoFinger-v0.gif").stat().st_size > 10_000
+    assert (out / "random_CubeTwoFinger-v1.gif").stat().st_size > 10_000
     board = (out / "leaderboard" / "README.md").read_text()
-    assert "CubeTwoFinger-v0" in board and "random" in board
+    assert "CubeTwoFinger-v1" in board and "random" in board
     assert list((out / "leaderboard" / "plots").glob("*.png"))
     for key in ("policy", "result", "video", "leaderboard"):
         assert key in proc.stdout
@@ -67,7 +67,7 @@ def test_committed_leaderboard_has_reference_rows_for_every_id():
             assert files, f"no {trainer} result for {env_id}: run leaderboards/run_reference.sh"
             result = read_result(files[-1])
             assert result.env_id == env_id and len(result.episodes) == 100
-    assert "dexenvs/Wipe-v1" in (REPO / "leaderboards" / "README.md").read_text()
+    assert "dexenvs/Wipe-v2" in (REPO / "leaderboards" / "README.md").read_text()
 
 
 def test_committed_leaderboard_has_an_expert_row_for_every_id_with_an_expert():

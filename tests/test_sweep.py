@@ -13,7 +13,7 @@ from dexenvs.harness.sweep import SweepJob, grid, sweep
 
 
 def _jobs(tmp_path, **kw):
-    return grid(["random", "zero"], ["dexenvs/CubeTwoFinger-v0"], [0], budget_steps=1,
+    return grid(["random", "zero"], ["dexenvs/CubeTwoFinger-v1"], [0], budget_steps=1,
                 episodes=2, max_steps=5, results=str(tmp_path), **kw)
 
 
@@ -45,13 +45,13 @@ def test_ray_sweep_on_a_local_instance(tmp_path):
 
 def test_cli_sweep(tmp_path):
     out = subprocess.run([sys.executable, "-m", "dexenvs.cli", "sweep", "--trainers", "zero",
-                          "--envs", "CubeTwoFinger-v0", "--seeds", "0", "1", "--episodes", "2",
+                          "--envs", "CubeTwoFinger-v1", "--seeds", "0", "1", "--episodes", "2",
                           "--max-steps", "4", "--results", str(tmp_path)],
                          capture_output=True, text=True, check=True)
     assert "2 of 2 jobs succeeded" in out.stdout
     files = sorted(tmp_path.rglob("*.json"))
     assert len(files) == 2 and all(json.loads(f.read_text())["trainer"] == "zero" for f in files)
     bad = subprocess.run([sys.executable, "-m", "dexenvs.cli", "sweep", "--trainers", "nope",
-                          "--envs", "CubeTwoFinger-v0"], check=False, capture_output=True,
+                          "--envs", "CubeTwoFinger-v1"], check=False, capture_output=True,
                          text=True)
     assert bad.returncode == 2 and bad.stderr.startswith("dexenvs: error:")

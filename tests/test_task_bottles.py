@@ -12,7 +12,7 @@ import pytest
 import dexenvs  # noqa: F401
 from dexenvs.scene.world import TABLE_TOP
 
-OPEN, CAP = "dexenvs/BottleOpen-v1", "dexenvs/BottleCap-v1"
+OPEN, CAP = "dexenvs/BottleOpen-v2", "dexenvs/BottleCap-v2"
 PULL = 40.0  # N, upwards on the lid
 
 

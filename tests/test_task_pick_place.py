@@ -14,7 +14,7 @@ from dexenvs.scene.pick_place_objects import rects_overlap
 from dexenvs.scene.world import TABLE_TOP
 from dexenvs.tasks.pick_place import REGION, SEPARATION
 
-ENV_ID = "dexenvs/PickPlace-v1"
+ENV_ID = "dexenvs/PickPlace-v2"
 
 
 def _env(**kw):

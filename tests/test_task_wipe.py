@@ -1,4 +1,4 @@
-"""Wipe-v1: cleaning comes from bristle-tile contacts only; the success rule and the reset."""
+"""Wipe-v2: cleaning comes from bristle-tile contacts only; the success rule and the reset."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ YAW0 = (1.0, 0.0, 0.0, 0.0)  # brush long axis along world x
 
 @pytest.fixture
 def wipe():
-    env = gym.make("dexenvs/Wipe-v1")
+    env = gym.make("dexenvs/Wipe-v2")
     base = env.unwrapped
     env.reset(seed=0)
     return env, base, base.task
@@ -155,7 +155,7 @@ def test_success_rule_and_reset(wipe):
 
 
 def test_start_state_varies_with_the_seed_and_stays_off_the_tile():
-    env = gym.make("dexenvs/Wipe-v1")
+    env = gym.make("dexenvs/Wipe-v2")
     base = env.unwrapped
     task = base.task
     markers, brushes = [], []
@@ -182,7 +182,7 @@ def _hold(base):
 
 
 def test_a_brush_pushed_across_the_tile_cleans_its_path_through_env_step():
-    env = gym.make("dexenvs/Wipe-v1")
+    env = gym.make("dexenvs/Wipe-v2")
     base = env.unwrapped
     task, d = base.task, base.data
     env.reset(seed=0)
@@ -233,7 +233,7 @@ def test_sensor_contacts_match_a_scan_of_all_contacts(wipe):
 
 
 def test_goal_variant_reward_follows_the_cleaned_fraction():
-    env = gym.make("dexenvs/Wipe-v1", goal_env=True)
+    env = gym.make("dexenvs/Wipe-v2", goal_env=True)
     base = env.unwrapped
     task = base.task
     env.reset(seed=1)

@@ -24,7 +24,7 @@ def _settle_check(base):
 
 @pytest.mark.parametrize("mount", ["ur5e", "ur10e", "floating"])
 def test_cube_grasp_success_rule(mount):
-    env, base = _env("dexenvs/CubeGrasp-v1", mount=mount)
+    env, base = _env("dexenvs/CubeGrasp-v2", mount=mount)
     _, info = env.reset(seed=4)
     task = base.task
     assert not info["is_success"] and info["lift_height"] == pytest.approx(0.0, abs=1e-3)
@@ -43,8 +43,8 @@ def test_cube_grasp_success_rule(mount):
     assert not _settle_check(base).success
 
 
-@pytest.mark.parametrize("env_id", ["dexenvs/CubeReorient-v0", "dexenvs/CubeFlipX-v0",
-                                    "dexenvs/CubeFlipY-v0", "dexenvs/CubeFlipZ-v0"])
+@pytest.mark.parametrize("env_id", ["dexenvs/CubeReorient-v1", "dexenvs/CubeFlipX-v1",
+                                    "dexenvs/CubeFlipY-v1", "dexenvs/CubeFlipZ-v1"])
 def test_cube_reorient_success_rule(env_id):
     env, base = _env(env_id)
     _, info = env.reset(seed=5)
@@ -60,12 +60,12 @@ def test_cube_reorient_success_rule(env_id):
     assert not _settle_check(base).success
     task.set_cube(base, [0.0, 0.0, TABLE_TOP + 0.05], goal)  # fell onto the table
     ev = _settle_check(base)
-    assert ev.terminated and not ev.success
+    assert ev.failed and not ev.success
 
 
 @pytest.mark.parametrize("axis", ["x", "y", "z"])
 def test_flip_goal_is_a_quarter_turn_about_the_world_axis(axis):
-    env, base = _env(f"dexenvs/CubeFlip{axis.upper()}-v0")
+    env, base = _env(f"dexenvs/CubeFlip{axis.upper()}-v1")
     for seed in range(3):
         env.reset(seed=seed)
         task = base.task
@@ -78,7 +78,7 @@ def test_flip_goal_is_a_quarter_turn_about_the_world_axis(axis):
 
 
 def test_cube_reorient_goals_cover_rotations():
-    env, base = _env("dexenvs/CubeReorient-v0")
+    env, base = _env("dexenvs/CubeReorient-v1")
     angles = []
     for seed in range(20):
         env.reset(seed=seed)
@@ -87,7 +87,7 @@ def test_cube_reorient_goals_cover_rotations():
 
 
 def test_cube_two_finger_success_rule():
-    env, base = _env("dexenvs/CubeTwoFinger-v0")
+    env, base = _env("dexenvs/CubeTwoFinger-v1")
     _, info = env.reset(seed=6)
     task = base.task
     assert not info["is_success"] and info["yaw_error"] >= np.pi / 4 - 0.05
@@ -102,16 +102,16 @@ def test_cube_two_finger_success_rule():
 
 def test_robot_geoms_cover_mount_and_hand():
     for mount in ("fixed", "floating"):
-        base = gym.make("dexenvs/CubeReorient-v0", mount=mount).unwrapped
+        base = gym.make("dexenvs/CubeReorient-v1", mount=mount).unwrapped
         names = {base.model.geom(i).name for i in np.flatnonzero(base.robot_geoms)}
         assert "rh_C_palm0" in names and "cube_geom" not in names and "table_top" not in names
-    base = gym.make("dexenvs/CubeGrasp-v1", mount="ur10e").unwrapped
+    base = gym.make("dexenvs/CubeGrasp-v2", mount="ur10e").unwrapped
     names = {base.model.geom(i).name for i in np.flatnonzero(base.robot_geoms)}
     assert "ur10e/upper_arm_collision" in names or any(n.startswith("ur10e/") for n in names)
 
 
 def test_two_finger_only_drives_thumb_and_first_finger():
-    env, base = _env("dexenvs/CubeTwoFinger-v0", mount="floating")
+    env, base = _env("dexenvs/CubeTwoFinger-v1", mount="floating")
     env.reset(seed=0)
     names = [base.actuator_names[i] for i in base.active_actuators]
     assert len(names) == 14 and all(n.startswith(("float_", "rh_A_FF", "rh_A_TH")) for n in names)
@@ -123,7 +123,7 @@ def test_two_finger_only_drives_thumb_and_first_finger():
 
 
 def test_randomization_changes_the_model_and_is_seeded():
-    env, base = _env("dexenvs/CubeGrasp-v1", randomize=True)
+    env, base = _env("dexenvs/CubeGrasp-v2", randomize=True)
     env.reset(seed=1)
     mass1 = base.model.body_mass[base.task.cube_body]
     size1 = base.model.geom_size[base.task.cube_geom, 0]
@@ -132,14 +132,14 @@ def test_randomization_changes_the_model_and_is_seeded():
     env.reset(seed=1)
     assert base.model.body_mass[base.task.cube_body] == mass1
     assert base.model.geom_size[base.task.cube_geom, 0] == size1
-    nominal = gym.make("dexenvs/CubeGrasp-v1").unwrapped
+    nominal = gym.make("dexenvs/CubeGrasp-v2").unwrapped
     nominal_mass = nominal.model.body_mass[nominal.task.cube_body]
     assert 0.8 * nominal_mass <= mass1 <= 1.2 * nominal_mass
 
 
 @pytest.mark.parametrize("mount", ["ur5e", "ur10e", "floating"])
 def test_mount_holds_and_tracks_at_the_control_rate(mount):
-    env, base = _env("dexenvs/CubeGrasp-v1", mount=mount, action_mode="joint_delta")
+    env, base = _env("dexenvs/CubeGrasp-v2", mount=mount, action_mode="joint_delta")
     env.reset(seed=0)
     palm0 = base.data.site_xpos[base.palm_site].copy()
     hold = np.zeros(env.action_space.shape)
@@ -160,7 +160,7 @@ def test_mount_holds_and_tracks_at_the_control_rate(mount):
 
 
 def test_touch_sensors_read_fingertip_contact():
-    env, base = _env("dexenvs/CubeTwoFinger-v0", touch=True)
+    env, base = _env("dexenvs/CubeTwoFinger-v1", touch=True)
     obs, _ = env.reset(seed=0)
     touch = base.obs_layout["touch"]
     assert np.all(obs[touch] == 0.0)  # nothing touches at the start

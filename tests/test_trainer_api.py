@@ -33,7 +33,7 @@ from trainers.api import (
 )
 from trainers.reference import RandomPolicy, ZeroPolicy
 
-ENV = "dexenvs/CubeTwoFinger-v0"
+ENV = "dexenvs/CubeTwoFinger-v1"
 
 
 # ------------------------------------------------------------------ a toy trainer for the loop
@@ -597,7 +597,7 @@ def test_fit_argument_errors(clock):
     with pytest.raises(ValueError, match="seed must be an int"):
         t.fit(ENV, Budget(steps=1), seed=-1)
     with pytest.raises(ValueError, match="unknown env id 'dexenvs/Nope-v0'; registered dexenvs "
-                                         "ids: .*CubeTwoFinger-v0"):
+                                         "ids: .*CubeTwoFinger-v1"):
         t.fit("dexenvs/Nope-v0", Budget(steps=1))
     with pytest.raises(ValueError, match="env_kwargs must not set action_mode"):
         t.fit(ENV, Budget(steps=1), env_kwargs={"action_mode": "joint_pos"})
@@ -698,8 +698,8 @@ def test_resume_refuses_mismatches(clock, tmp_path, caplog):
     ckpt = trainers.latest_checkpoint(tmp_path)
     with pytest.raises(CheckpointError, match=r"another config: chunk=10 \(here 5\)"):
         trainers.make("count-test", chunk=5).fit(ENV, Budget(steps=40), seed=1, resume=ckpt)
-    with pytest.raises(CheckpointError, match="was trained on dexenvs/CubeTwoFinger-v0"):
-        trainers.make("count-test", chunk=10).fit("dexenvs/CubeGrasp-v1", Budget(steps=40),
+    with pytest.raises(CheckpointError, match="was trained on dexenvs/CubeTwoFinger-v1"):
+        trainers.make("count-test", chunk=10).fit("dexenvs/CubeGrasp-v2", Budget(steps=40),
                                                   seed=1, resume=ckpt)
     with pytest.raises(CheckpointError, match="expected 'nostate-test'"):
         NoStateTrainer(chunk=10).fit(ENV, Budget(steps=40), resume=ckpt)

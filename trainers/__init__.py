@@ -5,7 +5,7 @@
     import trainers
 
     trainer = trainers.make("random", action_mode="joint_delta")
-    policy = trainer.fit("dexenvs/CubeTwoFinger-v0", trainers.Budget(seconds=60), seed=0)
+    policy = trainer.fit("dexenvs/CubeTwoFinger-v1", trainers.Budget(seconds=60), seed=0)
     policy.save("outputs/random-policy")
     policy = trainers.load_policy("outputs/random-policy")
 

@@ -4,8 +4,8 @@ goals with the env's own batched ``compute_reward``).
 
 ::
 
-    dexenvs train --trainer sb3_ppo --env CubeGrasp-v1 --budget-seconds 1200
-    dexenvs train --trainer sb3_sac --env CubeGrasp-v1 --budget-seconds 1200 learning_rate=1e-3
+    dexenvs train --trainer sb3_ppo --env CubeGrasp-v2 --budget-seconds 1200
+    dexenvs train --trainer sb3_sac --env CubeGrasp-v2 --budget-seconds 1200 learning_rate=1e-3
 
 Training runs ``n_envs`` copies of the env (``SubprocVecEnv``; default one per available CPU
 core), each wrapped in SB3's ``Monitor``, optionally under ``VecNormalize`` (observation

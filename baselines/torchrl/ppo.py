@@ -2,7 +2,7 @@
 
 ::
 
-    dexenvs train --trainer torchrl_ppo --env CubeGrasp-v1 --budget-seconds 1200
+    dexenvs train --trainer torchrl_ppo --env CubeGrasp-v2 --budget-seconds 1200
 
 The pieces are torchrl's: ``GymEnv`` (the env through its Gym wrapper, ``is_success`` read from
 ``info`` into the tensordict), ``ParallelEnv`` (one worker process per env), a

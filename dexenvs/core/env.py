@@ -51,10 +51,10 @@ class DexEnv(gym.Env):
 
     * ``action_mode``: ``"joint_pos"`` (default; the action in [-1, 1] maps linearly onto each
       driven actuator's control range) or ``"joint_delta"`` (the action moves each target by at
-      most ``velocity_limit * control_dt`` per step). ``"keypoints"`` is reserved for the
-      execution layer and raises ``ValueError`` until it lands. On the UR arms, joint commands
-      are limited to the home posture +-0.75 rad (``ARM_COMMAND_WINDOW``); the joint limits
-      themselves are the real ones.
+      most ``velocity_limit * control_dt`` per step) or ``"keypoints"`` (Cartesian palm and
+      fingertip targets through the execution layer; see ``dexenvs.control``). On the UR arms,
+      joint commands are limited to the home posture +-0.75 rad (``ARM_COMMAND_WINDOW``); the
+      joint limits themselves are the real ones.
     * ``reward_type``: ``"dense"`` (sum of the task's named terms, see ``info["reward_terms"]``)
       or ``"sparse"`` (0 on success, -1 otherwise).
     * ``goal_env``: ``True`` gives the GoalEnv Dict observation (``observation``,
@@ -73,7 +73,14 @@ class DexEnv(gym.Env):
     robot joints are the mount's joints followed by the hand's 24. ``env.obs_layout`` gives the
     slice of each block. With ``goal_env=True`` the desired goal moves to its own key.
 
-    ``info`` always has ``is_success``, ``reward_terms``, ``sim_unstable`` and the task metrics.
+    ``info`` always has ``is_success``, ``failed``, ``reward_terms``, ``sim_unstable`` and the
+    task metrics.
+
+    Episodes end only at the time limit (``truncated``) or when the simulation diverges; a failed
+    task (the object fell off the table, ...) sets ``info["failed"]`` but does not terminate.
+    Ending early on failure would reward failing: every dense reward here is negative per step,
+    so an agent could cut its losses by dropping the object (PPO learnt exactly that on
+    CubeGrasp-v1, ending episodes at step ~29 with the cube on the floor).
     """
 
     n_substeps = 20
@@ -457,7 +464,7 @@ class DexEnv(gym.Env):
         info = self._info(ev)
         if exec_info is not None:
             info.update(exec_info)
-        return obs, reward, bool(ev.terminated), False, info
+        return obs, reward, False, False, info
 
     def _keypoint_command(self, a: np.ndarray):
         """Action in [-1, 1] -> keypoint targets within the documented box around the current
@@ -508,7 +515,8 @@ class DexEnv(gym.Env):
             terms = {"sparse": 0.0 if ev.success else -1.0}
         else:
             terms = dict(ev.reward_terms)
-        info = {"is_success": bool(ev.success), "reward_terms": terms, "sim_unstable": False}
+        info = {"is_success": bool(ev.success), "failed": bool(ev.failed), "reward_terms": terms,
+                "sim_unstable": False}
         info.update(ev.metrics)
         return info
 

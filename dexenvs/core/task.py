@@ -26,7 +26,9 @@ class StepEval:
     """A task's verdict on the current state."""
 
     success: bool
-    terminated: bool
+    failed: bool
+    """The task can no longer be solved (e.g. the object fell off the table). The env reports
+    it as ``info["failed"]``; it does not end the episode (see :class:`DexEnv`)."""
     reward_terms: dict[str, float]
     metrics: dict[str, float] = field(default_factory=dict)
 

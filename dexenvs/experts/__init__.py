@@ -6,7 +6,7 @@
     import dexenvs
     from dexenvs.experts import Expert
 
-    env = gym.make("dexenvs/CubeGrasp-v1")          # joint_pos, the expert's action mode
+    env = gym.make("dexenvs/CubeGrasp-v2")          # joint_pos, the expert's action mode
     expert = Expert(env.unwrapped)                  # reads the true state of this env
     obs, info = env.reset(seed=0)
     expert.reset()

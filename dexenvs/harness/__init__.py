@@ -2,8 +2,8 @@
 
     from dexenvs.harness import evaluate, write_result
 
-    result = evaluate(policy_or_folder, "dexenvs/CubeGrasp-v1", episodes=100, workers=4)
-    path = write_result(result)          # leaderboards/results/CubeGrasp-v1/<trainer>/....json
+    result = evaluate(policy_or_folder, "dexenvs/CubeGrasp-v2", episodes=100, workers=4)
+    path = write_result(result)          # leaderboards/results/CubeGrasp-v2/<trainer>/....json
 
 * :func:`evaluate` (``dexenvs.harness.evaluate``): the episode protocol, the per-episode
   records and the aggregates with bootstrap CIs, on the frozen :data:`EVAL_SEEDS`.

@@ -24,22 +24,22 @@ class TaskEntry(NamedTuple):
 
 #: task name -> registration entry; ``dexenvs/__init__.py`` registers one id per entry.
 TASKS: dict[str, TaskEntry] = {
-    "cube_grasp": TaskEntry("CubeGrasp", "dexenvs.tasks.cube_grasp", "CubeGrasp", {}, 100, 1),
+    "cube_grasp": TaskEntry("CubeGrasp", "dexenvs.tasks.cube_grasp", "CubeGrasp", {}, 100, 2),
     "cube_reorient": TaskEntry("CubeReorient", "dexenvs.tasks.cube_reorient", "CubeReorient",
-                               {}, 100),
+                               {}, 100, 1),
     "cube_flip_x": TaskEntry("CubeFlipX", "dexenvs.tasks.cube_reorient", "CubeFlip",
-                             {"axis": "x"}, 100),
+                             {"axis": "x"}, 100, 1),
     "cube_flip_y": TaskEntry("CubeFlipY", "dexenvs.tasks.cube_reorient", "CubeFlip",
-                             {"axis": "y"}, 100),
+                             {"axis": "y"}, 100, 1),
     "cube_flip_z": TaskEntry("CubeFlipZ", "dexenvs.tasks.cube_reorient", "CubeFlip",
-                             {"axis": "z"}, 100),
+                             {"axis": "z"}, 100, 1),
     "cube_two_finger": TaskEntry("CubeTwoFinger", "dexenvs.tasks.cube_two_finger",
-                                 "CubeTwoFinger", {}, 100),
+                                 "CubeTwoFinger", {}, 100, 1),
     "wheel_turn": TaskEntry("WheelTurn", "dexenvs.tasks.wheel_turn", "WheelTurn", {}, 150, 1),
-    "bottle_open": TaskEntry("BottleOpen", "dexenvs.tasks.bottle_open", "BottleOpen", {}, 400, 1),
-    "bottle_cap": TaskEntry("BottleCap", "dexenvs.tasks.bottle_cap", "BottleCap", {}, 300, 1),
-    "pick_place": TaskEntry("PickPlace", "dexenvs.tasks.pick_place", "PickPlace", {}, 200, 1),
-    "wipe": TaskEntry("Wipe", "dexenvs.tasks.wipe", "Wipe", {}, 300, 1),
+    "bottle_open": TaskEntry("BottleOpen", "dexenvs.tasks.bottle_open", "BottleOpen", {}, 400, 2),
+    "bottle_cap": TaskEntry("BottleCap", "dexenvs.tasks.bottle_cap", "BottleCap", {}, 300, 2),
+    "pick_place": TaskEntry("PickPlace", "dexenvs.tasks.pick_place", "PickPlace", {}, 200, 2),
+    "wipe": TaskEntry("Wipe", "dexenvs.tasks.wipe", "Wipe", {}, 300, 2),
 }
 
 

@@ -27,7 +27,7 @@ CAP_GOAL_MIN = 0.02  # goal reached: at least this far above the seat
 
 
 class BottleCap(ThreadedLidTask):
-    """``dexenvs/BottleCap-v1``: unscrew the 3 cm cap of a beverage bottle fixed on the table
+    """``dexenvs/BottleCap-v2``: unscrew the 3 cm cap of a beverage bottle fixed on the table
     (one and a half turns counter-clockwise) and take it off.
 
     The bottle (6.4 cm across, 17.9 cm to the cap top; fixed: a mocap body) stands within +-3 cm
@@ -44,7 +44,7 @@ class BottleCap(ThreadedLidTask):
 
     **Success**: the cap is free of the bottle: off the thread and its centre at least 1 cm from
     its seated position (so a cap put back down on the neck is not). The episode never
-    terminates early unless the cap falls off the table (10 cm below the table top).
+    ends early; the cap falling off the table (10 cm below the table top) sets ``failed``.
 
     **Task observation block** (42): cap seat position (3, world), cap centre position (3), cap
     minus seat (3), cap orientation as the first two rotation-matrix columns (6), cap linear

@@ -30,7 +30,7 @@ SPOT_HEIGHT_TOLERANCE = 0.01  # ... and within this of its resting height
 
 
 class BottleOpen(ThreadedLidTask):
-    """``dexenvs/BottleOpen-v1``: unscrew the wide lid of a chemical bottle fixed on the table
+    """``dexenvs/BottleOpen-v2``: unscrew the wide lid of a chemical bottle fixed on the table
     (one full turn counter-clockwise), lift it off and put it down on the table beside the
     bottle.
 
@@ -50,8 +50,8 @@ class BottleOpen(ThreadedLidTask):
     to remember how far it has turned, then change from turning to lifting and placing.
 
     **Success**: the lid is off the bottle, touches the table, and its centre is at least 8 cm
-    (horizontally) from the bottle axis. The episode never terminates early unless the lid
-    falls off the table (its centre 10 cm below the table top).
+    (horizontally) from the bottle axis. The episode never ends early; the lid falling off the table
+    (its centre 10 cm below the table top) sets ``failed``.
 
     **Task observation block** (42): lid seat position (3, world: where the bottle stands), lid
     centre position (3), lid minus seat (3), lid orientation as the first two rotation-matrix

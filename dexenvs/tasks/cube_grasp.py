@@ -23,15 +23,15 @@ LIFT_GOAL = 0.10  # the desired goal sits this far above the start
 
 
 class CubeGrasp(CubeTask):
-    """``dexenvs/CubeGrasp-v1``: grasp a 5 cm cube on the table and lift it.
+    """``dexenvs/CubeGrasp-v2``: grasp a 5 cm cube on the table and lift it.
 
     The hand (default mount ``ur5e``; also ``ur10e``, ``floating``) starts palm down with the
     fingers open, its palm centre 10-15 cm above the cube; the cube lies on the table within
     +-3 cm of the workspace centre in x and y with a random yaw. Episode: 100 steps (4 s).
 
     **Success** (``info["is_success"]``): the cube is at least 8 cm above its start height and
-    not touching the table. The episode never terminates early unless the cube falls off the
-    table.
+    not touching the table. The episode never ends early; the cube falling off the table sets
+    ``failed``.
 
     **Task observation block** (36): cube position (3, world), cube orientation as the first two
     rotation-matrix columns (6), cube linear and angular velocity (6), palm-centre position (3),

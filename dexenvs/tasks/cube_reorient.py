@@ -32,7 +32,7 @@ PALM_HEIGHT = 0.25  # palm centre above the table top
 
 
 class CubeReorient(CubeTask):
-    """``dexenvs/CubeReorient-v0``: turn a 5 cm cube held in the upturned palm to a goal
+    """``dexenvs/CubeReorient-v1``: turn a 5 cm cube held in the upturned palm to a goal
     orientation drawn uniformly over all rotations.
 
     The hand (default mount ``fixed``; also ``floating``) is palm up, fingers along +x, its palm
@@ -41,7 +41,8 @@ class CubeReorient(CubeTask):
 
     **Success**: orientation error < 0.1 rad and the cube within 2 cm of its target position
     (its settled start position), the thresholds of Gymnasium-Robotics' HandManipulateBlock.
-    **Termination**: the cube drops (its centre falls 3 cm below the palm centre).
+    **Failed** (``info["failed"]``; the episode goes on): the cube drops (its centre falls 3 cm
+    below the palm centre).
 
     **Task observation block** (36): cube minus palm centre (3), cube orientation as two
     rotation-matrix columns (6), cube linear and angular velocity (6), the rotation from cube to
@@ -148,7 +149,7 @@ class CubeFlip(CubeReorient):
 
     As :class:`CubeReorient`, except that the goal is the settled start orientation turned by
     +90 degrees about the world axis ``axis``. Everything else (observation, reward terms,
-    success, termination, episode length) is as CubeReorient."""
+    success, failure, episode length) is as CubeReorient."""
 
     AXES = {"x": (1.0, 0.0, 0.0), "y": (0.0, 1.0, 0.0), "z": (0.0, 0.0, 1.0)}
 

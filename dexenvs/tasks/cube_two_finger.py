@@ -47,7 +47,7 @@ def _pinch_midpoint() -> np.ndarray:
 
 
 class CubeTwoFinger(CubeTask):
-    """``dexenvs/CubeTwoFinger-v0``: turn a 4 cm cube resting on the table about the vertical
+    """``dexenvs/CubeTwoFinger-v1``: turn a 4 cm cube resting on the table about the vertical
     axis with only the thumb and first finger.
 
     The hand (default mount ``fixed``, palm down above the table; also ``floating``) starts with
@@ -58,8 +58,8 @@ class CubeTwoFinger(CubeTask):
     the start yaw turned by a random angle in [45, 90] degrees. Episode: 100 steps (4 s).
 
     **Success**: yaw error < 0.1 rad, the cube within 3 cm (horizontally) of its start, no more
-    than 1 cm higher than at the start, and touching the table. **Termination**: the cube ends up
-    more than 10 cm from its start.
+    than 1 cm higher than at the start, and touching the table. **Failed** (``info["failed"]``;
+    the episode goes on): the cube ends up more than 10 cm from its start.
 
     **Task observation block** (26): cube minus pinch centre (3), cube orientation as two
     rotation-matrix columns (6), cube linear and angular velocity (6), sine and cosine of the

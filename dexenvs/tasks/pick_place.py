@@ -38,7 +38,7 @@ def _yaw_quat(yaw: float) -> list[float]:
 
 
 class PickPlace(Task):
-    """``dexenvs/PickPlace-v1``: pick a 12 x 4 x 4 cm box up from the table and put it down on
+    """``dexenvs/PickPlace-v2``: pick a 12 x 4 x 4 cm box up from the table and put it down on
     a 15 x 15 cm plate.
 
     The box (about 96 g) and the plate (1 cm thick, a mocap body fixed to the table: it never
@@ -50,7 +50,8 @@ class PickPlace(Task):
     **Success** (``info["is_success"]``): the box rests on the plate: its centre is over the
     plate (inside the plate's outline seen from above), it touches the plate and not the table,
     and it is nearly at rest (speed < 0.05 m/s, angular speed < 0.5 rad/s).
-    **Termination**: the box falls off the table (its centre 10 cm below the table top).
+    **Failed** (``info["failed"]``; the episode goes on): the box falls off the table (its
+    centre 10 cm below the table top).
 
     **Task observation block** (44): box position (3, world), box orientation as the first two
     rotation-matrix columns (6), box linear and angular velocity (6), plate centre (3, the

@@ -49,7 +49,7 @@ CONTACT_SLOTS = 64
 
 
 class Wipe(Task):
-    """``dexenvs/Wipe-v1``: pick up a brush lying beside a tile and scrub at least 80% of the 30
+    """``dexenvs/Wipe-v2``: pick up a brush lying beside a tile and scrub at least 80% of the 30
     dirt markers off the tile.
 
     The scene: an 18 x 18 cm tile, 6 mm thick, lies fixed on the table (centre x = 0.06,
@@ -70,8 +70,8 @@ class Wipe(Task):
     nothing.
 
     **Success**: at least 80% (24) of the markers are clean. Since markers never get dirty
-    again, success at any step is success at the end. **Termination**: only when the brush
-    falls off the table (its origin 10 cm below the table top).
+    again, success at any step is success at the end. **Failed** (``info["failed"]``; the
+    episode goes on): the brush falls off the table (its origin 10 cm below the table top).
 
     **Task observation block** (128): each marker's position (x, y) relative to the tile centre,
     zeroed once it is clean (60); the dirty mask, 1 for a dirty marker (30); the cleaned
