@@ -89,3 +89,23 @@ def test_committed_leaderboard_has_an_expert_row_for_every_id_with_an_expert():
         assert files, f"no expert result for {env_id}: run leaderboards/run_experts.sh"
         result = read_result(files[-1])
         assert result.env_id == env_id and len(result.episodes) == 100
+
+
+#: The RL-baseline rows the leaderboard must carry (issue 7): (trainer, env name).
+BASELINE_ROWS = [(t, e) for e in ("CubeGrasp-v2", "CubeReorient-v1", "CubeTwoFinger-v1",
+                                  "WheelTurn-v1", "PickPlace-v2")
+                 for t in ("sb3_ppo", "sb3_sac")] + [("sb3_her", "CubeReorient-v1")]
+
+
+def test_committed_leaderboard_has_the_rl_baseline_rows():
+    from dexenvs.harness import read_result
+
+    root = REPO / "leaderboards" / "results"
+    for trainer, name in BASELINE_ROWS:
+        files = sorted((root / name / trainer).glob("*.json"))
+        assert files, f"no {trainer} row for {name}: run leaderboards/run_baselines.sh"
+        result = read_result(files[-1])
+        assert len(result.episodes) == 100 and result.eval_seeds[0] == 1_000_000
+        assert result.training["wall_seconds"] > 60  # a real training run, not a smoke test
+        assert result.learning_curve, f"{trainer} on {name} has no learning curve"
+        assert result.trainer_config["command"].startswith(f"dexenvs train --trainer {trainer}")
