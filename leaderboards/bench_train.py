@@ -64,7 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
 
     import trainers
-    from baselines.sb3.trainers import available_cores
+    from baselines.common import available_cores
 
     raw = raw_rate(args.env)
     print(f"{args.env}: raw env.step {raw:.0f} steps/s (one process, joint_delta, random "

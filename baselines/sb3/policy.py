@@ -16,10 +16,10 @@ from typing import Any
 
 import numpy as np
 
+from baselines.common import ACTIVATIONS
 from trainers.api import BasePolicy, CheckpointError
 
 ALGOS = ("ppo", "sac", "td3")
-ACTIVATIONS = ("tanh", "relu", "elu")
 _SINGLE = "obs"  # the key a plain Box observation's statistics are stored under
 
 

@@ -31,7 +31,6 @@ SB3 and torch are imported when training starts, not when this module is importe
 from __future__ import annotations
 
 import logging
-import os
 import time
 from dataclasses import dataclass
 from functools import partial
@@ -40,20 +39,11 @@ from typing import ClassVar
 import numpy as np
 
 from baselines import config as hyper
-from baselines.sb3.policy import ACTIVATIONS, SB3Policy, policy_kwargs
-from trainers.api import TRAINING_SEED_LIMIT, Trainer, register
+from baselines.common import ACTION_MODES, BaselineTrainer, available_cores, check_common
+from baselines.sb3.policy import SB3Policy, policy_kwargs
+from trainers.api import TRAINING_SEED_LIMIT, register
 
 logger = logging.getLogger("trainers")
-
-ACTION_MODES = ("joint_pos", "joint_delta")
-
-
-def available_cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on Linux
-        return os.cpu_count() or 1
-
 
 def _make_env(env_id: str, kwargs: dict):
     import gymnasium as gym
@@ -89,24 +79,7 @@ class SB3Config:
     """torch device of the networks."""
 
     def check(self) -> None:
-        if self.action_mode is not None and self.action_mode not in ACTION_MODES:
-            raise ValueError(f"action_mode must be one of {', '.join(ACTION_MODES)} for the "
-                             f"RL baselines, got {self.action_mode!r}")
-        if self.activation is not None and self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got "
-                             f"{self.activation!r}")
-        if self.reward_type is not None and self.reward_type not in ("dense", "sparse"):
-            raise ValueError(f"reward_type must be dense or sparse, got {self.reward_type!r}")
-        if self.n_envs < 0 or self.torch_threads < 0:
-            raise ValueError("n_envs and torch_threads must be >= 0 (0 = one per core)")
-        if self.net_arch is not None and (not self.net_arch
-                                          or any(int(n) < 1 for n in self.net_arch)):
-            raise ValueError(f"net_arch must be a non-empty list of positive sizes, got "
-                             f"{self.net_arch!r}")
-        for name in ("learning_rate", "gamma"):
-            v = getattr(self, name)
-            if v is not None and not 0 < v <= 1:
-                raise ValueError(f"{name} must be in (0, 1], got {v!r}")
+        check_common(self)
 
     def __post_init__(self) -> None:
         self.check()
@@ -203,13 +176,11 @@ def _deadline(seconds: float | None):
     return Deadline()
 
 
-class SB3Trainer(Trainer):
+class SB3Trainer(BaselineTrainer):
     """Shared loop of the SB3 baselines (subclasses name the algorithm and its kwargs)."""
 
     algo: ClassVar[str]
     goal_env: ClassVar[bool] = False
-    config_note: ClassVar[str] = ("fields at None take the task's value from "
-                                  "baselines/configs/{name}.toml")
 
     # -- pieces subclasses provide
     def _algo_kwargs(self, cfg) -> dict:
@@ -239,7 +210,7 @@ class SB3Trainer(Trainer):
         self.env_kwargs = kwargs
         n_envs = cfg.n_envs or available_cores()
         self._n_envs = n_envs
-        torch.set_num_threads(cfg.torch_threads or (1 if n_envs > 1 else available_cores()))
+        torch.set_num_threads(self._learner_threads(cfg.torch_threads))
         base_seed = int(self.rng.integers(TRAINING_SEED_LIMIT - n_envs))
         factory = partial(_make_env, env_id, {"action_mode": cfg.action_mode, **kwargs})
         vec = make_vec_env(factory, n_envs=n_envs, seed=base_seed,
@@ -259,15 +230,6 @@ class SB3Trainer(Trainer):
             device=cfg.device, verbose=0, **self._algo_kwargs(cfg))
         self._chunk_steps = self._chunk(cfg, n_envs)
         self._curve: list[dict] = []
-
-    def _cpu_threads(self) -> int:
-        """Cores the run kept busy: the env workers plus the learner's threads, at most the
-        cores available (what the leaderboard's CPU threads column reports)."""
-        import torch
-
-        n = getattr(self, "_n_envs", 1)
-        workers = n if n > 1 else 0
-        return min(available_cores(), workers + torch.get_num_threads())
 
     def _net(self, cfg) -> dict:
         net = {"net_arch": [int(n) for n in cfg.net_arch], "activation": cfg.activation}
@@ -311,19 +273,6 @@ class SB3Trainer(Trainer):
         if vec is not None:
             vec.close()
             self._vec = None
-
-    def __init__(self, config=None, **overrides) -> None:
-        super().__init__(config, **overrides)
-        self._given = self.config  # before the task's file fills the None fields
-
-    def fit(self, env_id, budget, seed=0, callback=None, out=None, resume=None, **kw):
-        if resume is not None:
-            from trainers.api import CheckpointError
-
-            raise CheckpointError(f"trainer {self.name!r} cannot resume: its checkpoints hold "
-                                  "the policy, not the optimiser state and replay buffer")
-        self.config = self._given
-        return super().fit(env_id, budget, seed, callback, out, resume, **kw)
 
 
 class _PPOPolicy(SB3Policy):
@@ -432,5 +381,5 @@ class HERTrainer(SACTrainer):
 
 
 TRAINERS = (PPOTrainer, SACTrainer, TD3Trainer, HERTrainer)
-__all__ = ["TRAINERS", "HERTrainer", "PPOTrainer", "SACTrainer", "SB3Policy", "TD3Trainer",
-           "available_cores"]
+__all__ = ["ACTION_MODES", "TRAINERS", "HERTrainer", "PPOTrainer", "SACTrainer", "SB3Policy",
+           "TD3Trainer", "available_cores"]

@@ -30,9 +30,8 @@ from typing import ClassVar
 import numpy as np
 
 from baselines import config as hyper
-from baselines.sb3.policy import ACTIVATIONS
-from baselines.sb3.trainers import ACTION_MODES, available_cores
-from trainers.api import TRAINING_SEED_LIMIT, BasePolicy, CheckpointError, Trainer, register
+from baselines.common import ACTIVATIONS, BaselineTrainer, available_cores, check_common
+from trainers.api import TRAINING_SEED_LIMIT, BasePolicy, CheckpointError, register
 
 
 def _activation(name: str):
@@ -107,16 +106,7 @@ class TorchRLPPOConfig:
     """torch intra-op threads in the learner; 0 = 1 with worker processes, else one per core."""
 
     def __post_init__(self) -> None:
-        if self.action_mode is not None and self.action_mode not in ACTION_MODES:
-            raise ValueError(f"action_mode must be one of {', '.join(ACTION_MODES)}, got "
-                             f"{self.action_mode!r}")
-        if self.activation is not None and self.activation not in ACTIVATIONS:
-            raise ValueError(f"activation must be one of {', '.join(ACTIVATIONS)}, got "
-                             f"{self.activation!r}")
-        if self.reward_type is not None and self.reward_type not in ("dense", "sparse"):
-            raise ValueError(f"reward_type must be dense or sparse, got {self.reward_type!r}")
-        if self.n_envs < 0 or self.torch_threads < 0:
-            raise ValueError("n_envs and torch_threads must be >= 0 (0 = automatic)")
+        check_common(self)
         for name in ("frames_per_batch", "minibatch_size", "n_epochs", "norm_init_steps"):
             v = getattr(self, name)
             if v is not None and v < 1:
@@ -209,25 +199,12 @@ class TorchRLPPOPolicy(BasePolicy):
 
 
 @register
-class TorchRLPPOTrainer(Trainer):
+class TorchRLPPOTrainer(BaselineTrainer):
     """PPO from torchrl's components (ParallelEnv, Collector, GAE, ClipPPOLoss)."""
 
     name: ClassVar[str] = "torchrl_ppo"
     Config: ClassVar[type] = TorchRLPPOConfig
     policy_class: ClassVar[type] = TorchRLPPOPolicy
-    config_note: ClassVar[str] = ("fields at None take the task's value from "
-                                  "baselines/configs/{name}.toml")
-
-    def __init__(self, config=None, **overrides) -> None:
-        super().__init__(config, **overrides)
-        self._given = self.config
-
-    def fit(self, env_id, budget, seed=0, callback=None, out=None, resume=None, **kw):
-        if resume is not None:
-            raise CheckpointError("trainer 'torchrl_ppo' cannot resume: its checkpoints hold "
-                                  "the policy, not the optimiser state")
-        self.config = self._given
-        return super().fit(env_id, budget, seed, callback, out, resume, **kw)
 
     def _setup(self, env_id: str, seed: int) -> None:
         import torch
@@ -260,7 +237,7 @@ class TorchRLPPOTrainer(Trainer):
         self.env_kwargs = {"reward_type": cfg.reward_type, **self.env_kwargs}
         n_envs = cfg.n_envs or available_cores()
         self._n_envs = n_envs
-        torch.set_num_threads(cfg.torch_threads or (1 if n_envs > 1 else available_cores()))
+        torch.set_num_threads(self._learner_threads(cfg.torch_threads))
         torch.manual_seed(seed)
         kwargs = {"action_mode": cfg.action_mode, **self.env_kwargs}
 
@@ -320,13 +297,6 @@ class TorchRLPPOTrainer(Trainer):
         be cut short without wasting it), so the budget is not overrun by a whole batch."""
         duration = self._timing["collect"] + self._timing["learn"]
         return self._deadline is not None and time.perf_counter() + duration > self._deadline
-
-    def _cpu_threads(self) -> int:
-        """Cores the run kept busy (env workers + learner threads, at most those available)."""
-        import torch
-
-        n = getattr(self, "_n_envs", 1)
-        return min(available_cores(), (n if n > 1 else 0) + torch.get_num_threads())
 
     def _update(self) -> int:
         import torch
