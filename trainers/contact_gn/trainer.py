@@ -362,15 +362,12 @@ class ContactGNTrainer(Trainer):
         # geometric ramp from consistency_start to 1
         return float(cfg.consistency_start ** (1.0 - frac / cfg.consistency_ramp))
 
-    def _batch(self, rng: np.random.Generator, size: int):
-        idx = rng.integers(len(self._pool["qpos"]), size=size)
-        return idx
-
     def residual_fn(self, idx: np.ndarray, consistency: float):
         """A closure computing the stacked residual of the rollouts starting at pool ``idx``."""
         import torch
 
         from trainers.contact_gn.residuals import stack, step_residuals
+        from trainers.contact_gn.template import quat_to_mat
 
         t, cfg = self.template, self.config
         pool = self._pool
@@ -385,7 +382,7 @@ class ContactGNTrainer(Trainer):
                 out = self.net(features(t, state, gpos, gquat))
                 qdot, contacts = decode(t, out, state, cfg.output_scale, cfg.velocity_scale)
                 world = state.pos.unsqueeze(1) + torch.einsum(
-                    "bij,bkj->bki", _rot(state.quat), contacts.obj_points)
+                    "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
                 nxt = t.step(state, qdot, world, contacts.forces)
                 terms.append(step_residuals(t, state, nxt, qdot, contacts, gpos, gquat,
                                             self.weights, consistency))
@@ -397,7 +394,7 @@ class ContactGNTrainer(Trainer):
     def _update(self) -> int:
 
         cfg = self.config
-        idx = self._batch(self.rng, cfg.batch)
+        idx = self.rng.integers(len(self._pool["qpos"]), size=cfg.batch)
         c = self.consistency()
         residual = self.residual_fn(idx, c)
         extra = {}
@@ -431,9 +428,3 @@ class ContactGNTrainer(Trainer):
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
-
-
-def _rot(quat):
-    from trainers.contact_gn.template import quat_to_mat
-
-    return quat_to_mat(quat)
