@@ -221,10 +221,15 @@ def action_mode(d: dict) -> str:
 
 
 def label(d: dict) -> str:
-    """The run's name in tables and plots: the trainer, with the env kwargs it was evaluated
-    with (the action mode has its own column)."""
+    """The run's name in tables and plots: the trainer (with its ``solver`` when its config
+    names one, e.g. ``contact_gn:adam``), with the env kwargs it was evaluated with (the
+    action mode has its own column)."""
+    name = d["trainer"]
+    solver = (d.get("trainer_config") or {}).get("solver")
+    if isinstance(solver, str) and solver:
+        name = f"{name}:{solver}"
     extra = _kwargs_text(d.get("env_kwargs"))
-    return f"{d['trainer']} ({extra})" if extra else d["trainer"]
+    return f"{name} ({extra})" if extra else name
 
 
 def _reproduce(d: dict) -> str | None:

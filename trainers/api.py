@@ -790,7 +790,7 @@ class _Progress:
         parts = [f"{steps}" + (f"/{self.budget.steps}" if self.budget.steps else "") + " steps",
                  f"{secs:.1f}" + (f"/{self.budget.seconds:g}" if self.budget.seconds else "")
                  + " s"]
-        if secs > 0:
+        if secs > 0 and steps:
             parts.append(f"{steps / secs:.0f} steps/s")
         parts += [f"{k} {v:.4g}" for k, v in info["metrics"].items()
                   if isinstance(v, int | float)]

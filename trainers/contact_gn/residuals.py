@@ -31,6 +31,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
+import numpy as np
 import torch
 
 from trainers.contact_gn.template import (
@@ -91,55 +92,138 @@ class Contacts:
     forces: torch.Tensor        #: (B, K, 3) world forces on the object
 
 
-def _link_samples(template: TemplateModel):
-    """Sample points (link frame) with radii per link, for overlap and table penetration."""
-    cache = getattr(template, "_samples", None)
+@dataclass(frozen=True)
+class _LinkGeometry:
+    """The contact links' collision shapes as flat tensors, so every link is handled by the
+    same few operations (the per-operation overhead, not arithmetic, is the cost on a CPU).
+
+    ``kind_*``: per shape kind, the link index, pose in the link frame and sizes;
+    ``gather``: (L, S) indices into the concatenation [capsules, spheres, boxes, padding] so
+    that ``min`` over its last axis is each link's nearest shape; ``sample_*``: points on the
+    shapes (link frame) with their radii and link index, for penetration."""
+
+    capsule: tuple
+    sphere: tuple
+    box: tuple
+    gather: torch.Tensor
+    sample_link: torch.Tensor
+    sample_points: torch.Tensor
+    sample_radii: torch.Tensor
+    corners: torch.Tensor
+    up: torch.Tensor
+    primary: tuple  # each link's first shape: pos (L, 3), mat (L, 3, 3), size (L, 3), kind (L,)
+
+
+def _geometry(template: TemplateModel) -> _LinkGeometry:
+    cache = getattr(template, "_geometry", None)
     if cache is not None:
         return cache
-    out = []
-    for shapes in template.link_shapes:
-        pts, radii = [], []
+    dt = template.dtype
+
+    def t(x):
+        return torch.as_tensor(np.asarray(x, dtype=float), dtype=dt)
+
+    by_kind = {"capsule": [], "sphere": [], "box": []}
+    slots = []  # per link: (kind, index within kind)
+    pts, radii, owner = [], [], []
+    for link, shapes in enumerate(template.link_shapes):
+        slots.append([])
         for s in shapes:
-            mat = torch.as_tensor(s.mat, dtype=template.dtype)
-            pos = torch.as_tensor(s.pos, dtype=template.dtype)
+            slots[-1].append((s.kind, len(by_kind[s.kind])))
+            by_kind[s.kind].append((link, s))
             if s.kind == "capsule":
-                local = [[0, 0, -s.size[1]], [0, 0, 0], [0, 0, s.size[1]]]
-                r = float(s.size[0])
+                local, r = [[0, 0, -s.size[1]], [0, 0, 0], [0, 0, s.size[1]]], s.size[0]
             elif s.kind == "sphere":
-                local, r = [[0, 0, 0]], float(s.size[0])
+                local, r = [[0, 0, 0]], s.size[0]
             else:  # box: its corners
                 h = s.size
                 local = [[x * h[0], y * h[1], z * h[2]] for x in (-1, 1) for y in (-1, 1)
                          for z in (-1, 1)]
                 r = 0.0
-            local = torch.as_tensor(local, dtype=template.dtype)
-            pts.append(pos + rotate(mat, local))
-            radii += [r] * len(local)
-        out.append((torch.cat(pts), torch.as_tensor(radii, dtype=template.dtype)))
-    template._samples = out
-    return out
+            pts.append(s.pos + np.asarray(local, dtype=float) @ s.mat.T)
+            radii += [float(r)] * len(local)
+            owner += [link] * len(local)
+
+    def table(kind):
+        rows = by_kind[kind]
+        return (torch.as_tensor([link for link, _ in rows], dtype=torch.long),
+                t([s.pos for _, s in rows]).reshape(-1, 3),
+                t([s.mat for _, s in rows]).reshape(-1, 3, 3),
+                t([s.size for _, s in rows]).reshape(-1, 3))
+
+    offset = {"capsule": 0, "sphere": len(by_kind["capsule"])}
+    offset["box"] = offset["sphere"] + len(by_kind["sphere"])
+    pad = offset["box"] + len(by_kind["box"])  # index of the padding column
+    width = max(len(sl) for sl in slots)
+    gather = torch.as_tensor([[offset[k] + i for k, i in sl] + [pad] * (width - len(sl))
+                              for sl in slots], dtype=torch.long)
+    h = template.object_half
+    corners = torch.stack([torch.stack([x * h[0], y * h[1], z * h[2]])
+                           for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+    first = [shapes[0] for shapes in template.link_shapes]
+    primary = (t([s.pos for s in first]), t([s.mat for s in first]), t([s.size for s in first]),
+               torch.as_tensor([("capsule", "sphere", "box").index(s.kind) for s in first]))
+    geo = _LinkGeometry(table("capsule"), table("sphere"), table("box"), gather,
+                        torch.as_tensor(owner, dtype=torch.long), t(np.concatenate(pts)),
+                        t(radii), corners, t([[[0.0, 0.0, 1.0]]]), primary)
+    template._geometry = geo
+    return geo
 
 
-def _link_point_distance(template: TemplateModel, link: int, q_local: torch.Tensor):
-    """Signed distance of link-frame points (B, 3) to the nearest of the link's shapes."""
-    dists = []
-    for s in template.link_shapes[link]:
-        mat = torch.as_tensor(s.mat, dtype=template.dtype)
-        pos = torch.as_tensor(s.pos, dtype=template.dtype)
-        local = rotate(mat.T, q_local - pos)
-        if s.kind == "capsule":
-            dists.append(capsule_distance(local, float(s.size[0]), float(s.size[1])))
-        elif s.kind == "sphere":
-            dists.append(local.pow(2).sum(-1).add(1e-18).sqrt() - float(s.size[0]))
+def _link_point_distance(template: TemplateModel, points: torch.Tensor) -> torch.Tensor:
+    """Signed distance (B, L) of link-frame points (B, L, 3), one per link, to the nearest of
+    that link's collision shapes."""
+    geo = _geometry(template)
+    parts = []
+    for kind, (link, pos, mat, size) in (("capsule", geo.capsule), ("sphere", geo.sphere),
+                                         ("box", geo.box)):
+        if not len(link):
+            continue
+        local = rotate(mat.transpose(-1, -2), points[:, link] - pos)
+        if kind == "capsule":
+            parts.append(capsule_distance(local, size[:, 0], size[:, 1]))
+        elif kind == "sphere":
+            parts.append(local.pow(2).sum(-1).add(1e-18).sqrt() - size[:, 0])
         else:
-            dists.append(box_sdf(local, torch.as_tensor(s.size, dtype=template.dtype)))
-    return torch.stack(dists, -1).min(-1).values
+            parts.append(box_sdf(local, size))
+    parts.append(torch.full_like(points[:, :1, 0], 1e9))  # padding: never the nearest
+    return torch.cat(parts, -1)[:, geo.gather].min(-1).values
+
+
+def surface_anchors(template: TemplateModel, state: State, link_pos: torch.Tensor,
+                    link_mat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The nearest points between each contact link and the object, as the contact proposal's
+    reference: ``(object points (B, L, 3) in the object frame, link points (B, L, 3) in the link
+    frames)``. The link point is the point of the link's first collision shape nearest to the
+    object's centre; the object point is the point of the box nearest to that link point.
+
+    The network proposes its contact points as offsets from these (``decode``): proposing
+    absolute points starts every pair at the object's centre with zero force, a saddle of
+    the bilinear gap-force and torque terms where no gradient moves either."""
+    pos, mat, size, kind = _geometry(template).primary
+    rot = quat_to_mat(state.quat)
+    centre = rotate(link_mat.transpose(-1, -2), state.pos.unsqueeze(1) - link_pos)  # link frame
+    c = rotate(mat.transpose(-1, -2), centre - pos)  # shape frame
+    radius = size[:, 0:1]
+    # capsule (axis z, half length size[1]) / sphere: the axis point plus radius toward c
+    half_len = torch.where(kind == 0, size[:, 1], torch.zeros_like(size[:, 1])).unsqueeze(-1)
+    axis = torch.cat([torch.zeros_like(c[..., :2]),
+                      torch.maximum(torch.minimum(c[..., 2:], half_len), -half_len)], -1)
+    d = c - axis
+    round_pt = axis + radius * d / d.pow(2).sum(-1, keepdim=True).add(1e-12).sqrt()
+    box_pt = torch.maximum(torch.minimum(c, size), -size)
+    local = torch.where((kind == 2).unsqueeze(-1), box_pt, round_pt)
+    link_pt = pos + rotate(mat, local)
+    world = link_pos + rotate(link_mat, link_pt)
+    in_obj = rotate(rot.transpose(-1, -2).unsqueeze(1), world - state.pos.unsqueeze(1))
+    half = template.object_half
+    return torch.maximum(torch.minimum(in_obj, half), -half), link_pt
 
 
 def orientation_error(quat: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
     """Vector part of ``goal^-1 ⊗ quat``, sign-fixed so w >= 0 (zero iff the same rotation;
     its norm is sin(angle / 2))."""
-    inv = goal * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=goal.dtype)
+    inv = torch.cat([goal[..., :1], -goal[..., 1:]], -1)
     err = quat_mul(inv, quat)
     sign = torch.where(err[..., :1] < 0, -1.0, 1.0).to(err.dtype)
     return err[..., 1:] * sign
@@ -148,14 +232,18 @@ def orientation_error(quat: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
 def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torch.Tensor,
                    contacts: Contacts, goal_pos: torch.Tensor | None,
                    goal_quat: torch.Tensor | None, weights: Weights,
-                   consistency: float = 1.0) -> dict[str, torch.Tensor]:
+                   consistency: float = 1.0, poses=None,
+                   poses_next=None) -> dict[str, torch.Tensor]:
     """The weighted residual terms of one step (``state`` -> ``nxt`` under ``qdot`` and
     ``contacts``), each of shape (B, ...). The physical terms are also scaled by
-    ``consistency``; the task terms are measured on ``nxt``."""
+    ``consistency``; the task terms are measured on ``nxt``. ``poses`` / ``poses_next``: the
+    contact links' (positions, rotations) at ``state.q`` / ``nxt.q`` when already computed
+    (:meth:`TemplateModel.link_poses`)."""
     w, c = weights, consistency
+    geo = _geometry(template)
     n_links = len(template.link_names)
     rot = quat_to_mat(state.quat)
-    link_pos, link_mat = template.link_poses(state.q)
+    link_pos, link_mat = template.link_poses(state.q) if poses is None else poses
     P = state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), contacts.obj_points)
     q_links = link_pos + rotate(link_mat, contacts.partner_points[:, :n_links])
     has_table = template.table_z is not None
@@ -166,39 +254,29 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     out["force"] = (w.force * c) * f.flatten(1)
 
     # points on their shapes
-    outside = [torch.relu(contacts.obj_points.abs() - template.object_half).flatten(1)]
-    outside.append(torch.relu(torch.stack(
-        [_link_point_distance(template, i, contacts.partner_points[:, i])
-         for i in range(n_links)], -1)))
+    outside = [torch.relu(contacts.obj_points.abs() - template.object_half).flatten(1),
+               torch.relu(_link_point_distance(template, contacts.partner_points[:, :n_links]))]
     if has_table:
         outside.append(contacts.partner_points[:, n_links:, 2] - template.table_z)
     out["outside"] = (w.outside * c) * torch.cat(outside, -1)
 
     # penetration: link shapes into the object and the table; the object into the table
-    samples = _link_samples(template)
-    overlap, below = [], []
-    for i, (pts, radii) in enumerate(samples):
-        world = link_pos[:, i:i + 1] + rotate(link_mat[:, i:i + 1], pts)
-        in_obj = rotate(rot.transpose(-1, -2).unsqueeze(1), world - state.pos.unsqueeze(1))
-        overlap.append(torch.relu(radii - box_sdf(in_obj, template.object_half)))
-        if has_table:
-            below.append(torch.relu(template.table_z + radii - world[..., 2]))
+    world = link_pos[:, geo.sample_link] + rotate(link_mat[:, geo.sample_link],
+                                                   geo.sample_points)
+    in_obj = rotate(rot.transpose(-1, -2).unsqueeze(1), world - state.pos.unsqueeze(1))
+    overlap = [torch.relu(geo.sample_radii - box_sdf(in_obj, template.object_half))]
     if has_table:
-        h = template.object_half
-        corners = torch.stack([torch.stack([x * h[0], y * h[1], z * h[2]])
-                               for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
-        cz = state.pos[:, 2:3] + rotate(rot.unsqueeze(1), corners)[..., 2]
+        cz = state.pos[:, 2:3] + rotate(rot.unsqueeze(1), geo.corners)[..., 2]
         overlap.append(torch.relu(template.table_z - cz))
-        out["table"] = (w.table * c) * torch.cat(below, -1)
+        out["table"] = (w.table * c) * torch.relu(template.table_z + geo.sample_radii
+                                                  - world[..., 2])
     out["overlap"] = (w.overlap * c) * torch.cat(overlap, -1)
 
     # friction cone around the inward normal (object surface for links, +z for the table)
     normals = -rotate(rot.unsqueeze(1), box_normal(contacts.obj_points[:, :n_links],
                                                    template.object_half))
     if has_table:
-        up = torch.zeros_like(normals[:, :1])
-        up = up + torch.tensor([0.0, 0.0, 1.0], dtype=up.dtype)
-        normals = torch.cat([normals, up], 1)
+        normals = torch.cat([normals, geo.up.expand(normals.shape[0], 1, 3)], 1)
     fn = (f * normals).sum(-1)
     ft = f - fn.unsqueeze(-1) * normals
     ft_norm = ft.pow(2).sum(-1).add(1e-12).sqrt() - 1e-6  # smooth |f_t|, zero at zero
@@ -207,7 +285,7 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     # slip: displacement of the object point relative to the partner point over the step
     rot_n = quat_to_mat(nxt.quat)
     P_next = nxt.pos.unsqueeze(1) + rotate(rot_n.unsqueeze(1), contacts.obj_points)
-    link_pos_n, link_mat_n = template.link_poses(nxt.q)
+    link_pos_n, link_mat_n = template.link_poses(nxt.q) if poses_next is None else poses_next
     Q_next = link_pos_n + rotate(link_mat_n, contacts.partner_points[:, :n_links])
     if has_table:
         Q_next = torch.cat([Q_next, contacts.partner_points[:, n_links:]], 1)

@@ -104,11 +104,12 @@ def box_normal(points: torch.Tensor, half: torch.Tensor) -> torch.Tensor:
     return onehot * torch.sign(points + 1e-12)
 
 
-def capsule_distance(points: torch.Tensor, radius: float, half_length: float) -> torch.Tensor:
-    """Signed distance of points (capsule frame, axis z) to a capsule's surface."""
-    z = torch.clamp(points[..., 2], -half_length, half_length)
-    axis_point = torch.stack([torch.zeros_like(z), torch.zeros_like(z), z], -1)
-    return (points - axis_point).pow(2).sum(-1).add(1e-18).sqrt() - radius
+def capsule_distance(points: torch.Tensor, radius, half_length) -> torch.Tensor:
+    """Signed distance of points (capsule frame, axis z) to a capsule's surface (``radius``
+    and ``half_length`` are numbers or tensors broadcasting against ``points[..., 0]``)."""
+    beyond = torch.relu(points[..., 2].abs() - half_length)
+    return (points[..., 0].pow(2) + points[..., 1].pow(2) + beyond.pow(2)).add(1e-18).sqrt() \
+        - radius
 
 
 # ------------------------------------------------------------------------ state

@@ -23,6 +23,7 @@ kinematic policy never squeezes on its own.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass
@@ -76,13 +77,19 @@ class ContactGNConfig:
     """torch threads (the method's claim is one CPU core)."""
     stiffness: float = 100.0
     """Deployment: N/m turning a proposed force into a position offset of the link."""
+    task_scale: float = 1.0
+    """Multiplies the task weights (``Weights.task_pos``, ``Weights.task_rot``)."""
+    test_rollouts: int = 32
+    """Held-out rollouts (their own reset states) whose loss at full consistency is logged."""
+    test_every: float = 10.0
+    """Seconds between held-out loss evaluations (also one at the end)."""
 
     def __post_init__(self) -> None:
         if self.solver not in ("gn", "adam", "gd"):
             raise ValueError(f"solver must be gn, adam or gd, got {self.solver!r}")
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"dtype must be float64 or float32, got {self.dtype!r}")
-        for name in ("batch", "horizon", "pool", "threads", "cg_iterations"):
+        for name in ("batch", "horizon", "pool", "threads", "cg_iterations", "test_rollouts"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         if not self.hidden or any(h < 1 for h in self.hidden):
@@ -109,7 +116,9 @@ def template_for(env, links, dtype):
         if driver in act_joint and follower not in act_joint:
             couplings.append((follower, driver, float(-coefs[1] / coefs[0])))
     palm = m.body(m.site_bodyid[env.palm_site]).name
-    t = TemplateModel(m, act_joint, list(links), "cube", TABLE_TOP,
+    # the table plane 1 mm below the top: MuJoCo's soft contact lets a resting cube sink about
+    # 0.7 mm, which would otherwise count as overlap in every reset state
+    t = TemplateModel(m, act_joint, list(links), "cube", TABLE_TOP - 1e-3,
                       qpos0=env.data.qpos.copy(),
                       dtype=torch.float64 if dtype == "float64" else torch.float32,
                       couplings=couplings, extra_bodies=[palm])
@@ -130,18 +139,31 @@ def goal_of(task, env) -> tuple[np.ndarray | None, np.ndarray | None]:
 
 
 def n_features(template) -> int:
-    return template.n_joints + 3 + 6 + 6 + 6 + 3
+    return template.n_joints + 3 + 6 + 6 + 6 + 3 + 3 * len(template.link_names)
 
 
-def features(template, state, goal_pos, goal_quat):
-    """Network input (B, F) of a template state and goal (torch)."""
+def encode(template, state, goal_pos, goal_quat, poses=None):
+    """``(network input (B, F), anchors)`` of a template state and goal (torch).
+
+    ``poses``: the state's :meth:`~trainers.contact_gn.template.TemplateModel.body_poses` if
+    already computed; ``anchors``: the links' nearest points to the object
+    (:func:`~trainers.contact_gn.residuals.surface_anchors`), which :func:`decode` takes. The
+    input holds the commanded joints, the object relative to the palm, its rotation (6-D),
+    velocities, the goal rotation (6-D), the goal offset, and the gap from each link's nearest
+    point to the object's (world frame)."""
     import torch
 
-    from trainers.contact_gn.template import quat_to_mat
+    from trainers.contact_gn.residuals import surface_anchors
+    from trainers.contact_gn.template import quat_to_mat, rotate
 
-    pos, _ = template.body_poses(state.q)
+    pos, mat = template.body_poses(state.q) if poses is None else poses
     palm = pos[:, -1]
+    n_links = len(template.link_names)
+    link_pos, link_mat = pos[:, :n_links], mat[:, :n_links]
+    anchors = surface_anchors(template, state, link_pos, link_mat)
     rot = quat_to_mat(state.quat)
+    gaps = (state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), anchors[0])
+            - link_pos - rotate(link_mat, anchors[1]))
     six = torch.cat([rot[..., 0], rot[..., 1]], -1)
     if goal_quat is not None:
         grot = quat_to_mat(goal_quat)
@@ -149,8 +171,9 @@ def features(template, state, goal_pos, goal_quat):
     else:
         gsix = torch.zeros_like(six)
     goff = (goal_pos - state.pos) if goal_pos is not None else torch.zeros_like(state.pos)
-    return torch.cat([state.q, state.pos - palm, six, state.vel, state.omega * 0.1, gsix,
-                      goff], -1)
+    x = torch.cat([state.q, state.pos - palm, six, state.vel, state.omega * 0.1, gsix, goff,
+                   10.0 * gaps.flatten(1)], -1)
+    return x, anchors
 
 
 def make_network(n_in: int, n_out: int, hidden, dtype):
@@ -163,23 +186,53 @@ def make_network(n_in: int, n_out: int, hidden, dtype):
     layers.append(torch.nn.Linear(size, n_out))
     net = torch.nn.Sequential(*layers).to(dtype)
     with torch.no_grad():  # start near "no motion, no force"
-        net[-1].weight.mul_(0.1)
+        net[-1].weight.mul_(0.01)
         net[-1].bias.zero_()
     return net
 
 
-def decode(template, out, state, output_scale, velocity_scale):
-    """Network output -> (joint velocities, Contacts)."""
+def force_unit(template) -> float:
+    """Newtons per scaled force output: ten object weights, so a raw network output of 1 at
+    the default ``output_scale`` 0.1 is one weight (a 36 g cube weighs 0.36 N; a fixed
+    newton scale made the initial force noise comparable to it and the first rollouts
+    chaotic)."""
+    return 10.0 * template.mass * float(template.gravity.norm())
+
+
+def resting_bias(net, template, output_scale: float) -> None:
+    """Start the network at static equilibrium: the table pair proposes the bottom face's
+    centre and a force carrying the object's weight, so the first rollouts do not drop the
+    object through the table (a fall of metres over a rollout dwarfs every other residual and
+    the optimiser spends its first steps undoing it). Link pairs start at zero force."""
+    import torch
+
+    if template.table_z is None:
+        return
+    n, k = template.n_joints, len(template.link_names)
+    base = n + 9 * k  # the table pair's 9 outputs: object point, partner offset, force
+    weight = -template.mass * float(template.gravity[2])
+    with torch.no_grad():
+        bias = net[-1].bias
+        bias[base + 2] = -float(template.object_half[2]) / output_scale
+        bias[base + 8] = weight / (output_scale * force_unit(template))
+
+
+def decode(template, out, state, output_scale, velocity_scale, anchors):
+    """Network output -> (joint velocities, Contacts). Link pairs' points are offsets from the
+    nearest points of link and object (``anchors``, from :func:`encode`)."""
     import torch
 
     from trainers.contact_gn.residuals import Contacts
     from trainers.contact_gn.template import quat_to_mat, rotate
 
     n, k = template.n_joints, template.n_pairs
+    n_links = len(template.link_names)
     qdot = velocity_scale * out[:, :n]
     c = output_scale * out[:, n:].reshape(-1, k, 9)
-    obj, partner, force = c[..., 0:3], c[..., 3:6], c[..., 6:9] * 10.0
-    n_links = len(template.link_names)
+    obj, partner, force = c[..., 0:3], c[..., 3:6], c[..., 6:9] * force_unit(template)
+    obj_anchor, link_anchor = anchors
+    obj = torch.cat([obj[:, :n_links] + obj_anchor, obj[:, n_links:]], 1)
+    partner = torch.cat([partner[:, :n_links] + link_anchor, partner[:, n_links:]], 1)
     if template.table_z is not None:
         # table point: the object point's world position plus an offset, on the table plane
         rot = quat_to_mat(state.quat)
@@ -205,6 +258,7 @@ class ContactGNPolicy(BasePolicy):
         self.loss_curve = list(loss_curve or [])  # training loss, not success: kept out of the
         self._env = None                           # result's learning_curve
         self._targets = None
+        self.last_forces = np.zeros((0, 3))  # the forces proposed at the last act() (K, 3)
 
     def bind(self, env) -> None:
         import torch
@@ -241,8 +295,10 @@ class ContactGNPolicy(BasePolicy):
         gp = None if goal_pos is None else torch.as_tensor(goal_pos[None])
         gq = None if goal_quat is None else torch.as_tensor(goal_quat[None])
         with torch.no_grad():
-            out = self.net(features(t, state, gp, gq))
-            qdot, contacts = decode(t, out, state, self.output_scale, self.velocity_scale)
+            x, anchors = encode(t, state, gp, gq)
+            qdot, contacts = decode(t, self.net(x), state, self.output_scale,
+                                    self.velocity_scale, anchors)
+        self.last_forces = contacts.forces[0].numpy().copy()
         self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low, t.act_high)
         offset = self._force_offsets(state, contacts)
         target = np.clip(self._targets + offset, t.act_low, t.act_high)
@@ -326,23 +382,18 @@ class ContactGNTrainer(Trainer):
             env.reset(seed=self.draw_env_seed())
             self.links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
             self.template = template_for(base, self.links, cfg.dtype)
-            qpos, qvel, gpos, gquat = [], [], [], []
-            for _ in range(cfg.pool):
-                env.reset(seed=self.draw_env_seed())
-                qpos.append(base.data.qpos.copy())
-                qvel.append(base.data.qvel.copy())
-                gp, gq = goal_of(base.task, base)
-                gpos.append(gp)
-                gquat.append(gq)
+            self._pool = self._draw_states(env, cfg.pool)
+            self._test_pool = self._draw_states(env, cfg.test_rollouts)
         finally:
             env.close()
-        self._pool = {"qpos": np.array(qpos), "qvel": np.array(qvel), "gpos": np.array(gpos),
-                      "gquat": None if gquat[0] is None else np.array(gquat)}
         t = self.template
         self.net = make_network(n_features(t), t.n_joints + 9 * t.n_pairs, cfg.hidden,
                                 self._dtype)
+        resting_bias(self.net, t, cfg.output_scale)
         self.params = list(self.net.parameters())
-        self.weights = Weights()
+        w = Weights()
+        self.weights = dataclasses.replace(w, task_pos=w.task_pos * cfg.task_scale,
+                                           task_rot=w.task_rot * cfg.task_scale)
         if cfg.solver == "gn":
             self.opt = LevenbergMarquardt(self.params, damping=cfg.damping,
                                           cg_iterations=cfg.cg_iterations)
@@ -353,6 +404,31 @@ class ContactGNTrainer(Trainer):
         self._t0 = time.perf_counter()
         self._curve: list[dict] = []
         self._updates = 0
+        self._last_test = -math.inf
+
+    def _draw_states(self, env, n: int) -> dict:
+        """``n`` reset states (qpos, qvel, goal) of the env from fresh training seeds."""
+        base = env.unwrapped
+        qpos, qvel, gpos, gquat = [], [], [], []
+        for _ in range(n):
+            env.reset(seed=self.draw_env_seed())
+            qpos.append(base.data.qpos.copy())
+            qvel.append(base.data.qvel.copy())
+            gp, gq = goal_of(base.task, base)
+            gpos.append(gp)
+            gquat.append(gq)
+        return {"qpos": np.array(qpos), "qvel": np.array(qvel), "gpos": np.array(gpos),
+                "gquat": None if gquat[0] is None else np.array(gquat)}
+
+    def test_loss(self) -> float:
+        """Loss of the held-out rollouts at full consistency (comparable across solvers and
+        along the continuation schedule)."""
+        import torch
+
+        with torch.no_grad():
+            r = self.residual_fn(np.arange(self.config.test_rollouts), 1.0,
+                                 pool=self._test_pool)()
+        return 0.5 * float((r * r).sum())
 
     def consistency(self) -> float:
         cfg = self.config
@@ -362,31 +438,39 @@ class ContactGNTrainer(Trainer):
         # geometric ramp from consistency_start to 1
         return float(cfg.consistency_start ** (1.0 - frac / cfg.consistency_ramp))
 
-    def residual_fn(self, idx: np.ndarray, consistency: float):
-        """A closure computing the stacked residual of the rollouts starting at pool ``idx``."""
+    def residual_fn(self, idx: np.ndarray, consistency: float, pool: dict | None = None):
+        """A closure computing the stacked residual of the rollouts starting at ``idx`` of the
+        training pool (or of ``pool``)."""
         import torch
 
         from trainers.contact_gn.residuals import stack, step_residuals
         from trainers.contact_gn.template import quat_to_mat
 
         t, cfg = self.template, self.config
-        pool = self._pool
+        pool = self._pool if pool is None else pool
         start = t.initial_state(pool["qpos"][idx], pool["qvel"][idx])
         gpos = torch.as_tensor(pool["gpos"][idx], dtype=t.dtype)
         gquat = None if pool["gquat"] is None else torch.as_tensor(pool["gquat"][idx],
                                                                    dtype=t.dtype)
 
+        n_links = len(t.link_names)
+
         def residual():
             state, terms = start, []
+            poses = t.body_poses(state.q)  # forward kinematics once per state
             for _ in range(cfg.horizon):
-                out = self.net(features(t, state, gpos, gquat))
-                qdot, contacts = decode(t, out, state, cfg.output_scale, cfg.velocity_scale)
+                x, anchors = encode(t, state, gpos, gquat, poses)
+                qdot, contacts = decode(t, self.net(x), state, cfg.output_scale,
+                                        cfg.velocity_scale, anchors)
                 world = state.pos.unsqueeze(1) + torch.einsum(
                     "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
                 nxt = t.step(state, qdot, world, contacts.forces)
-                terms.append(step_residuals(t, state, nxt, qdot, contacts, gpos, gquat,
-                                            self.weights, consistency))
-                state = nxt
+                poses_next = t.body_poses(nxt.q)
+                terms.append(step_residuals(
+                    t, state, nxt, qdot, contacts, gpos, gquat, self.weights, consistency,
+                    poses=(poses[0][:, :n_links], poses[1][:, :n_links]),
+                    poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links])))
+                state, poses = nxt, poses_next
             return stack(terms) / math.sqrt(len(idx) * cfg.horizon)
 
         return residual
@@ -413,17 +497,27 @@ class ContactGNTrainer(Trainer):
             loss = float(lossv.detach())
             self.metrics = {"loss": loss}
         self._updates += 1
+        now = time.perf_counter() - self._t0
+        if now - self._last_test >= cfg.test_every:
+            extra["test_loss"] = self.test_loss()
+            self._last_test = now
+            self.metrics["test_loss"] = extra["test_loss"]
         self._curve.append({"env_steps": 0, "updates": self._updates,
-                            "wall_seconds": round(time.perf_counter() - self._t0, 3),
-                            "loss": loss, "consistency": c, **extra})
+                            "wall_seconds": round(now, 3), "loss": loss, "consistency": c,
+                            **extra})
         return 0
 
     def _policy(self) -> ContactGNPolicy:
         weights = {k: v.detach().cpu().double().numpy().copy()
                    for k, v in self.net.state_dict().items()}
         cfg = self.config
-        curve = [{k: v for k, v in p.items() if k in ("env_steps", "wall_seconds", "loss")}
-                 for p in self._curve[:: max(1, len(self._curve) // 200)]]
+        if self._curve and "test_loss" not in self._curve[-1]:
+            self._curve[-1]["test_loss"] = self.test_loss()
+        keep = ("env_steps", "updates", "wall_seconds", "loss", "test_loss", "consistency")
+        every = max(1, len(self._curve) // 200)
+        curve = [{k: v for k, v in p.items() if k in keep}
+                 for i, p in enumerate(self._curve)
+                 if i % every == 0 or "test_loss" in p or i == len(self._curve) - 1]
         return ContactGNPolicy(weights=weights, links=self.links, hidden=cfg.hidden,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,

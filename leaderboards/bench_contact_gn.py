@@ -1,0 +1,205 @@
+"""Measures the contact-proposal trainer (``contact_gn``) against its targets, per task:
+
+1. trains it with each solver (Gauss-Newton, Adam, gradient descent at several learning rates)
+   for the same wall-clock budget on one CPU thread each (``threads=1``), seed 0, through
+   ``dexenvs train`` (so every run is a normal policy folder with its command recorded);
+2. prints the speed ratio: the time Adam takes to reach its best held-out loss divided by the
+   time Gauss-Newton takes to reach that same loss (the target is >= 3; "never" when GN does not
+   get there). The held-out loss is the same residual at full consistency on rollouts from
+   reset states no update saw, logged every ``test_every`` seconds, so it is comparable across
+   solvers and along the continuation schedule;
+3. plots held-out loss against wall-clock minutes for all solvers, as the paper's Fig. 5 does
+   (``leaderboards/plots/contact_gn_<env>.png``);
+4. evaluates the GN and Adam policies with the harness on the frozen seeds (the leaderboard rows,
+   written to ``--results``) and measures, for the better of the two, the agreement between its
+   proposed contact forces and MuJoCo's;
+5. writes everything to ``leaderboards/plots/contact_gn_<env>.json`` and prints one line per
+   task: ``<env> ratio=<r> gn=<success> adam=<success>``.
+
+    python -m leaderboards.bench_contact_gn --envs CubeTwoFinger-v1 --seconds 300
+    python -m leaderboards.bench_contact_gn --seconds 20 --solvers gn adam --eval 5  # quick look
+
+Runs go two at a time by default (``--parallel``), one per core, each on one thread.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_ENVS = ("CubeTwoFinger-v1", "CubeGrasp-v2")
+DEFAULT_SOLVERS = ("gn", "adam", "gd:0.1", "gd:0.01")
+
+
+def _spec(solver: str) -> tuple[str, dict]:
+    """``"gd:0.01"`` -> (label, config overrides)."""
+    name, _, lr = solver.partition(":")
+    if name not in ("gn", "adam", "gd"):
+        raise SystemExit(f"unknown solver {solver!r}: use gn, adam[:LR] or gd[:LR]")
+    overrides = {"solver": name, "threads": 1}
+    if lr:
+        overrides["learning_rate"] = float(lr)
+    return solver.replace(":", "-lr"), overrides
+
+
+def time_to_reach(curve: list[dict], level: float) -> float | None:
+    """Wall seconds of the first held-out evaluation at or below ``level`` (None: never)."""
+    for p in curve:
+        if p.get("test_loss") is not None and p["test_loss"] <= level:
+            return float(p["wall_seconds"])
+    return None
+
+
+def speed_ratio(gn: list[dict], adam: list[dict]) -> dict:
+    """The target's ratio: Adam's time to its best held-out loss over GN's time to that loss."""
+    tests = [p for p in adam if p.get("test_loss") is not None]
+    if not tests:
+        raise ValueError("the Adam curve has no held-out loss")
+    best = min(p["test_loss"] for p in tests)
+    t_adam = time_to_reach(adam, best)
+    t_gn = time_to_reach(gn, best)
+    gn_best = min((p["test_loss"] for p in gn if p.get("test_loss") is not None), default=None)
+    return {"adam_best": best, "adam_seconds": t_adam, "gn_seconds": t_gn, "gn_best": gn_best,
+            "ratio": (t_adam / t_gn) if t_gn else None}
+
+
+def _train(env_id: str, label: str, overrides: dict, seconds: float, out: Path,
+           evaluate: int, results: Path, extra: list[str]) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "dexenvs.cli", "train", "--trainer", "contact_gn",
+           "--env", f"dexenvs/{env_id}", "--budget-seconds", str(seconds), "--seed", "0",
+           "--out", str(out / label)]
+    if evaluate:
+        cmd += ["--eval", str(evaluate), "--results", str(results)]
+    cmd += [f"{k}={v}" for k, v in overrides.items()] + list(extra)
+    log = open(out / f"{label}.log", "w")  # noqa: SIM115  (closed by the caller via the Popen)
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, cwd=ROOT,
+                            env={**os.environ, "OMP_NUM_THREADS": "1"})
+    proc.log = log
+    return proc
+
+
+def _wait_all(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        rc = p.wait()
+        p.log.close()
+        if rc:
+            raise SystemExit(f"a training run failed (exit {rc}); see {p.log.name}")
+
+
+def _newest_result(results: Path, env_id: str, since: float, solver: str) -> dict | None:
+    folder = results / env_id / "contact_gn"
+    best = None
+    for path in folder.glob("*.json") if folder.is_dir() else []:
+        if path.stat().st_mtime < since:
+            continue
+        d = json.loads(path.read_text())
+        if (d.get("trainer_config") or {}).get("solver") == solver:
+            if best is None or path.stat().st_mtime > best[0]:
+                best = (path.stat().st_mtime, d, path)
+    if best is None:
+        return None
+    d = best[1]
+    return {"path": str(best[2].relative_to(ROOT) if best[2].is_relative_to(ROOT) else best[2]),
+            "success_at_end": d["success_at_end"], "success_once": d["success_once"],
+            "safe_deploy_rate": d["safe_deploy_rate"], "episodes": len(d["episodes"])}
+
+
+def plot(env_id: str, curves: dict[str, list[dict]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    for label, curve in curves.items():
+        pts = [(p["wall_seconds"] / 60, p["test_loss"]) for p in curve
+               if p.get("test_loss") is not None]
+        if pts:
+            ax.plot(*zip(*pts, strict=True), marker=".", label=label)
+    ax.set_yscale("log")
+    ax.set_xlabel("wall-clock minutes (one CPU thread)")
+    ax.set_ylabel("held-out loss (full consistency)")
+    ax.set_title(f"contact_gn on {env_id}")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def _write_json(path: Path, data: dict) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=float) + "\n")
+    os.replace(tmp, path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--envs", nargs="+", default=list(DEFAULT_ENVS))
+    ap.add_argument("--solvers", nargs="+", default=list(DEFAULT_SOLVERS))
+    ap.add_argument("--seconds", type=float, default=300.0, help="training budget per run")
+    ap.add_argument("--eval", type=int, default=100, help="harness episodes for gn and adam")
+    ap.add_argument("--agreement-seeds", type=int, default=10)
+    ap.add_argument("--parallel", type=int, default=2, help="runs at once (one per core)")
+    ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench_contact_gn")
+    ap.add_argument("--results", type=Path, default=ROOT / "leaderboards" / "results")
+    ap.add_argument("--plots", type=Path, default=ROOT / "leaderboards" / "plots")
+    ap.add_argument("overrides", nargs="*", help="extra key=value config for every run")
+    args = ap.parse_args(argv)
+    if "adam" not in [s.partition(":")[0] for s in args.solvers] or "gn" not in args.solvers:
+        raise SystemExit("--solvers must include gn and adam (the ratio compares them)")
+    args.plots.mkdir(parents=True, exist_ok=True)
+    lines = []
+    for env_id in args.envs:
+        out = args.out / env_id / time.strftime("%Y%m%dT%H%M%S")
+        out.mkdir(parents=True, exist_ok=True)
+        started = time.time()
+        specs = [(s, *_spec(s)) for s in args.solvers]
+        pending = list(specs)
+        while pending:
+            batch, pending = pending[:args.parallel], pending[args.parallel:]
+            _wait_all([_train(env_id, label, ov, args.seconds, out,
+                              args.eval if s in ("gn", "adam") else 0, args.results,
+                              args.overrides) for s, label, ov in batch])
+        from trainers.api import load_policy
+
+        curves = {label: load_policy(out / label / "policy").loss_curve
+                  for _, label, _ in specs}
+        ratio = speed_ratio(curves["gn"], curves["adam"])
+        plot(env_id, curves, args.plots / f"contact_gn_{env_id}.png")
+        rows = {s: _newest_result(args.results, env_id, started, s) for s in ("gn", "adam")}
+        summary = {"env_id": env_id, "seconds": args.seconds, "threads": 1,
+                   "solvers": args.solvers, "overrides": args.overrides, "ratio": ratio,
+                   "rows": rows, "curves": curves,
+                   "updates": {label: (c[-1]["updates"] if c else 0)
+                               for label, c in curves.items()}}
+        scored = {s: r for s, r in rows.items() if r}
+        if scored and args.agreement_seeds:
+            from dexenvs.harness import EVAL_SEEDS
+            from trainers.contact_gn.agreement import force_agreement
+
+            best = max(scored, key=lambda s: scored[s]["success_at_end"])
+            seeds = [EVAL_SEEDS[0] + i for i in range(args.agreement_seeds)]
+            summary["agreement"] = {"solver": best, **force_agreement(
+                str(out / best / "policy"), f"dexenvs/{env_id}", seeds)}
+        _write_json(args.plots / f"contact_gn_{env_id}.json", summary)
+        r = ratio["ratio"]
+        line = (f"{env_id} ratio={'never' if r is None else f'{r:.2f}'} "
+                f"adam_best={ratio['adam_best']:.4g} gn_best={ratio['gn_best']:.4g} "
+                + " ".join(f"{s}={rows[s]['success_at_end']:.2f}" for s in rows if rows[s]))
+        print(line, flush=True)
+        lines.append(line)
+    print("\n".join(lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,103 @@
+"""Agreement between the contact forces a trained contact-proposal policy proposes and the ones
+MuJoCo produces when that policy acts in the real env.
+
+Every env step the policy proposes one force on the object per contact pair (each contact link,
+then the table). After the step, MuJoCo's contacts between the object's geom and the geoms of
+each link (or the table) are summed into the force on the object (world frame,
+``mj_contactForce`` turned out of the contact frame). Per pair the report gives the mean
+proposed and simulated magnitudes, the mean magnitude of their difference, how often the two
+agree on *whether* there is contact (both above or both below ``threshold`` newtons), and the
+mean cosine between them on the steps where both are above it.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+
+def mujoco_pair_forces(model: mujoco.MjModel, data: mujoco.MjData, object_geom: int,
+                       partner_bodies: list[list[int]]) -> np.ndarray:
+    """(K, 3) world forces on ``object_geom`` from the geoms of each group of bodies."""
+    owner = {}
+    for k, bodies in enumerate(partner_bodies):
+        for b in bodies:
+            owner[b] = k
+    out = np.zeros((len(partner_bodies), 3))
+    f6 = np.zeros(6)
+    for i in range(data.ncon):
+        c = data.contact[i]
+        if c.geom1 == object_geom:
+            other, sign = c.geom2, -1.0  # the force acts on geom2 along +normal
+        elif c.geom2 == object_geom:
+            other, sign = c.geom1, 1.0
+        else:
+            continue
+        k = owner.get(int(model.geom_bodyid[other]))
+        if k is None:
+            continue
+        mujoco.mj_contactForce(model, data, i, f6)
+        out[k] += sign * (c.frame.reshape(3, 3).T @ f6[:3])
+    return out
+
+
+def force_agreement(policy, env_id: str, seeds, threshold: float = 0.05,
+                    max_steps: int | None = None) -> dict:
+    """Roll ``policy`` (a :class:`~trainers.contact_gn.trainer.ContactGNPolicy` or its folder)
+    out in ``env_id`` from ``seeds`` and compare its proposed forces with MuJoCo's, per pair.
+
+    Returns ``{"pairs": {name: stats}, "steps": n, "threshold": threshold}``; ``stats`` holds
+    ``proposed_mean``, ``mujoco_mean`` and ``difference_mean`` (N), ``contact_agreement``
+    (fraction of steps) and ``cosine`` (mean over steps where both exceed the threshold, or
+    None where there were none)."""
+    import gymnasium as gym
+
+    import dexenvs  # noqa: F401  (registers the ids)
+    from trainers.api import load_policy
+
+    if isinstance(policy, str) or hasattr(policy, "__fspath__"):
+        policy = load_policy(policy)
+    if not hasattr(policy, "last_forces"):
+        raise TypeError(f"force_agreement needs a contact_gn policy, got {type(policy).__name__}")
+    if not float(threshold) > 0:
+        raise ValueError(f"threshold must be > 0 newtons, got {threshold!r}")
+    kwargs = {**dict(policy.env_kwargs or {}), "action_mode": policy.action_mode}
+    if max_steps is not None:
+        kwargs["max_episode_steps"] = int(max_steps)
+    env = gym.make(env_id, **kwargs)
+    try:
+        u = env.unwrapped
+        m = u.model
+        policy.bind(u)
+        obj = int(m.geom("cube_geom").id)
+        groups = [[int(m.body(name).id)] for name in policy.links]
+        names = list(policy.links)
+        if policy.template.table_z is not None:
+            groups.append([int(m.geom("table_top").bodyid[0])])
+            names.append("table")
+        proposed, simulated = [], []
+        for seed in seeds:
+            obs, _ = env.reset(seed=int(seed))
+            policy.reset(int(seed))
+            done = False
+            while not done:
+                obs, _, term, trunc, _ = env.step(policy.act(obs))
+                done = term or trunc
+                proposed.append(policy.last_forces.copy())
+                simulated.append(mujoco_pair_forces(m, u.data, obj, groups))
+    finally:
+        env.close()
+    if not proposed:
+        raise ValueError("seeds is empty")
+    prop, sim = np.array(proposed), np.array(simulated)
+    pn, sn = np.linalg.norm(prop, axis=-1), np.linalg.norm(sim, axis=-1)
+    pairs = {}
+    for k, name in enumerate(names):
+        both = (pn[:, k] > threshold) & (sn[:, k] > threshold)
+        cos = (prop[both, k] * sim[both, k]).sum(-1) / (pn[both, k] * sn[both, k])
+        pairs[name] = {
+            "proposed_mean": float(pn[:, k].mean()), "mujoco_mean": float(sn[:, k].mean()),
+            "difference_mean": float(np.linalg.norm(prop[:, k] - sim[:, k], axis=-1).mean()),
+            "contact_agreement": float(np.mean((pn[:, k] > threshold) == (sn[:, k] > threshold))),
+            "cosine": float(cos.mean()) if both.any() else None}
+    return {"pairs": pairs, "steps": len(prop), "threshold": float(threshold)}
