@@ -10,13 +10,15 @@
    solvers and along the continuation schedule;
 3. plots held-out loss against wall-clock minutes for all solvers, as the paper's Fig. 5 does
    (``leaderboards/plots/contact_gn_<env>.png``);
-4. evaluates the GN and Adam policies with the harness on the frozen seeds (the leaderboard rows,
+4. evaluates the GN and Adam policies (and the ``penalty`` soft-contact baseline when listed)
+   with the harness on the frozen seeds (the leaderboard rows,
    written to ``--results``) and measures, for the better of the two, the agreement between its
    proposed contact forces and MuJoCo's;
 5. writes everything to ``leaderboards/plots/contact_gn_<env>.json`` and prints one line per
    task: ``<env> ratio=<r> gn=<success> adam=<success>``.
 
     python -m leaderboards.bench_contact_gn --envs CubeTwoFinger-v1 --seconds 300
+    python -m leaderboards.bench_contact_gn --envs CubeGrasp-v2 --solvers gn adam gd:0.01 penalty
     python -m leaderboards.bench_contact_gn --seconds 20 --solvers gn adam --eval 5  # quick look
 
 Runs go two at a time by default (``--parallel``), one per core, each on one thread.
@@ -34,14 +36,18 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_ENVS = ("CubeTwoFinger-v1", "CubeGrasp-v2")
-DEFAULT_SOLVERS = ("gn", "adam", "gd:0.1", "gd:0.01")
+DEFAULT_SOLVERS = ("gn", "adam", "gd:0.01", "gd:0.001")
+SCORED = ("gn", "adam", "penalty")  # evaluated in MuJoCo with the harness
 
 
 def _spec(solver: str) -> tuple[str, dict]:
-    """``"gd:0.01"`` -> (label, config overrides)."""
+    """``"gd:0.01"`` -> (label, config overrides); ``"penalty"`` is the soft-contact baseline
+    (``contact_model=penalty``) solved with Gauss-Newton."""
+    if solver == "penalty":
+        return "penalty", {"solver": "gn", "contact_model": "penalty", "threads": 1}
     name, _, lr = solver.partition(":")
     if name not in ("gn", "adam", "gd"):
-        raise SystemExit(f"unknown solver {solver!r}: use gn, adam[:LR] or gd[:LR]")
+        raise SystemExit(f"unknown solver {solver!r}: use gn, adam[:LR], gd[:LR] or penalty")
     overrides = {"solver": name, "threads": 1}
     if lr:
         overrides["learning_rate"] = float(lr)
@@ -85,21 +91,27 @@ def _train(env_id: str, label: str, overrides: dict, seconds: float, out: Path,
 
 
 def _wait_all(procs: list[subprocess.Popen]) -> None:
+    failed = []
     for p in procs:
         rc = p.wait()
         p.log.close()
         if rc:
-            raise SystemExit(f"a training run failed (exit {rc}); see {p.log.name}")
+            failed.append(f"exit {rc}, see {p.log.name}")
+    if failed:
+        raise SystemExit("training run failed: " + "; ".join(failed))
 
 
-def _newest_result(results: Path, env_id: str, since: float, solver: str) -> dict | None:
+def _newest_result(results: Path, env_id: str, since: float, label: str) -> dict | None:
     folder = results / env_id / "contact_gn"
+    solver, model = ("gn", "penalty") if label == "penalty" else (label, "proposed")
     best = None
     for path in folder.glob("*.json") if folder.is_dir() else []:
         if path.stat().st_mtime < since:
             continue
         d = json.loads(path.read_text())
-        if (d.get("trainer_config") or {}).get("solver") == solver:
+        config = d.get("trainer_config") or {}
+        if config.get("solver") == solver and config.get("contact_model",
+                                                          "proposed") == model:
             if best is None or path.stat().st_mtime > best[0]:
                 best = (path.stat().st_mtime, d, path)
     if best is None:
@@ -152,6 +164,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench_contact_gn")
     ap.add_argument("--results", type=Path, default=ROOT / "leaderboards" / "results")
     ap.add_argument("--plots", type=Path, default=ROOT / "leaderboards" / "plots")
+    ap.add_argument("--reuse", type=Path, default=None,
+                    help="a run folder of an earlier call (one env): solvers whose policy is "
+                         "already there are analysed again instead of retrained")
     ap.add_argument("overrides", nargs="*", help="extra key=value config for every run")
     args = ap.parse_args(argv)
     if "adam" not in [s.partition(":")[0] for s in args.solvers] or "gn" not in args.solvers:
@@ -159,15 +174,15 @@ def main(argv: list[str] | None = None) -> int:
     args.plots.mkdir(parents=True, exist_ok=True)
     lines = []
     for env_id in args.envs:
-        out = args.out / env_id / time.strftime("%Y%m%dT%H%M%S")
+        out = args.reuse or args.out / env_id / time.strftime("%Y%m%dT%H%M%S")
         out.mkdir(parents=True, exist_ok=True)
-        started = time.time()
+        started = 0.0 if args.reuse else time.time()
         specs = [(s, *_spec(s)) for s in args.solvers]
-        pending = list(specs)
+        pending = [sp for sp in specs if not (out / sp[1] / "policy").is_dir()]
         while pending:
             batch, pending = pending[:args.parallel], pending[args.parallel:]
             _wait_all([_train(env_id, label, ov, args.seconds, out,
-                              args.eval if s in ("gn", "adam") else 0, args.results,
+                              args.eval if s in SCORED else 0, args.results,
                               args.overrides) for s, label, ov in batch])
         from trainers.api import load_policy
 
@@ -175,13 +190,14 @@ def main(argv: list[str] | None = None) -> int:
                   for _, label, _ in specs}
         ratio = speed_ratio(curves["gn"], curves["adam"])
         plot(env_id, curves, args.plots / f"contact_gn_{env_id}.png")
-        rows = {s: _newest_result(args.results, env_id, started, s) for s in ("gn", "adam")}
+        rows = {s: _newest_result(args.results, env_id, started, s) for s in SCORED
+                if s in args.solvers}
         summary = {"env_id": env_id, "seconds": args.seconds, "threads": 1,
                    "solvers": args.solvers, "overrides": args.overrides, "ratio": ratio,
                    "rows": rows, "curves": curves,
                    "updates": {label: (c[-1]["updates"] if c else 0)
                                for label, c in curves.items()}}
-        scored = {s: r for s, r in rows.items() if r}
+        scored = {s: r for s, r in rows.items() if r and s != "penalty"}
         if scored and args.agreement_seeds:
             from dexenvs.harness import EVAL_SEEDS
             from trainers.contact_gn.agreement import force_agreement

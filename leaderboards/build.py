@@ -222,12 +222,15 @@ def action_mode(d: dict) -> str:
 
 def label(d: dict) -> str:
     """The run's name in tables and plots: the trainer (with its ``solver`` when its config
-    names one, e.g. ``contact_gn:adam``), with the env kwargs it was evaluated with (the
+    names one, e.g. ``contact_gn:adam``, and a non-default ``contact_model``, e.g.
+    ``contact_gn:gn:penalty``), with the env kwargs it was evaluated with (the
     action mode has its own column)."""
     name = d["trainer"]
-    solver = (d.get("trainer_config") or {}).get("solver")
-    if isinstance(solver, str) and solver:
-        name = f"{name}:{solver}"
+    config = d.get("trainer_config") or {}
+    for key in ("solver", "contact_model"):
+        value = config.get(key)
+        if isinstance(value, str) and value and value != "proposed":
+            name = f"{name}:{value}"
     extra = _kwargs_text(d.get("env_kwargs"))
     return f"{name} ({extra})" if extra else name
 

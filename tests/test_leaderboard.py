@@ -207,3 +207,12 @@ def test_only_the_newest_version_of_an_env_is_shown(tmp_path):
     assert summary["superseded"] == 1 and summary["envs"] == 1
     assert "## dexenvs/CubeGrasp-v1" in text and "CubeGrasp-v0" not in text
     assert "1 result file for older versions" in text
+
+
+def test_labels_name_the_solver_and_a_non_default_contact_model():
+    row = {"trainer": "contact_gn", "env_kwargs": {},
+           "trainer_config": {"solver": "gn", "contact_model": "proposed"}}
+    assert lb.label(row) == "contact_gn:gn"
+    row["trainer_config"]["contact_model"] = "penalty"
+    assert lb.label(row) == "contact_gn:gn:penalty"
+    assert lb.label({"trainer": "sb3_ppo", "trainer_config": {"n_steps": 8}}) == "sb3_ppo"

@@ -292,9 +292,20 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     rel = (P_next - P) - (Q_next - Q)
     out["slip"] = (w.slip * c) * (rel.unsqueeze(-1) * f.unsqueeze(-2)).flatten(1)
 
-    out["joint_limit"] = w.joint_limit * (torch.relu(nxt.q - template.q_high)
-                                          + torch.relu(template.q_low - nxt.q))
-    out["command"] = w.command * qdot
+    out.update(task_residuals(template, nxt, qdot, goal_pos, goal_quat, weights))
+    return out
+
+
+def task_residuals(template: TemplateModel, nxt: State, qdot: torch.Tensor,
+                   goal_pos: torch.Tensor | None, goal_quat: torch.Tensor | None,
+                   weights: Weights) -> dict[str, torch.Tensor]:
+    """The terms that are not physical consistency: joint limits and the command regulariser
+    at the step, and the task errors of the state it reaches (all a penalty-contact rollout
+    has)."""
+    w = weights
+    out = {"joint_limit": w.joint_limit * (torch.relu(nxt.q - template.q_high)
+                                           + torch.relu(template.q_low - nxt.q)),
+           "command": w.command * qdot}
     if goal_pos is not None:
         out["task_pos"] = w.task_pos * (nxt.pos - goal_pos)
     if goal_quat is not None:

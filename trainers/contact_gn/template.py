@@ -233,12 +233,12 @@ class TemplateModel:
 
     # ------------------------------------------------------------------ dynamics
     def step(self, state: State, qdot: torch.Tensor, points: torch.Tensor,
-             forces: torch.Tensor) -> State:
-        """One template step of length ``self.dt``.
+             forces: torch.Tensor, dt: float | None = None) -> State:
+        """One template step of length ``dt`` (default ``self.dt``).
 
         ``qdot`` (B, n): commanded joint velocities; ``points`` (B, K, 3): world points on the
         object where the forces act; ``forces`` (B, K, 3): world forces *on the object*."""
-        dt = self.dt
+        dt = self.dt if dt is None else float(dt)
         q = state.q + dt * qdot
         total = forces.sum(1) + self.mass * self.gravity
         torque = torch.linalg.cross(points - state.pos.unsqueeze(1), forces, dim=-1).sum(1)

@@ -3,16 +3,35 @@ for task goals and physical consistency together (the contact-proposal method).
 
 Per template step the network maps the state features (commanded joint positions, the object's
 position relative to the palm and its rotation in the 6-D continuous representation, its
-velocity, the goal rotation and the goal offset) to joint velocity commands and, for every
-contact pair (each contact link with the object, the object with the table), a point on the
-object (object frame), a point on the partner (link frame; for the table an offset from the
-object point, projected onto the table plane) and a force on the object (world frame), each
-output scaled by ``output_scale``. A batch of randomised rollouts from the env's own reset
-distribution (training seeds) runs on :class:`~trainers.contact_gn.template.TemplateModel`;
-their residuals (:mod:`trainers.contact_gn.residuals`) are stacked into one vector and
-minimised with matrix-free Levenberg-Marquardt (``solver="gn"``), Adam or gradient descent.
-The consistency weight ramps from ``consistency_start`` to 1 over the first
-``consistency_ramp`` of the budget (continuation). No MuJoCo call is made in the loop.
+velocity, the goal rotation, the goal offset, and the gap from each contact link's nearest
+point to the object) to joint velocity commands and, for every contact pair (each contact link
+with the object, the object with the table), a point on the object (object frame), a point on
+the partner (link frame; for the table an offset from the object point, projected onto the
+table plane) and a force on the object (world frame), each output scaled by ``output_scale``.
+
+Three choices of parametrisation make the optimisation start somewhere useful (all measured on
+CubeTwoFinger, see the closing notes of issue 8):
+
+* link pairs propose their points as offsets from the nearest points of link and object
+  (:func:`~trainers.contact_gn.residuals.surface_anchors`), not as absolute points: absolute
+  points start at the object's centre with zero force, a saddle of the bilinear gap-force and
+  torque terms;
+* forces are in units of the object's weight (:func:`force_unit`): a 36 g cube under newton
+  units made the initial force noise comparable to its weight and the first rollouts chaotic;
+* the table pair starts at the bottom face carrying the weight (:func:`resting_bias`).
+
+A batch of randomised rollouts from the env's own reset distribution (training seeds) runs on
+:class:`~trainers.contact_gn.template.TemplateModel`; their residuals
+(:mod:`trainers.contact_gn.residuals`) are stacked into one vector and minimised with
+matrix-free Levenberg-Marquardt (``solver="gn"``), Adam or gradient descent. The consistency
+weight ramps from ``consistency_start`` to 1 over the first ``consistency_ramp`` of the budget
+(continuation). Every ``test_every`` seconds the loss of held-out rollouts at full consistency
+is logged (the curve ``leaderboards/bench_contact_gn.py`` compares solvers on). No MuJoCo call
+is made in the loop.
+
+``contact_model="penalty"`` is the paper's differentiable-physics baseline instead: the network
+outputs joint velocities only and the object moves under soft penalty contacts
+(:mod:`trainers.contact_gn.penalty`); the residual is the task, joint-limit and command terms.
 
 Deployment (:class:`ContactGNPolicy`, acting in ``joint_pos``): each env step the policy reads
 the true state from the env (``bind``), integrates the commanded velocities into joint
@@ -49,6 +68,10 @@ def _task_name(env_id: str) -> str:
 class ContactGNConfig:
     solver: str = "gn"
     """Optimiser: gn (matrix-free Levenberg-Marquardt + CG), adam or gd."""
+    contact_model: str = "proposed"
+    """proposed (the method: the network proposes contacts, residuals enforce consistency) or
+    penalty (the paper's differentiable-physics baseline: soft penalty contacts, no
+    proposals; see trainers.contact_gn.penalty)."""
     learning_rate: float = 1e-3
     """Step size of adam / gd."""
     damping: float = 0.1
@@ -87,6 +110,9 @@ class ContactGNConfig:
     def __post_init__(self) -> None:
         if self.solver not in ("gn", "adam", "gd"):
             raise ValueError(f"solver must be gn, adam or gd, got {self.solver!r}")
+        if self.contact_model not in ("proposed", "penalty"):
+            raise ValueError(f"contact_model must be proposed or penalty, got "
+                             f"{self.contact_model!r}")
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"dtype must be float64 or float32, got {self.dtype!r}")
         for name in ("batch", "horizon", "pool", "threads", "cg_iterations", "test_rollouts"):
@@ -191,6 +217,11 @@ def make_network(n_in: int, n_out: int, hidden, dtype):
     return net
 
 
+def n_outputs(template, contact_model: str) -> int:
+    """Joint velocities, plus 9 numbers per contact pair when the network proposes contacts."""
+    return template.n_joints + (9 * template.n_pairs if contact_model == "proposed" else 0)
+
+
 def force_unit(template) -> float:
     """Newtons per scaled force output: ten object weights, so a raw network output of 1 at
     the default ``output_scale`` 0.1 is one weight (a 36 g cube weighs 0.36 N; a fixed
@@ -248,8 +279,13 @@ class ContactGNPolicy(BasePolicy):
     """Deploys a trained contact-proposal network in the env (``joint_pos`` actions)."""
 
     def __init__(self, *, weights: dict[str, np.ndarray], links, hidden, output_scale: float,
-                 velocity_scale: float, stiffness: float, loss_curve=None, **info) -> None:
+                 velocity_scale: float, stiffness: float, loss_curve=None,
+                 contact_model: str = "proposed", **info) -> None:
         super().__init__(**info)
+        if contact_model not in ("proposed", "penalty"):
+            raise CheckpointError(f"contact_model must be proposed or penalty, got "
+                                  f"{contact_model!r}")
+        self.contact_model = contact_model
         self.weights = {k: np.asarray(v) for k, v in weights.items()}
         self.links = tuple(links)
         self.hidden = tuple(int(h) for h in hidden)
@@ -259,6 +295,7 @@ class ContactGNPolicy(BasePolicy):
         self._env = None                           # result's learning_curve
         self._targets = None
         self.last_forces = np.zeros((0, 3))  # the forces proposed at the last act() (K, 3)
+        self._jac = None
 
     def bind(self, env) -> None:
         import torch
@@ -266,7 +303,7 @@ class ContactGNPolicy(BasePolicy):
         self._env = env
         self.template = template_for(env, self.links, "float64")
         n_in = n_features(self.template)
-        n_out = self.template.n_joints + 9 * self.template.n_pairs
+        n_out = n_outputs(self.template, self.contact_model)
         net = make_network(n_in, n_out, self.hidden, torch.float64)
         state = net.state_dict()
         if set(state) != set(self.weights) or any(
@@ -276,6 +313,7 @@ class ContactGNPolicy(BasePolicy):
         net.load_state_dict({k: torch.as_tensor(v) for k, v in self.weights.items()})
         self.net = net.eval()
         self._targets = None
+        self._jac = None
 
     def reset(self, seed: int | None = None) -> None:
         self._targets = None
@@ -296,8 +334,15 @@ class ContactGNPolicy(BasePolicy):
         gq = None if goal_quat is None else torch.as_tensor(goal_quat[None])
         with torch.no_grad():
             x, anchors = encode(t, state, gp, gq)
-            qdot, contacts = decode(t, self.net(x), state, self.output_scale,
-                                    self.velocity_scale, anchors)
+            out = self.net(x)
+            if self.contact_model == "penalty":  # joint velocities only; MuJoCo does contact
+                qdot = self.velocity_scale * out[:, :t.n_joints]
+                self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low,
+                                        t.act_high)
+                return (2.0 * (self._targets - t.act_low) / (t.act_high - t.act_low)
+                        - 1.0).astype(np.float32)
+            qdot, contacts = decode(t, out, state, self.output_scale, self.velocity_scale,
+                                    anchors)
         self.last_forces = contacts.forces[0].numpy().copy()
         self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low, t.act_high)
         offset = self._force_offsets(state, contacts)
@@ -306,20 +351,30 @@ class ContactGNPolicy(BasePolicy):
 
     def _force_offsets(self, state, contacts) -> np.ndarray:
         """Joint offsets pushing each link by ``f / stiffness`` (its reaction on the link is
-        ``-f``, so the link moves along ``f`` into the object)."""
-        import torch
+        ``-f``, so the link moves along ``f`` into the object), through MuJoCo's Jacobian of
+        the link's origin at the current state (coupled joints folded into their drivers)."""
+        import mujoco
 
-        t = self.template
-        n_links = len(t.link_names)
-        q = state.q.clone().requires_grad_(True)
-        pos, _ = t.link_poses(q)
+        env, t = self._env, self.template
+        m, d = env.model, env.data
+        if self._jac is None:
+            jnt = {int(m.jnt_qposadr[j]): j for j in range(m.njnt)}
+            dofs = [int(m.jnt_dofadr[jnt[int(a)]]) for a in t.qpos_index]
+            coupled = [(int(m.jnt_dofadr[jnt[int(a)]]), int(drv), float(r))
+                       for a, drv, r in zip(t.coupled_index, t.coupled_driver,
+                                            t.coupled_ratio, strict=True)]
+            bodies = [int(m.body(b).id) for b in t.link_names]
+            self._jac = (dofs, coupled, bodies, np.zeros((3, m.nv)))
+        dofs, coupled, bodies, jacp = self._jac
         offset = np.zeros(t.n_joints)
-        for i in range(n_links):
+        for i, body in enumerate(bodies):
             dx = contacts.forces[0, i].numpy() / self.stiffness
             if not np.any(dx):
                 continue
-            jac = np.stack([torch.autograd.grad(pos[0, i, a], q, retain_graph=True)[0][0].numpy()
-                            for a in range(3)])
+            mujoco.mj_jac(m, d, jacp, None, d.xpos[body], body)
+            jac = jacp[:, dofs].copy()
+            for follower, driver, ratio in coupled:
+                jac[:, driver] += ratio * jacp[:, follower]
             # damped least squares: dq = J^T (J J^T + eps I)^-1 dx
             offset += jac.T @ np.linalg.solve(jac @ jac.T + 1e-4 * np.eye(3), dx)
         return offset
@@ -330,7 +385,8 @@ class ContactGNPolicy(BasePolicy):
     def _extra(self) -> dict:
         return {"links": list(self.links), "hidden": list(self.hidden),
                 "output_scale": self.output_scale, "velocity_scale": self.velocity_scale,
-                "stiffness": self.stiffness, "loss_curve": self.loss_curve}
+                "stiffness": self.stiffness, "loss_curve": self.loss_curve,
+                "contact_model": self.contact_model}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -344,7 +400,8 @@ class ContactGNPolicy(BasePolicy):
             raise CheckpointError("contact_gn manifest: extra needs links, hidden, "
                                   "output_scale, velocity_scale and stiffness") from None
         weights = {k[len("net/"):]: v for k, v in arrays.items() if k.startswith("net/")}
-        return cls(weights=weights, loss_curve=extra.get("loss_curve"), **kw,
+        return cls(weights=weights, loss_curve=extra.get("loss_curve"),
+                   contact_model=str(extra.get("contact_model", "proposed")), **kw,
                    **cls._common(manifest))
 
 
@@ -387,9 +444,10 @@ class ContactGNTrainer(Trainer):
         finally:
             env.close()
         t = self.template
-        self.net = make_network(n_features(t), t.n_joints + 9 * t.n_pairs, cfg.hidden,
+        self.net = make_network(n_features(t), n_outputs(t, cfg.contact_model), cfg.hidden,
                                 self._dtype)
-        resting_bias(self.net, t, cfg.output_scale)
+        if cfg.contact_model == "proposed":
+            resting_bias(self.net, t, cfg.output_scale)
         self.params = list(self.net.parameters())
         w = Weights()
         self.weights = dataclasses.replace(w, task_pos=w.task_pos * cfg.task_scale,
@@ -405,6 +463,7 @@ class ContactGNTrainer(Trainer):
         self._curve: list[dict] = []
         self._updates = 0
         self._last_test = -math.inf
+        self._diverged: int | None = None
 
     def _draw_states(self, env, n: int) -> dict:
         """``n`` reset states (qpos, qvel, goal) of the env from fresh training seeds."""
@@ -420,15 +479,16 @@ class ContactGNTrainer(Trainer):
         return {"qpos": np.array(qpos), "qvel": np.array(qvel), "gpos": np.array(gpos),
                 "gquat": None if gquat[0] is None else np.array(gquat)}
 
-    def test_loss(self) -> float:
+    def test_loss(self) -> float | None:
         """Loss of the held-out rollouts at full consistency (comparable across solvers and
-        along the continuation schedule)."""
+        along the continuation schedule); None if those rollouts blow up."""
         import torch
 
         with torch.no_grad():
             r = self.residual_fn(np.arange(self.config.test_rollouts), 1.0,
                                  pool=self._test_pool)()
-        return 0.5 * float((r * r).sum())
+        loss = 0.5 * float((r * r).sum())
+        return loss if math.isfinite(loss) else None
 
     def consistency(self) -> float:
         cfg = self.config
@@ -443,7 +503,8 @@ class ContactGNTrainer(Trainer):
         training pool (or of ``pool``)."""
         import torch
 
-        from trainers.contact_gn.residuals import stack, step_residuals
+        from trainers.contact_gn.penalty import PENALTY, penalty_step
+        from trainers.contact_gn.residuals import stack, step_residuals, task_residuals
         from trainers.contact_gn.template import quat_to_mat
 
         t, cfg = self.template, self.config
@@ -454,13 +515,25 @@ class ContactGNTrainer(Trainer):
                                                                    dtype=t.dtype)
 
         n_links = len(t.link_names)
+        penalty = cfg.contact_model == "penalty"
 
         def residual():
             state, terms = start, []
             poses = t.body_poses(state.q)  # forward kinematics once per state
             for _ in range(cfg.horizon):
                 x, anchors = encode(t, state, gpos, gquat, poses)
-                qdot, contacts = decode(t, self.net(x), state, cfg.output_scale,
+                out = self.net(x)
+                if penalty:
+                    qdot = cfg.velocity_scale * out
+                    poses_next = t.body_poses(state.q + t.dt * qdot)
+                    nxt = penalty_step(t, state, qdot, (poses[0][:, :n_links],
+                                                        poses[1][:, :n_links]),
+                                       (poses_next[0][:, :n_links], poses_next[1][:, :n_links]),
+                                       PENALTY)
+                    terms.append(task_residuals(t, nxt, qdot, gpos, gquat, self.weights))
+                    state, poses = nxt, poses_next
+                    continue
+                qdot, contacts = decode(t, out, state, cfg.output_scale,
                                         cfg.velocity_scale, anchors)
                 world = state.pos.unsqueeze(1) + torch.einsum(
                     "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
@@ -475,7 +548,11 @@ class ContactGNTrainer(Trainer):
 
         return residual
 
+    def _done(self) -> bool:
+        return self._diverged is not None
+
     def _update(self) -> int:
+        import torch
 
         cfg = self.config
         idx = self.rng.integers(len(self._pool["qpos"]), size=cfg.batch)
@@ -489,6 +566,7 @@ class ContactGNTrainer(Trainer):
                      "cg_iterations": info.cg_iterations}
             self.metrics = {"loss": loss, "damping": info.damping}
         else:
+            saved = [p.detach().clone() for p in self.params]
             self.opt.zero_grad()
             r = residual()
             lossv = 0.5 * (r * r).sum()
@@ -496,6 +574,20 @@ class ContactGNTrainer(Trainer):
             self.opt.step()
             loss = float(lossv.detach())
             self.metrics = {"loss": loss}
+            if not math.isfinite(loss) or not all(
+                    bool(p.isfinite().all()) for p in self.params):
+                # diverged (e.g. gd with too large a step): keep the last finite parameters
+                # and end the run; the curve records where
+                with torch.no_grad():
+                    for p, q in zip(self.params, saved, strict=True):
+                        p.copy_(q)
+                self._diverged = self._updates + 1
+                self.metrics = {"loss": float("nan"), "diverged_at": self._diverged}
+                self._updates += 1
+                self._curve.append({"env_steps": 0, "updates": self._updates,
+                                    "wall_seconds": round(time.perf_counter() - self._t0, 3),
+                                    "loss": None, "consistency": c, "diverged": True})
+                return 0
         self._updates += 1
         now = time.perf_counter() - self._t0
         if now - self._last_test >= cfg.test_every:
@@ -513,12 +605,14 @@ class ContactGNTrainer(Trainer):
         cfg = self.config
         if self._curve and "test_loss" not in self._curve[-1]:
             self._curve[-1]["test_loss"] = self.test_loss()
-        keep = ("env_steps", "updates", "wall_seconds", "loss", "test_loss", "consistency")
+        keep = ("env_steps", "updates", "wall_seconds", "loss", "test_loss", "consistency",
+                "diverged")
         every = max(1, len(self._curve) // 200)
         curve = [{k: v for k, v in p.items() if k in keep}
                  for i, p in enumerate(self._curve)
                  if i % every == 0 or "test_loss" in p or i == len(self._curve) - 1]
         return ContactGNPolicy(weights=weights, links=self.links, hidden=cfg.hidden,
+                               contact_model=cfg.contact_model,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())

@@ -1,0 +1,146 @@
+"""The contact parts of ``contact_gn`` around the residuals: the nearest-point anchors the
+proposals are offsets from, the soft penalty-contact baseline, and the agreement measure between
+proposed and MuJoCo contact forces."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import mujoco
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import dexenvs  # noqa: E402,F401
+from trainers.contact_gn.penalty import PenaltyContact, penalty_forces, penalty_step  # noqa: E402
+from trainers.contact_gn.residuals import _link_point_distance, surface_anchors  # noqa: E402
+from trainers.contact_gn.template import State, box_sdf  # noqa: E402
+from trainers.contact_gn.trainer import LINKS, template_for  # noqa: E402
+
+ENV = "dexenvs/CubeTwoFinger-v1"
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def scene():
+    env = gym.make(ENV)
+    env.reset(seed=3)
+    u = env.unwrapped
+    t = template_for(u, LINKS["CubeTwoFinger"], "float64")
+    state = t.initial_state(u.data.qpos[None], u.data.qvel[None])
+    yield env, t, state
+    env.close()
+
+
+def test_anchors_lie_on_the_link_and_on_the_box(scene):
+    _, t, state = scene
+    pos, mat = t.link_poses(state.q)
+    obj_pt, link_pt = surface_anchors(t, state, pos, mat)
+    # the link point is on its link's surface, the object point on or in the box
+    assert torch.allclose(_link_point_distance(t, link_pt), torch.zeros(1, 2, dtype=F64),
+                          atol=1e-9)
+    assert float(box_sdf(obj_pt, t.object_half).max()) <= 1e-8  # (the sdf smooths by 1e-9)
+    # and the object point is the box point nearest to the link point: the gap equals the
+    # link point's distance to the box
+    from trainers.contact_gn.template import quat_to_mat, rotate
+
+    rot = quat_to_mat(state.quat)
+    link_world = pos + rotate(mat, link_pt)
+    in_obj = rotate(rot.transpose(-1, -2).unsqueeze(1), link_world - state.pos.unsqueeze(1))
+    gap = (state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), obj_pt) - link_world).norm(dim=-1)
+    assert torch.allclose(gap, box_sdf(in_obj, t.object_half), atol=1e-9)
+    assert float(gap.min()) > 0.005  # the fingers start open around the cube
+
+
+def test_a_resting_cube_away_from_the_fingers_stays_put_under_penalty_contacts(scene):
+    _, t, state = scene
+    pos, mat = t.link_poses(state.q)
+    qdot = torch.zeros(1, t.n_joints, dtype=F64)
+    import dataclasses
+
+    state = dataclasses.replace(state, pos=state.pos + torch.tensor([[0.1, 0.0, 0.0]],
+                                                                    dtype=F64))
+    s = state
+    for _ in range(25):  # one second
+        s = penalty_step(t, s, qdot, (pos, mat), (pos, mat), PenaltyContact())
+    assert float((s.pos - state.pos).norm()) < 3e-3
+    assert float(s.vel.norm()) < 0.02
+
+
+def test_a_penetrating_link_pushes_the_cube_away_and_a_far_one_barely(scene):
+    _, t, state = scene
+    pos, mat = t.link_poses(state.q)
+    vel = torch.zeros_like(pos)
+    # the cube centred 1 mm inside the first fingertip's nearest point: strong outward push
+    _, link_pt = surface_anchors(t, state, pos, mat)
+    from trainers.contact_gn.template import rotate
+
+    tip = pos[:, 0] + rotate(mat[:, 0], link_pt[:, 0])
+    away = state.pos - tip
+    away = away / away.norm()
+    h = float(t.object_half[0])
+    inside = State(q=state.q, pos=tip + away * (h - 1e-3), quat=torch.tensor(
+        [[1.0, 0, 0, 0]], dtype=F64), vel=state.vel * 0, omega=state.omega * 0)
+    _, f_in = penalty_forces(t, inside, pos, mat, vel, PenaltyContact())
+    assert float((f_in[0, 0] * away[0]).sum()) > 0.3  # newtons, along the push direction
+    far = State(q=state.q, pos=tip + away * (h + 0.02), quat=inside.quat, vel=inside.vel,
+                omega=inside.omega)
+    _, f_far = penalty_forces(t, far, pos, mat, vel, PenaltyContact())
+    assert float(f_far[0, 0].norm()) < 1e-3 * float(f_in[0, 0].norm())
+
+
+def test_bad_penalty_parameters_are_refused():
+    with pytest.raises(ValueError, match="softness"):
+        PenaltyContact(softness=0.0)
+    with pytest.raises(ValueError, match="substeps"):
+        PenaltyContact(substeps=0)
+
+
+def test_mujoco_pair_forces_carry_the_resting_cube(scene):
+    from trainers.contact_gn.agreement import mujoco_pair_forces
+
+    env, _, _ = scene
+    u = env.unwrapped
+    m, d = u.model, u.data
+    for _ in range(10):
+        mujoco.mj_step(m, d)
+    table = [int(m.geom("table_top").bodyid[0])]
+    fingers = [[int(m.body(b).id)] for b in LINKS["CubeTwoFinger"]]
+    f = mujoco_pair_forces(m, d, int(m.geom("cube_geom").id), fingers + [table])
+    weight = float(m.body("cube").mass[0]) * 9.81
+    assert f[-1, 2] == pytest.approx(weight, rel=0.05)  # the table pushes up with the weight
+    assert np.allclose(f[:2], 0.0)  # the open fingers do not touch
+
+
+def test_force_agreement_reports_every_pair(tmp_path):
+    import trainers
+    from trainers.contact_gn.agreement import force_agreement
+
+    trainer = trainers.make("contact_gn", solver="adam", pool=8, batch=4, horizon=4,
+                            hidden=(16,), test_rollouts=4)
+    policy = trainer.fit(ENV, trainers.Budget(seconds=3), seed=0, progress=False)
+    report = force_agreement(policy.save(tmp_path / "p"), ENV, seeds=[0], max_steps=8)
+    assert report["steps"] == 8
+    assert set(report["pairs"]) == {"rh_ffdistal", "rh_thdistal", "table"}
+    table = report["pairs"]["table"]
+    weight = 0.036288 * 9.81
+    assert table["mujoco_mean"] == pytest.approx(weight, rel=0.2)
+    assert 0.0 <= table["contact_agreement"] <= 1.0
+    with pytest.raises(ValueError, match="threshold"):
+        force_agreement(policy, ENV, seeds=[0], threshold=0.0)
+
+
+def test_the_penalty_baseline_trains_and_deploys(tmp_path):
+    import trainers
+    from dexenvs.harness import evaluate
+
+    trainer = trainers.make("contact_gn", contact_model="penalty", solver="adam", pool=8,
+                            batch=4, horizon=4, hidden=(16,), test_rollouts=4)
+    policy = trainer.fit(ENV, trainers.Budget(seconds=4), seed=0, progress=False)
+    assert trainer._updates >= 1
+    loaded = trainers.load_policy(policy.save(tmp_path / "p"))
+    assert loaded.contact_model == "penalty"
+    result = evaluate(loaded, ENV, episodes=1, max_steps=5)
+    assert len(result.episodes) == 1
+    with pytest.raises(ValueError, match="contact_model"):
+        trainers.make("contact_gn", contact_model="soft")
