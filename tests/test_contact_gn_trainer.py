@@ -87,3 +87,35 @@ def test_weights_of_another_shape_are_refused(trained, tmp_path):
             loaded.bind(env.unwrapped)
     finally:
         env.close()
+
+
+def test_in_hand_tasks_have_no_table_partner_and_the_palm_carries_the_cube():
+    import gymnasium as gym
+
+    import dexenvs  # noqa: F401  (registers the ids)
+    from trainers.contact_gn.trainer import (
+        LINKS,
+        make_network,
+        n_outputs,
+        resting_bias,
+        template_for,
+    )
+
+    env = gym.make("dexenvs/CubeFlipZ-v1")
+    try:
+        env.reset(seed=0)
+        t = template_for(env.unwrapped, LINKS["CubeGrasp"], "float64")
+    finally:
+        env.close()
+    assert t.table_z is None and t.n_pairs == len(LINKS["CubeGrasp"])
+    net = make_network(4, n_outputs(t, "proposed"), (8,), torch.float64)
+    resting_bias(net, t, 0.1)
+    palm_force = net[-1].bias[t.n_joints + 9 * (t.n_pairs - 1) + 8]
+    weight = t.mass * 9.81
+    assert float(palm_force) * 0.1 * 10 * weight == pytest.approx(weight, rel=1e-3)
+
+
+def test_a_hinged_object_is_refused_with_the_supported_tasks():
+    with pytest.raises(ValueError, match="free cube.*WheelTurn"):
+        trainers.make("contact_gn").fit("dexenvs/WheelTurn-v1", trainers.Budget(seconds=5),
+                                        progress=False)

@@ -127,6 +127,7 @@ class ContactGNConfig:
 # ------------------------------------------------------------------------ env -> template
 def template_for(env, links, dtype):
     """The template model of an env (unwrapped DexEnv) with the given contact links."""
+    import mujoco
     import torch
 
     from dexenvs.control.robot import build_robot_model
@@ -134,6 +135,10 @@ def template_for(env, links, dtype):
     from trainers.contact_gn.template import TemplateModel
 
     m = env.model
+    if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "cube") < 0:
+        raise ValueError(f"contact_gn models a free cube (CubeTwoFinger, CubeGrasp, CubeReorient, "
+                         f"CubeFlipX/Y/Z); {env.spec.id if env.spec else env!r} has no 'cube' "
+                         "body (a hinged object such as WheelTurn's wheel is not modelled)")
     act_joint = [m.joint(int(j)).name for j in m.actuator_trnid[env.active_actuators, 0]]
     robot = build_robot_model(env)
     couplings = []
@@ -142,9 +147,13 @@ def template_for(env, links, dtype):
         if driver in act_joint and follower not in act_joint:
             couplings.append((follower, driver, float(-coefs[1] / coefs[0])))
     palm = m.body(m.site_bodyid[env.palm_site]).name
-    # the table plane 1 mm below the top: MuJoCo's soft contact lets a resting cube sink about
-    # 0.7 mm, which would otherwise count as overlap in every reset state
-    t = TemplateModel(m, act_joint, list(links), "cube", TABLE_TOP - 1e-3,
+    # The table is a partner when the cube rests on it at reset (not for the in-hand tasks).
+    # Its plane sits 1 mm below the top: MuJoCo's soft contact lets a resting cube sink about
+    # 0.7 mm, which would otherwise count as overlap in every reset state.
+    cube = m.body("cube").id
+    bottom = float(env.data.xpos[cube, 2]) - float(m.geom_size[m.body_geomadr[cube], 2])
+    table_z = TABLE_TOP - 1e-3 if abs(bottom - TABLE_TOP) < 5e-3 else None
+    t = TemplateModel(m, act_joint, list(links), "cube", table_z,
                       qpos0=env.data.qpos.copy(),
                       dtype=torch.float64 if dtype == "float64" else torch.float32,
                       couplings=couplings, extra_bodies=[palm])
@@ -231,20 +240,25 @@ def force_unit(template) -> float:
 
 
 def resting_bias(net, template, output_scale: float) -> None:
-    """Start the network at static equilibrium: the table pair proposes the bottom face's
-    centre and a force carrying the object's weight, so the first rollouts do not drop the
-    object through the table (a fall of metres over a rollout dwarfs every other residual and
-    the optimiser spends its first steps undoing it). Link pairs start at zero force."""
+    """Start the network at static equilibrium: the object's support (the table pair, or the
+    palm pair for an in-hand task) proposes a force carrying the object's weight, the table
+    pair at the bottom face's centre, so the first rollouts do not drop the object (a fall of
+    metres over a rollout dwarfs every other residual and the optimiser spends its first steps
+    undoing it). The other pairs start at zero force."""
     import torch
 
-    if template.table_z is None:
-        return
     n, k = template.n_joints, len(template.link_names)
-    base = n + 9 * k  # the table pair's 9 outputs: object point, partner offset, force
+    if template.table_z is not None:
+        base = n + 9 * k  # the table pair's 9 outputs: object point, partner offset, force
+    elif template.link_names[-1].endswith("palm"):
+        base = n + 9 * (k - 1)
+    else:
+        return
     weight = -template.mass * float(template.gravity[2])
     with torch.no_grad():
         bias = net[-1].bias
-        bias[base + 2] = -float(template.object_half[2]) / output_scale
+        if template.table_z is not None:
+            bias[base + 2] = -float(template.object_half[2]) / output_scale
         bias[base + 8] = weight / (output_scale * force_unit(template))
 
 
@@ -479,15 +493,22 @@ class ContactGNTrainer(Trainer):
         return {"qpos": np.array(qpos), "qvel": np.array(qvel), "gpos": np.array(gpos),
                 "gquat": None if gquat[0] is None else np.array(gquat)}
 
-    def test_loss(self) -> float | None:
+    def test_loss(self, terms: dict | None = None) -> float | None:
         """Loss of the held-out rollouts at full consistency (comparable across solvers and
-        along the continuation schedule); None if those rollouts blow up."""
+        along the continuation schedule); None if those rollouts blow up. ``terms`` (a dict)
+        receives the loss of each residual term, normalised the same way."""
         import torch
 
+        from trainers.contact_gn.residuals import term_losses
+
+        steps: list = []
         with torch.no_grad():
             r = self.residual_fn(np.arange(self.config.test_rollouts), 1.0,
-                                 pool=self._test_pool)()
+                                 pool=self._test_pool, terms_out=steps)()
         loss = 0.5 * float((r * r).sum())
+        if terms is not None:
+            scale = self.config.test_rollouts * self.config.horizon
+            terms.update({k: v / scale for k, v in term_losses(steps).items()})
         return loss if math.isfinite(loss) else None
 
     def consistency(self) -> float:
@@ -498,9 +519,11 @@ class ContactGNTrainer(Trainer):
         # geometric ramp from consistency_start to 1
         return float(cfg.consistency_start ** (1.0 - frac / cfg.consistency_ramp))
 
-    def residual_fn(self, idx: np.ndarray, consistency: float, pool: dict | None = None):
+    def residual_fn(self, idx: np.ndarray, consistency: float, pool: dict | None = None,
+                    terms_out: list | None = None):
         """A closure computing the stacked residual of the rollouts starting at ``idx`` of the
-        training pool (or of ``pool``)."""
+        training pool (or of ``pool``); ``terms_out`` (a list) receives the per-step term
+        dicts of each call."""
         import torch
 
         from trainers.contact_gn.penalty import PENALTY, penalty_step
@@ -544,6 +567,8 @@ class ContactGNTrainer(Trainer):
                     poses=(poses[0][:, :n_links], poses[1][:, :n_links]),
                     poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links])))
                 state, poses = nxt, poses_next
+            if terms_out is not None:
+                terms_out[:] = terms
             return stack(terms) / math.sqrt(len(idx) * cfg.horizon)
 
         return residual
@@ -591,7 +616,10 @@ class ContactGNTrainer(Trainer):
         self._updates += 1
         now = time.perf_counter() - self._t0
         if now - self._last_test >= cfg.test_every:
-            extra["test_loss"] = self.test_loss()
+            terms: dict = {}
+            extra["test_loss"] = self.test_loss(terms)
+            if extra["test_loss"] is not None:
+                extra["test_terms"] = {k: round(v, 6) for k, v in terms.items()}
             self._last_test = now
             self.metrics["test_loss"] = extra["test_loss"]
         self._curve.append({"env_steps": 0, "updates": self._updates,
@@ -605,8 +633,8 @@ class ContactGNTrainer(Trainer):
         cfg = self.config
         if self._curve and "test_loss" not in self._curve[-1]:
             self._curve[-1]["test_loss"] = self.test_loss()
-        keep = ("env_steps", "updates", "wall_seconds", "loss", "test_loss", "consistency",
-                "diverged")
+        keep = ("env_steps", "updates", "wall_seconds", "loss", "test_loss", "test_terms",
+                "consistency", "diverged")
         every = max(1, len(self._curve) // 200)
         curve = [{k: v for k, v in p.items() if k in keep}
                  for i, p in enumerate(self._curve)
