@@ -132,8 +132,11 @@ def plot(env_id: str, curves: dict[str, list[dict]], path: Path) -> None:
     for label, curve in curves.items():
         pts = [(p["wall_seconds"] / 60, p["test_loss"]) for p in curve
                if p.get("test_loss") is not None]
+        text = "penalty baseline (its task terms only)" if label == "penalty" else label
+        if any(p.get("diverged") for p in curve):
+            text += " (diverged)"
         if pts:
-            ax.plot(*zip(*pts, strict=True), marker=".", label=label)
+            ax.plot(*zip(*pts, strict=True), marker=".", label=text)
     ax.set_yscale("log")
     ax.set_xlabel("wall-clock minutes (one CPU thread)")
     ax.set_ylabel("held-out loss (full consistency)")

@@ -339,6 +339,12 @@ def render_readme(groups: dict[str, list[dict]], plots: dict[str, dict[str, str]
             lines += [f"![success at end on {env_id}]({env_plots['success']})", ""]
         if "learning_curve" in env_plots:
             lines += [f"![learning curves on {env_id}]({env_plots['learning_curve']})", ""]
+        if "contact_gn" in env_plots:
+            lines += [f"contact_gn's held-out loss against wall-clock minutes per solver "
+                      f"(`python -m leaderboards.bench_contact_gn`, which also writes "
+                      f"`{env_plots['contact_gn'][:-4]}.json` with the speed ratio and the "
+                      "force agreement):", "",
+                      f"![contact_gn loss curves on {env_id}]({env_plots['contact_gn']})", ""]
     return "\n".join(lines)
 
 
@@ -472,6 +478,8 @@ def build(results_dir: str | Path = "leaderboards/results",
             written.append(plot_learning_curves(env_id, curves,
                                                 plot_dir / f"{name}_learning_curve.png"))
             entry["learning_curve"] = f"plots/{name}_learning_curve.png"
+        if (plot_dir / f"contact_gn_{name}.png").is_file():  # from bench_contact_gn
+            entry["contact_gn"] = f"plots/contact_gn_{name}.png"
     overview = None
     if groups:
         written.append(plot_overview(groups, plot_dir / "success_overview.png"))

@@ -119,3 +119,22 @@ def test_a_hinged_object_is_refused_with_the_supported_tasks():
     with pytest.raises(ValueError, match="free cube.*WheelTurn"):
         trainers.make("contact_gn").fit("dexenvs/WheelTurn-v1", trainers.Budget(seconds=5),
                                         progress=False)
+
+
+def test_rollouts_continue_from_where_earlier_ones_ended():
+    trainer = trainers.make("contact_gn", solver="adam", pool=16, batch=8, horizon=5,
+                            hidden=(16,), test_rollouts=4, continue_fraction=0.5)
+    trainer.fit(ENV, trainers.Budget(seconds=6), seed=0, progress=False)
+    buf = trainer._continued
+    assert buf is not None and 0 < len(buf["age"]) <= 16
+    assert set(np.unique(buf["age"])) <= set(range(5, 101, 5))  # multiples of the horizon
+    assert buf["age"].max() >= 10  # some batches started from remembered states
+    assert all(bool(buf[f].isfinite().all()) for f in ("q", "pos", "quat", "vel", "omega"))
+    (state, gpos, _), ages = trainer._batch_start()
+    assert state.q.shape[0] == gpos.shape[0] == len(ages) == 8 and (ages > 0).sum() == 4
+    off = trainers.make("contact_gn", solver="adam", pool=8, batch=4, horizon=3, hidden=(8,),
+                        test_rollouts=2, continue_fraction=0.0)
+    off.fit(ENV, trainers.Budget(seconds=3), seed=0, progress=False)
+    assert off._continued is None
+    with pytest.raises(ValueError, match="continue_fraction"):
+        trainers.make("contact_gn", continue_fraction=1.0)

@@ -100,6 +100,10 @@ class ContactGNConfig:
     """torch threads (the method's claim is one CPU core)."""
     stiffness: float = 100.0
     """Deployment: N/m turning a proposed force into a position offset of the link."""
+    continue_fraction: float = 0.5
+    """Fraction of each batch started from the end states of earlier rollouts (the template
+    states the policy reached, up to the env's episode length), so training covers the whole
+    episode and not only its first ``horizon`` steps."""
     task_scale: float = 1.0
     """Multiplies the task weights (``Weights.task_pos``, ``Weights.task_rot``)."""
     test_rollouts: int = 32
@@ -120,6 +124,9 @@ class ContactGNConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"hidden must be positive layer sizes, got {self.hidden!r}")
+        if not 0 <= self.continue_fraction < 1:
+            raise ValueError(f"continue_fraction must be in [0, 1), got "
+                             f"{self.continue_fraction!r}")
         if not 0 < self.consistency_start <= 1 or not 0 <= self.consistency_ramp <= 1:
             raise ValueError("need 0 < consistency_start <= 1 and 0 <= consistency_ramp <= 1")
 
@@ -455,6 +462,8 @@ class ContactGNTrainer(Trainer):
             self.template = template_for(base, self.links, cfg.dtype)
             self._pool = self._draw_states(env, cfg.pool)
             self._test_pool = self._draw_states(env, cfg.test_rollouts)
+            limit = env.spec.max_episode_steps if env.spec is not None else None
+            self._episode_steps = int(limit) if limit else 100
         finally:
             env.close()
         t = self.template
@@ -478,6 +487,7 @@ class ContactGNTrainer(Trainer):
         self._updates = 0
         self._last_test = -math.inf
         self._diverged: int | None = None
+        self._continued: dict | None = None  # end states of earlier rollouts
 
     def _draw_states(self, env, n: int) -> dict:
         """``n`` reset states (qpos, qvel, goal) of the env from fresh training seeds."""
@@ -520,10 +530,11 @@ class ContactGNTrainer(Trainer):
         return float(cfg.consistency_start ** (1.0 - frac / cfg.consistency_ramp))
 
     def residual_fn(self, idx: np.ndarray, consistency: float, pool: dict | None = None,
-                    terms_out: list | None = None):
+                    terms_out: list | None = None, start=None, end_out: dict | None = None):
         """A closure computing the stacked residual of the rollouts starting at ``idx`` of the
-        training pool (or of ``pool``); ``terms_out`` (a list) receives the per-step term
-        dicts of each call."""
+        training pool (or of ``pool``), or at ``start`` = ``(State, goal_pos, goal_quat)``;
+        ``terms_out`` (a list) receives the per-step term dicts of each call and ``end_out``
+        (a dict) the final state under ``"state"``."""
         import torch
 
         from trainers.contact_gn.penalty import PENALTY, penalty_step
@@ -531,11 +542,15 @@ class ContactGNTrainer(Trainer):
         from trainers.contact_gn.template import quat_to_mat
 
         t, cfg = self.template, self.config
-        pool = self._pool if pool is None else pool
-        start = t.initial_state(pool["qpos"][idx], pool["qvel"][idx])
-        gpos = torch.as_tensor(pool["gpos"][idx], dtype=t.dtype)
-        gquat = None if pool["gquat"] is None else torch.as_tensor(pool["gquat"][idx],
-                                                                   dtype=t.dtype)
+        if start is None:
+            pool = self._pool if pool is None else pool
+            start = t.initial_state(pool["qpos"][idx], pool["qvel"][idx])
+            gpos = torch.as_tensor(pool["gpos"][idx], dtype=t.dtype)
+            gquat = None if pool["gquat"] is None else torch.as_tensor(pool["gquat"][idx],
+                                                                       dtype=t.dtype)
+        else:
+            start, gpos, gquat = start
+        n_rollouts = start.q.shape[0]
 
         n_links = len(t.link_names)
         penalty = cfg.contact_model == "penalty"
@@ -569,20 +584,78 @@ class ContactGNTrainer(Trainer):
                 state, poses = nxt, poses_next
             if terms_out is not None:
                 terms_out[:] = terms
-            return stack(terms) / math.sqrt(len(idx) * cfg.horizon)
+            if end_out is not None:
+                end_out["state"] = state
+            return stack(terms) / math.sqrt(n_rollouts * cfg.horizon)
 
         return residual
 
     def _done(self) -> bool:
         return self._diverged is not None
 
+    def _batch_start(self):
+        """``((State, goal_pos, goal_quat), ages)`` of one batch: reset states from the pool
+        and, for ``continue_fraction`` of it, end states of earlier rollouts."""
+        import torch
+
+        from trainers.contact_gn.template import State
+
+        cfg, t, pool = self.config, self.template, self._pool
+        buf = self._continued
+        n_cont = int(cfg.batch * cfg.continue_fraction)
+        if buf is None or len(buf["age"]) < max(n_cont, 1):
+            n_cont = 0
+        idx = self.rng.integers(len(pool["qpos"]), size=cfg.batch - n_cont)
+        state = t.initial_state(pool["qpos"][idx], pool["qvel"][idx])
+        gpos = torch.as_tensor(pool["gpos"][idx], dtype=t.dtype)
+        gquat = None if pool["gquat"] is None else torch.as_tensor(pool["gquat"][idx],
+                                                                   dtype=t.dtype)
+        ages = np.zeros(len(idx), dtype=int)
+        if n_cont:
+            j = torch.as_tensor(self.rng.integers(len(buf["age"]), size=n_cont))
+            state = State(*(torch.cat([getattr(state, f), buf[f][j]])
+                            for f in ("q", "pos", "quat", "vel", "omega")))
+            gpos = torch.cat([gpos, buf["gpos"][j]])
+            if gquat is not None:
+                gquat = torch.cat([gquat, buf["gquat"][j]])
+            ages = np.concatenate([ages, buf["age"][j.numpy()]])
+        return (state, gpos, gquat), ages
+
+    def _remember(self, end, start, ages) -> None:
+        """Keep the sane end states (finite, object within 0.3 m of its goal, episode not
+        over) of a batch for later batches to start from (a ring of ``pool`` entries)."""
+        import torch
+
+        cfg = self.config
+        if end is None or cfg.continue_fraction == 0:
+            return
+        _, gpos, gquat = start
+        fields = {f: getattr(end, f).detach() for f in ("q", "pos", "quat", "vel", "omega")}
+        ok = torch.stack([v.isfinite().all(-1) for v in fields.values()]).all(0)
+        ok &= (fields["pos"] - gpos).norm(dim=-1) < 0.3
+        ok &= torch.as_tensor(ages < self._episode_steps)
+        if not bool(ok.any()):
+            return
+        new = {**{f: v[ok] for f, v in fields.items()}, "gpos": gpos[ok],
+               "age": ages[ok.numpy()]}
+        if gquat is not None:
+            new["gquat"] = gquat[ok]
+        buf = self._continued
+        if buf is None:
+            self._continued = new
+            return
+        for k, v in new.items():
+            joined = np.concatenate([buf[k], v]) if k == "age" else torch.cat([buf[k], v])
+            buf[k] = joined[-cfg.pool:]
+
     def _update(self) -> int:
         import torch
 
         cfg = self.config
-        idx = self.rng.integers(len(self._pool["qpos"]), size=cfg.batch)
         c = self.consistency()
-        residual = self.residual_fn(idx, c)
+        start, ages = self._batch_start()
+        end: dict = {}
+        residual = self.residual_fn(None, c, start=start, end_out=end)
         extra = {}
         if cfg.solver == "gn":
             info = self.opt.step(residual)
@@ -613,6 +686,7 @@ class ContactGNTrainer(Trainer):
                                     "wall_seconds": round(time.perf_counter() - self._t0, 3),
                                     "loss": None, "consistency": c, "diverged": True})
                 return 0
+        self._remember(end.get("state"), start, ages + cfg.horizon)
         self._updates += 1
         now = time.perf_counter() - self._t0
         if now - self._last_test >= cfg.test_every:
