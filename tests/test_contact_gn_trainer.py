@@ -16,32 +16,20 @@ ENV = "dexenvs/CubeTwoFinger-v1"
 
 @pytest.fixture(scope="module")
 def trained():
-    trainer = trainers.make("contact_gn", solver="adam", learning_rate=3e-3, pool=32, batch=8,
-                            horizon=10, consistency_ramp=0.0)
-    before = {}
-
-    def callback(info):
-        if not before:
-            before["loss"] = trainer._curve[0]["loss"]
-
-    policy = trainer.fit(ENV, trainers.Budget(seconds=15), seed=0, callback=callback,
-                         progress=False)
-    return trainer, policy, before
+    trainer = trainers.make("contact_gn", solver="adam", learning_rate=1e-3, pool=32, batch=8,
+                            horizon=10, consistency_ramp=0.0, test_every=1.0,
+                            continue_fraction=0.0)
+    policy = trainer.fit(ENV, trainers.Budget(seconds=20), seed=0, progress=False)
+    return trainer, policy
 
 
-def _loss(trainer, idx):
-    with torch.no_grad():
-        r = trainer.residual_fn(idx, 1.0)()
-    return 0.5 * float((r * r).sum())
-
-
-def test_smoke_training_lowers_the_loss(trained):
-    trainer, _, before = trained
-    assert len(trainer._curve) >= 5
-    idx = np.arange(8)
-    late = np.mean([p["loss"] for p in trainer._curve[-3:]])
-    assert late < 0.9 * before["loss"], (before, late)
-    assert _loss(trainer, idx) < before["loss"]
+def test_smoke_training_lowers_the_held_out_loss(trained):
+    trainer, _ = trained
+    tests = [p["test_loss"] for p in trainer._curve if p.get("test_loss") is not None]
+    assert len(trainer._curve) >= 5 and len(tests) >= 3
+    assert tests[-1] < tests[0], tests
+    # the logged value is the held-out loss at full consistency
+    assert trainer.test_loss() == pytest.approx(tests[-1], rel=1e-9)
 
 
 def test_gauss_newton_steps_lower_the_loss():
@@ -58,7 +46,7 @@ def test_gauss_newton_steps_lower_the_loss():
 def test_the_saved_policy_loads_and_runs_in_the_env(trained, tmp_path):
     from dexenvs.harness import evaluate
 
-    _, policy, _ = trained
+    _, policy = trained
     folder = policy.save(tmp_path / "p")
     loaded = trainers.load_policy(folder)
     result = evaluate(loaded, ENV, episodes=1, max_steps=5)
@@ -77,7 +65,7 @@ def test_bad_config_and_budget_are_refused():
 def test_weights_of_another_shape_are_refused(trained, tmp_path):
     import gymnasium as gym
 
-    _, policy, _ = trained
+    _, policy = trained
     policy.save(tmp_path / "p")
     loaded = trainers.load_policy(tmp_path / "p")
     loaded.weights = {k: v[..., :-1] if v.ndim == 2 else v for k, v in loaded.weights.items()}

@@ -123,4 +123,4 @@ def penalty_step(template: TemplateModel, state: State, qdot: torch.Tensor, pose
                                         link_vel, params)
         sub = template.step(sub, zero, points, forces, dt=dt / n)
     return State(q=state.q + dt * qdot, pos=sub.pos, quat=sub.quat, vel=sub.vel,
-                 omega=sub.omega)
+                 omega=sub.omega, qdot=qdot)

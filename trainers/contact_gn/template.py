@@ -122,6 +122,7 @@ class State:
     quat: torch.Tensor    #: (B, 4) object orientation (w, x, y, z)
     vel: torch.Tensor     #: (B, 3) object linear velocity, world frame
     omega: torch.Tensor   #: (B, 3) object angular velocity, world frame
+    qdot: torch.Tensor | None = None  #: (B, n) the joint velocity command that led here
 
 
 class TemplateModel:
@@ -229,6 +230,7 @@ class TemplateModel:
         quat = qpos[:, a + 3:a + 7]
         omega_body = qvel[:, d + 3:d + 6]
         return State(q=qpos[:, self.qpos_index], pos=qpos[:, a:a + 3], quat=quat,
+                     qdot=torch.zeros_like(qpos[:, self.qpos_index]),
                      vel=qvel[:, d:d + 3], omega=rotate(quat_to_mat(quat), omega_body))
 
     # ------------------------------------------------------------------ dynamics
@@ -252,4 +254,4 @@ class TemplateModel:
         half = torch.cat([torch.zeros_like(omega[..., :1]), 0.5 * dt * omega], -1)
         quat = state.quat + quat_mul(half, state.quat)
         quat = quat / quat.pow(2).sum(-1, keepdim=True).sqrt()
-        return State(q=q, pos=pos, quat=quat, vel=vel, omega=omega)
+        return State(q=q, pos=pos, quat=quat, vel=vel, omega=omega, qdot=qdot)

@@ -50,7 +50,11 @@ from typing import ClassVar
 
 import numpy as np
 
+from dexenvs.harness.safety import ARM_ACCELERATION_LIMIT, HAND_ACCELERATION_LIMIT
 from trainers.api import BasePolicy, CheckpointError, Trainer, register
+
+COMMAND_MARGIN = 0.7
+"""Fraction of the harness's joint speed and acceleration limits the commands may use."""
 
 LINKS = {
     "CubeTwoFinger": ("rh_ffdistal", "rh_thdistal"),
@@ -100,10 +104,11 @@ class ContactGNConfig:
     """torch threads (the method's claim is one CPU core)."""
     stiffness: float = 100.0
     """Deployment: N/m turning a proposed force into a position offset of the link."""
-    continue_fraction: float = 0.5
+    continue_fraction: float = 0.0
     """Fraction of each batch started from the end states of earlier rollouts (the template
     states the policy reached, up to the env's episode length), so training covers the whole
-    episode and not only its first ``horizon`` steps."""
+    episode and not only its first ``horizon`` steps. Off by default: at 0.5, Adam on
+    CubeGrasp diverged after 150 s (held-out loss 8 -> 3e4) from the odd states it fed back."""
     task_scale: float = 1.0
     """Multiplies the task weights (``Weights.task_pos``, ``Weights.task_rot``)."""
     test_rollouts: int = 32
@@ -167,7 +172,25 @@ def template_for(env, links, dtype):
     t.dt = float(env.control_dt)
     t.act_low = env.ctrl_low[env.active_actuators].copy()
     t.act_high = env.ctrl_high[env.active_actuators].copy()
+    # the harness's speed and acceleration rules, with a margin for the actuators' lag: the
+    # commands are limited to these in training and deployment alike (limit_command)
+    mount = set(env.mount_info.joints)
+    vel = dict(zip(env.robot_joints, np.asarray(env.robot_velocity_limits, float), strict=True))
+    t.vel_limit = t._t([COMMAND_MARGIN * vel[j] for j in act_joint])
+    t.acc_limit = t._t([COMMAND_MARGIN * (ARM_ACCELERATION_LIMIT if j in mount
+                                          else HAND_ACCELERATION_LIMIT) for j in act_joint])
     return t
+
+
+def limit_command(template, qdot, previous):
+    """Joint velocity commands within the speed limits and changing by at most the
+    acceleration limits times ``dt`` from ``previous`` (the last command)."""
+    import torch
+
+    v = template.vel_limit
+    qdot = torch.maximum(torch.minimum(qdot, v), -v)
+    step = template.acc_limit * template.dt
+    return previous + torch.maximum(torch.minimum(qdot - previous, step), -step)
 
 
 def goal_of(task, env) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -181,7 +204,7 @@ def goal_of(task, env) -> tuple[np.ndarray | None, np.ndarray | None]:
 
 
 def n_features(template) -> int:
-    return template.n_joints + 3 + 6 + 6 + 6 + 3 + 3 * len(template.link_names)
+    return 2 * template.n_joints + 3 + 6 + 6 + 6 + 3 + 3 * len(template.link_names)
 
 
 def encode(template, state, goal_pos, goal_quat, poses=None):
@@ -213,8 +236,8 @@ def encode(template, state, goal_pos, goal_quat, poses=None):
     else:
         gsix = torch.zeros_like(six)
     goff = (goal_pos - state.pos) if goal_pos is not None else torch.zeros_like(state.pos)
-    x = torch.cat([state.q, state.pos - palm, six, state.vel, state.omega * 0.1, gsix, goff,
-                   10.0 * gaps.flatten(1)], -1)
+    x = torch.cat([state.q, state.qdot, state.pos - palm, six, state.vel, state.omega * 0.1,
+                   gsix, goff, 10.0 * gaps.flatten(1)], -1)
     return x, anchors
 
 
@@ -279,7 +302,7 @@ def decode(template, out, state, output_scale, velocity_scale, anchors):
 
     n, k = template.n_joints, template.n_pairs
     n_links = len(template.link_names)
-    qdot = velocity_scale * out[:, :n]
+    qdot = limit_command(template, velocity_scale * out[:, :n], state.qdot)
     c = output_scale * out[:, n:].reshape(-1, k, 9)
     obj, partner, force = c[..., 0:3], c[..., 3:6], c[..., 6:9] * force_unit(template)
     obj_anchor, link_anchor = anchors
@@ -348,8 +371,11 @@ class ContactGNPolicy(BasePolicy):
         env, t = self._env, self.template
         d = env.data
         state = t.initial_state(d.qpos[None], d.qvel[None])
-        if self._targets is None:
+        if self._targets is None:  # a new episode: the robot starts at rest
             self._targets = d.ctrl[env.active_actuators].copy()
+            self._command = torch.zeros(1, t.n_joints, dtype=t.dtype)
+            self._offset = np.zeros(t.n_joints)
+        state = dataclasses.replace(state, qdot=self._command)
         goal_pos, goal_quat = goal_of(env.task, env)
         gp = None if goal_pos is None else torch.as_tensor(goal_pos[None])
         gq = None if goal_quat is None else torch.as_tensor(goal_quat[None])
@@ -357,17 +383,21 @@ class ContactGNPolicy(BasePolicy):
             x, anchors = encode(t, state, gp, gq)
             out = self.net(x)
             if self.contact_model == "penalty":  # joint velocities only; MuJoCo does contact
-                qdot = self.velocity_scale * out[:, :t.n_joints]
-                self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low,
-                                        t.act_high)
-                return (2.0 * (self._targets - t.act_low) / (t.act_high - t.act_low)
-                        - 1.0).astype(np.float32)
-            qdot, contacts = decode(t, out, state, self.output_scale, self.velocity_scale,
-                                    anchors)
-        self.last_forces = contacts.forces[0].numpy().copy()
+                qdot = limit_command(t, self.velocity_scale * out[:, :t.n_joints], state.qdot)
+                contacts = None
+            else:
+                qdot, contacts = decode(t, out, state, self.output_scale, self.velocity_scale,
+                                        anchors)
+        self._command = qdot
         self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low, t.act_high)
-        offset = self._force_offsets(state, contacts)
-        target = np.clip(self._targets + offset, t.act_low, t.act_high)
+        if contacts is not None:
+            self.last_forces = contacts.forces[0].numpy().copy()
+            # the push into the object, changing by no more than half the acceleration limit
+            # allows per step
+            step = 0.5 * t.acc_limit.numpy() * t.dt ** 2
+            self._offset += np.clip(self._force_offsets(state, contacts) - self._offset, -step,
+                                    step)
+        target = np.clip(self._targets + self._offset, t.act_low, t.act_high)
         return (2.0 * (target - t.act_low) / (t.act_high - t.act_low) - 1.0).astype(np.float32)
 
     def _force_offsets(self, state, contacts) -> np.ndarray:
@@ -562,7 +592,7 @@ class ContactGNTrainer(Trainer):
                 x, anchors = encode(t, state, gpos, gquat, poses)
                 out = self.net(x)
                 if penalty:
-                    qdot = cfg.velocity_scale * out
+                    qdot = limit_command(t, cfg.velocity_scale * out, state.qdot)
                     poses_next = t.body_poses(state.q + t.dt * qdot)
                     nxt = penalty_step(t, state, qdot, (poses[0][:, :n_links],
                                                         poses[1][:, :n_links]),
@@ -614,7 +644,7 @@ class ContactGNTrainer(Trainer):
         if n_cont:
             j = torch.as_tensor(self.rng.integers(len(buf["age"]), size=n_cont))
             state = State(*(torch.cat([getattr(state, f), buf[f][j]])
-                            for f in ("q", "pos", "quat", "vel", "omega")))
+                            for f in ("q", "pos", "quat", "vel", "omega", "qdot")))
             gpos = torch.cat([gpos, buf["gpos"][j]])
             if gquat is not None:
                 gquat = torch.cat([gquat, buf["gquat"][j]])
@@ -630,7 +660,8 @@ class ContactGNTrainer(Trainer):
         if end is None or cfg.continue_fraction == 0:
             return
         _, gpos, gquat = start
-        fields = {f: getattr(end, f).detach() for f in ("q", "pos", "quat", "vel", "omega")}
+        fields = {f: getattr(end, f).detach()
+                  for f in ("q", "pos", "quat", "vel", "omega", "qdot")}
         ok = torch.stack([v.isfinite().all(-1) for v in fields.values()]).all(0)
         ok &= (fields["pos"] - gpos).norm(dim=-1) < 0.3
         ok &= torch.as_tensor(ages < self._episode_steps)
