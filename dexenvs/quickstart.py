@@ -1,10 +1,13 @@
 """The quick end-to-end run: train, evaluate, record, rank.
 
-    python -m dexenvs.quickstart [--env dexenvs/CubeGrasp-v2] [--trainer random]
-                                 [--episodes 10] [--workers 2] [--out outputs/quickstart]
+    python -m dexenvs.quickstart [--env dexenvs/CubeTwoFinger-v1] [--trainer contact_gn]
+                                 [--budget-seconds 45] [--episodes 10] [--workers 2]
+                                 [--out outputs/quickstart]
 
-1. trains a policy with a registered trainer (``random`` by default: the suite has no learning
-   trainer yet, so this "training" takes no env steps; later releases swap in a learning one),
+1. trains a policy with a registered trainer: by default the contact-proposal trainer
+   ``contact_gn`` (Gauss-Newton on its template model, one CPU thread) for 45 s on
+   CubeTwoFinger. At that budget it does not turn the cube (0 % success; at 300 s neither,
+   see the leaderboard); the run shows the whole pipeline with a learning trainer,
 2. saves it as a policy folder,
 3. evaluates it with the harness on the first ``--episodes`` frozen evaluation seeds, recording
    a GIF of the first episode,
@@ -29,7 +32,7 @@ import dexenvs  # noqa: E402
 
 
 def run(env_id: str, trainer: str, episodes: int, workers: int, out: Path,
-        budget_seconds: float = 60.0) -> dict:
+        budget_seconds: float = 45.0) -> dict:
     if env_id not in dexenvs.ENV_IDS:
         raise SystemExit(f"unknown env id {env_id!r}; registered ids: {', '.join(dexenvs.ENV_IDS)}")
     import trainers
@@ -56,17 +59,23 @@ def run(env_id: str, trainer: str, episodes: int, workers: int, out: Path,
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description="Train, evaluate, record and rank one policy.")
-    parser.add_argument("--env", default="dexenvs/CubeGrasp-v2", help="a registered env id")
-    parser.add_argument("--trainer", default="random", help="a registered trainer")
+    parser.add_argument("--env", default="dexenvs/CubeTwoFinger-v1", help="a registered env id")
+    parser.add_argument("--trainer", default="contact_gn", help="a registered trainer")
+    parser.add_argument("--budget-seconds", type=float, default=45.0,
+                        help="training wall-clock budget (seconds)")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
     parser.add_argument("--workers", type=int, default=2, help="evaluation worker processes")
     parser.add_argument("--out", type=Path, default=Path("outputs/quickstart"))
     args = parser.parse_args(argv)
-    r = run(args.env, args.trainer, args.episodes, args.workers, args.out)
+    if not args.budget_seconds > 0:
+        parser.error(f"--budget-seconds must be > 0, got {args.budget_seconds}")
+    r = run(args.env, args.trainer, args.episodes, args.workers, args.out, args.budget_seconds)
     lo, hi = r["ci"]
-    print(f"{r['env_id']}: trainer {r['trainer']}"
-          + (" (a reference trainer; no learning trainer ships yet)"
-             if r["trainer"] in ("random", "zero") else ""))
+    note = {"random": " (a reference trainer: no learning)",
+            "zero": " (a reference trainer: no learning)",
+            "contact_gn": f" for {args.budget_seconds:g} s (expect 0 success: contact_gn does "
+                          "not solve the cube tasks yet; see leaderboards/README.md)"}
+    print(f"{r['env_id']}: trainer {r['trainer']}{note.get(r['trainer'], '')}")
     print(f"  success at end {r['success_at_end']:.2f} [{lo:.2f}, {hi:.2f}] over "
           f"{args.episodes} episodes, safe deploy {r['safe_deploy_rate']:.2f}, "
           f"mean return {r['mean_return']:.2f} ({r['wall_seconds']:.0f} s in all)")

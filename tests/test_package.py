@@ -33,22 +33,21 @@ def test_ci_runs_the_readme_test_command():
 
 def test_quickstart_trains_evaluates_records_and_ranks(tmp_path):
     out = tmp_path / "qs"
-    proc = subprocess.run([sys.executable, "-m", "dexenvs.quickstart", "--env",
-                           "dexenvs/CubeTwoFinger-v1", "--episodes", "2", "--workers", "1",
-                           "--out", str(out)], check=True, capture_output=True, text=True,
-                          cwd=tmp_path)
+    proc = subprocess.run([sys.executable, "-m", "dexenvs.quickstart", "--budget-seconds", "5",
+                           "--episodes", "2", "--workers", "1", "--out", str(out)],
+                          check=True, capture_output=True, text=True, cwd=tmp_path)
     from dexenvs.harness import read_result
 
     results = list((out / "results").rglob("*.json"))
     assert len(results) == 1
     result = read_result(results[0])
     assert result.env_id == "dexenvs/CubeTwoFinger-v1" and len(result.episodes) == 2
-    manifest = json.loads((out / "policy" / "random_CubeTwoFinger-v1" / "manifest.json")
+    manifest = json.loads((out / "policy" / "contact_gn_CubeTwoFinger-v1" / "manifest.json")
                           .read_text())
-    assert manifest["trainer"] == "random"
-    assert (out / "random_CubeTwoFinger-v1.gif").stat().st_size > 10_000
+    assert manifest["trainer"] == "contact_gn"  # the default: the contact-proposal trainer
+    assert (out / "contact_gn_CubeTwoFinger-v1.gif").stat().st_size > 10_000
     board = (out / "leaderboard" / "README.md").read_text()
-    assert "CubeTwoFinger-v1" in board and "random" in board
+    assert "CubeTwoFinger-v1" in board and "contact_gn:gn" in board
     assert list((out / "leaderboard" / "plots").glob("*.png"))
     for key in ("policy", "result", "video", "leaderboard"):
         assert key in proc.stdout
@@ -109,3 +108,30 @@ def test_committed_leaderboard_has_the_rl_baseline_rows():
         assert result.training["wall_seconds"] > 60  # a real training run, not a smoke test
         assert result.learning_curve, f"{trainer} on {name} has no learning curve"
         assert result.trainer_config["command"].startswith(f"dexenvs train --trainer {trainer}")
+
+
+#: The contact_gn rows (issue 8): the method's two solvers and, on CubeGrasp, the penalty baseline.
+CONTACT_GN_ROWS = {"CubeTwoFinger-v1": ("gn", "adam", "penalty"),
+                   "CubeGrasp-v2": ("gn", "adam", "penalty")}
+
+
+def test_committed_leaderboard_has_the_contact_gn_rows_and_their_measurements():
+    import json
+
+    from dexenvs.harness import read_result
+
+    root = REPO / "leaderboards"
+    for name, wanted in CONTACT_GN_ROWS.items():
+        summary = json.loads((root / "plots" / f"contact_gn_{name}.json").read_text())
+        assert summary["seconds"] >= 300 and summary["threads"] == 1
+        assert {"gn", "adam"} <= set(summary["curves"]) and "ratio" in summary["ratio"]
+        assert (root / "plots" / f"contact_gn_{name}.png").is_file()
+        for label in wanted:
+            row = summary["rows"][label]
+            result = read_result(REPO / row["path"])
+            assert result.trainer == "contact_gn" and len(result.episodes) == 100
+            model = "penalty" if label == "penalty" else "proposed"
+            assert result.trainer_config["contact_model"] == model
+            assert result.training["wall_seconds"] >= 295
+        agreement = summary["agreement"]["pairs"]
+        assert "table" in agreement and all("contact_agreement" in v for v in agreement.values())
