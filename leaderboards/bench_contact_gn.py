@@ -5,14 +5,15 @@
    ``dexenvs train`` (so every run is a normal policy folder with its command recorded);
 2. prints the speed ratio: the time Adam takes to reach its best held-out loss divided by the
    time Gauss-Newton takes to reach that same loss (the target is >= 3; "never" when GN does not
-   get there). The held-out loss is the same residual at full consistency on rollouts from
-   reset states no update saw, logged every ``test_every`` seconds, so it is comparable across
-   solvers and along the continuation schedule;
+   get there), and the same ratio at the best loss GN reaches (``ratio_at_gn_best``; "never"
+   when Adam does not get there). The held-out loss is the same residual at full consistency
+   on rollouts from reset states no update saw, logged every ``test_every`` seconds, so it is
+   comparable across solvers and along the continuation schedule;
 3. plots held-out loss against wall-clock minutes for all solvers, as the paper's Fig. 5 does
    (``leaderboards/plots/contact_gn_<env>.png``);
 4. evaluates the GN and Adam policies (and the ``penalty`` soft-contact baseline when listed)
-   with the harness on the frozen seeds (the leaderboard rows,
-   written to ``--results``) and measures, for the better of the two, the agreement between its
+   with the harness on the frozen seeds (the leaderboard rows, written to ``--results``) and
+   measures, for the better of GN and Adam, the agreement between its
    proposed contact forces and MuJoCo's;
 5. writes everything to ``leaderboards/plots/contact_gn_<env>.json`` and prints one line per
    task: ``<env> ratio=<r> gn=<success> adam=<success>``.
@@ -71,8 +72,14 @@ def speed_ratio(gn: list[dict], adam: list[dict]) -> dict:
     t_adam = time_to_reach(adam, best)
     t_gn = time_to_reach(gn, best)
     gn_best = min((p["test_loss"] for p in gn if p.get("test_loss") is not None), default=None)
-    return {"adam_best": best, "adam_seconds": t_adam, "gn_seconds": t_gn, "gn_best": gn_best,
-            "ratio": (t_adam / t_gn) if t_gn else None}
+    out = {"adam_best": best, "adam_seconds": t_adam, "gn_seconds": t_gn, "gn_best": gn_best,
+           "ratio": (t_adam / t_gn) if t_gn else None}
+    if gn_best is not None:  # the same comparison at the level GN does reach
+        t_gn_own, t_adam_gn = time_to_reach(gn, gn_best), time_to_reach(adam, gn_best)
+        out.update({"gn_seconds_to_gn_best": t_gn_own, "adam_seconds_to_gn_best": t_adam_gn,
+                    "ratio_at_gn_best": (t_adam_gn / t_gn_own) if t_adam_gn and t_gn_own
+                    else None})
+    return out
 
 
 def _train(env_id: str, label: str, overrides: dict, seconds: float, out: Path,
@@ -138,6 +145,12 @@ def plot(env_id: str, curves: dict[str, list[dict]], path: Path) -> None:
         if pts:
             ax.plot(*zip(*pts, strict=True), marker=".", label=text)
     ax.set_yscale("log")
+    # a diverged run would stretch the axis over orders of magnitude: cut at 10x the largest
+    # first held-out loss of the method's solvers
+    firsts = [p["test_loss"] for name in ("gn", "adam") for p in curves.get(name, [])[:1]
+              if p.get("test_loss") is not None]
+    if firsts:
+        ax.set_ylim(top=10 * max(firsts))
     ax.set_xlabel("wall-clock minutes (one CPU thread)")
     ax.set_ylabel("held-out loss (full consistency)")
     ax.set_title(f"contact_gn on {env_id}")
@@ -211,7 +224,9 @@ def main(argv: list[str] | None = None) -> int:
                 str(out / best / "policy"), f"dexenvs/{env_id}", seeds)}
         _write_json(args.plots / f"contact_gn_{env_id}.json", summary)
         r = ratio["ratio"]
+        r2 = ratio.get("ratio_at_gn_best")
         line = (f"{env_id} ratio={'never' if r is None else f'{r:.2f}'} "
+                f"ratio_at_gn_best={'never' if r2 is None else f'{r2:.2f}'} "
                 f"adam_best={ratio['adam_best']:.4g} gn_best={ratio['gn_best']:.4g} "
                 + " ".join(f"{s}={rows[s]['success_at_end']:.2f}" for s in rows if rows[s]))
         print(line, flush=True)

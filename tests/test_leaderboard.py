@@ -216,3 +216,20 @@ def test_labels_name_the_solver_and_a_non_default_contact_model():
     row["trainer_config"]["contact_model"] = "penalty"
     assert lb.label(row) == "contact_gn:gn:penalty"
     assert lb.label({"trainer": "sb3_ppo", "trainer_config": {"n_steps": 8}}) == "sb3_ppo"
+
+
+def test_contact_gn_speed_ratio_compares_times_to_the_same_held_out_loss():
+    from leaderboards.bench_contact_gn import speed_ratio
+
+    def curve(points):
+        return [{"wall_seconds": t, "test_loss": v} for t, v in points]
+
+    gn = curve([(10, 5.0), (20, 1.0), (30, 0.5)])
+    adam = curve([(0, 6.0), (60, 1.0), (90, 0.5), (120, 0.6)])
+    r = speed_ratio(gn, adam)
+    assert r["adam_best"] == 0.5 and r["adam_seconds"] == 90 and r["gn_seconds"] == 30
+    assert r["ratio"] == 3.0 and r["ratio_at_gn_best"] == 3.0
+    slow = curve([(100, 2.0), (200, 0.9)])  # never reaches Adam's best
+    r = speed_ratio(slow, adam)
+    assert r["ratio"] is None and r["gn_best"] == 0.9
+    assert r["ratio_at_gn_best"] == 90 / 200  # Adam gets to 0.9 first
