@@ -19,7 +19,7 @@
    task: ``<env> ratio=<r> gn=<success> adam=<success>``.
 
     python -m leaderboards.bench_contact_gn --envs CubeTwoFinger-v1 --seconds 300
-    python -m leaderboards.bench_contact_gn --envs CubeGrasp-v2 --solvers gn adam gd:0.01 penalty
+    python -m leaderboards.bench_contact_gn --envs CubeFlipZ-v1 --solvers gn adam
     python -m leaderboards.bench_contact_gn --seconds 20 --solvers gn adam --eval 5  # quick look
 
 Runs go two at a time by default (``--parallel``), one per core, each on one thread.
@@ -37,7 +37,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_ENVS = ("CubeTwoFinger-v1", "CubeGrasp-v2")
-DEFAULT_SOLVERS = ("gn", "adam", "gd:0.01", "gd:0.001")
+DEFAULT_SOLVERS = ("gn", "adam", "gd:0.001", "penalty", "gd:0.0001")  # the committed runs
 SCORED = ("gn", "adam", "penalty")  # evaluated in MuJoCo with the harness
 
 
