@@ -98,7 +98,7 @@ def test_in_hand_tasks_have_no_table_partner_and_the_palm_carries_the_cube():
     assert t.table_z is None and t.n_pairs == len(LINKS["CubeGrasp"])
     net = make_network(4, n_outputs(t, "proposed"), (8,), torch.float64)
     resting_bias(net, t, 0.1)
-    palm_force = net[-1].bias[t.n_joints + 9 * (t.n_pairs - 1) + 8]
+    palm_force = net[-1].bias[t.n_joints + 9 * (t.n_pairs - 1) + 8].detach()
     weight = t.mass * 9.81
     assert float(palm_force) * 0.1 * 10 * weight == pytest.approx(weight, rel=1e-3)
 

@@ -25,7 +25,11 @@ REPO = Path(__file__).resolve().parents[1]
 
 def test_hand_files_are_not_copied_into_the_repo():
     shipped = {p.name for p in (asset_root() / "stls" / "hand").iterdir()}
-    ours = {p.name for p in REPO.rglob("*") if ".git" not in p.parts}
+    # the repository's own files: a virtual environment inside the checkout (.venv) holds
+    # gymnasium-robotics itself and is not part of the repo
+    ours = {p.name for p in REPO.rglob("*")
+            if not ({".git", "site-packages"} & set(p.parts)
+                    or any(part.startswith((".venv", "venv")) for part in p.parts))}
     assert not (shipped & ours), "gymnasium-robotics' hand files must not be in the repo"
     assert "site-packages" in str(asset_root()) or "gymnasium_robotics" in str(asset_root())
 
