@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import torch
 
-from trainers.contact_gn.residuals import surface_anchors
+from trainers.contact_gn.residuals import _geometry, surface_anchors
 from trainers.contact_gn.template import (
     State,
     TemplateModel,
@@ -93,8 +93,6 @@ def penalty_forces(template: TemplateModel, state: State, link_pos, link_mat, li
     forces = _push(d, params.softness, params, normal, v_obj - link_vel)
     points = P
     if template.table_z is not None:
-        from trainers.contact_gn.residuals import _geometry
-
         corners = rotate(rot.unsqueeze(1), _geometry(template).corners)
         world = state.pos.unsqueeze(1) + corners
         v = state.vel.unsqueeze(1) + torch.linalg.cross(
