@@ -113,7 +113,7 @@ def test_committed_leaderboard_has_the_rl_baseline_rows():
 #: The contact_gn rows (issue 8): the method's two solvers and, on CubeGrasp, the penalty baseline.
 CONTACT_GN_ROWS = {"CubeTwoFinger-v1": ("gn", "adam", "penalty"),
                    "CubeGrasp-v2": ("gn", "adam", "penalty"),
-                   "CubeFlipZ-v1": ("gn", "adam")}
+                   **{f"CubeFlip{a}-v1": ("gn", "adam") for a in "XYZ"}}
 
 
 def test_committed_leaderboard_has_the_contact_gn_rows_and_their_measurements():
