@@ -9,7 +9,7 @@ import pytest
 
 import dexenvs
 import trainers
-from dexenvs.experts import NO_EXPERT, SCRIPTS, Expert, script_class
+from dexenvs.experts import HAND_LIMIT_MARGIN, NO_EXPERT, SCRIPTS, Expert, script_class
 from dexenvs.harness import evaluate
 from trainers.api import CheckpointError
 from trainers.expert import ExpertPolicy
@@ -77,10 +77,17 @@ def test_expert_runs_within_the_limits(env_id):
         env.reset(seed=1_000_000)
         expert.reset()
         monitor.reset()
+        u = env.unwrapped
+        hand = np.array([i for i in u.active_actuators if "_A_" in u.actuator_names[i]])
+        low = u.ctrl_low[hand] + HAND_LIMIT_MARGIN - 1e-5  # float32 actions
+        high = u.ctrl_high[hand] - HAND_LIMIT_MARGIN + 1e-5
         for _ in range(40):
             _obs, _r, term, trunc, info = env.step(expert.act())
             monitor.check()
             assert not info["sim_unstable"]
+            # the hand's commands keep their margin from the joint stops
+            ctrl = u.data.ctrl[hand]
+            assert np.all((ctrl >= low) & (ctrl <= high)), ctrl
             if term or trunc:
                 break
         assert expert.last_plan is not None and expert.last_plan.targets.shape == (6, 3)

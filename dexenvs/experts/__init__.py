@@ -40,6 +40,10 @@ if TYPE_CHECKING:
 #: rad/s^2: the most the expert lets an arm joint's command velocity change per second (the
 #: harness's safety rule allows 15 for the measured acceleration)
 MOUNT_ACCELERATION = 8.0
+#: rad: the expert keeps every hand command this far inside its actuator's range. A command at a
+#: joint's limit lets contact push the joint past it (PickPlace's thumb went 2-4 mrad past
+#: THJ0's stop while placing the box; the harness allows 1 mrad)
+HAND_LIMIT_MARGIN = 0.02
 
 #: task class name -> (module, script class) of its expert
 SCRIPTS: dict[str, tuple[str, str]] = {
@@ -52,7 +56,8 @@ SCRIPTS: dict[str, tuple[str, str]] = {
     "Wipe": ("dexenvs.experts.wipe", "WipeScript"),
 }
 
-__all__ = ["KEYPOINTS", "NO_EXPERT", "SCRIPTS", "Expert", "Plan", "Script", "script_class"]
+__all__ = ["HAND_LIMIT_MARGIN", "KEYPOINTS", "NO_EXPERT", "SCRIPTS", "Expert", "Plan", "Script",
+           "script_class"]
 
 
 #: task families without a scripted expert, and why
@@ -111,6 +116,14 @@ class Expert:
         self._mount_act = np.array([i for i, n in enumerate(env.actuator_names)
                                     if n in env.mount_info.joints], dtype=int)
         self._low, self._span = env._act_low, env._act_span
+        # command window of every actuator: the hand's narrowed by HAND_LIMIT_MARGIN
+        self._ctrl_low = env.ctrl_low.copy()
+        self._ctrl_high = env.ctrl_high.copy()
+        hand = self._hand_act
+        margin = np.minimum(HAND_LIMIT_MARGIN,
+                            0.25 * (self._ctrl_high[hand] - self._ctrl_low[hand]))
+        self._ctrl_low[hand] += margin
+        self._ctrl_high[hand] -= margin
         self._active = env.active_actuators
         self._t = 0
         self.last_plan: Plan | None = None
@@ -150,7 +163,7 @@ class Expert:
                 raise ValueError(f"plan names joint {joint!r}, which has no actuator; hand "
                                  f"actuators: {', '.join(self._joint_act)}")
             ctrl[i] = value
-        ctrl = self._smooth_mount(np.clip(ctrl, self.env.ctrl_low, self.env.ctrl_high))
+        ctrl = self._smooth_mount(np.clip(ctrl, self._ctrl_low, self._ctrl_high))
         self.ik.hold(ctrl)  # a later QP failure holds this, overrides included
         a = 2.0 * (ctrl[self._active] - self._low) / self._span - 1.0
         return np.clip(a, -1.0, 1.0).astype(np.float32)
