@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from leaderboards import build as lb
@@ -233,3 +234,26 @@ def test_contact_gn_speed_ratio_compares_times_to_the_same_held_out_loss():
     r = speed_ratio(slow, adam)
     assert r["ratio"] is None and r["gn_best"] == 0.9
     assert r["ratio_at_gn_best"] == 90 / 200  # Adam gets to 0.9 first
+
+
+def test_two_finger_reach_study_backs_the_documented_limitation():
+    """CubeTwoFinger's docstring says the fingertips can pinch the cube only in a narrow window
+    of pinch lines (less than the task's smallest turn), and that a hand 2 cm further back and
+    1.5 cm lower would give more than a quarter turn; this checks both with the study's
+    own code on a coarser joint grid."""
+    import gymnasium as gym
+
+    from leaderboards.reach_two_finger import ENV_ID, PinchReach
+
+    env = gym.make(ENV_ID)
+    try:
+        env.reset(seed=0)
+        reach = PinchReach(env, finger_points=25, thumb_points=9)
+        centre = np.array(env.unwrapped.task.centre, dtype=float)
+        heights = (-0.008, -0.004, 0.0, 0.004)
+        here, _, _ = reach.window(centre, 0.026, 0.003, heights)
+        moved, first, last = reach.window(centre + [-0.02, -0.005, 0.015], 0.026, 0.003, heights)
+    finally:
+        env.close()
+    assert here < np.pi / 4
+    assert moved > np.pi / 2 and first is not None and last is not None

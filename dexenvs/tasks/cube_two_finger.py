@@ -73,6 +73,15 @@ class CubeTwoFinger(CubeTask):
     sparse: 0 when the yaw, drift and height conditions hold, else -1.
 
     Metrics: ``yaw_error`` (rad), ``position_error`` (m, horizontal), ``table_contact``.
+
+    **Known limitation of this version.** With the hand where it is, the two tips can touch
+    opposite faces of the cube (tip sites 26 mm from its centre, within 3 mm) only for pinch
+    lines in a 0.40 rad window (``python -m leaderboards.reach_two_finger``): the first finger's
+    abduction runs out. A pinch-and-twist therefore turns the cube far less than the 45-90
+    degrees asked, and strokes cannot be chained (that needs a quarter-turn window). Policies
+    that succeed push with off-centre contacts instead (the scripted expert: 13 %; PPO: 28 %).
+    The same study finds a 2.35 rad window with the cube 2 cm further toward the wrist and
+    1.5 cm higher relative to the hand; a next version of the task could move the hand there.
     """
 
     half_size = 0.02
