@@ -2,7 +2,7 @@
 hanging finger, then (BottleOpen) grip it between the first and little fingers, lift it off,
 carry it beside the bottle and put it down on the table.
 
-BottleOpen: 100/100 frozen seeds succeed, all safe. BottleCap: 0/100 (87/100 safe). With the
+BottleOpen: 100/100 frozen seeds succeed, all safe. BottleCap: 0/100 (99/100 safe). With the
 cap's stiffer contact the roll does turn the 3 cm cap, but only about 6 rad in 250 steps (the
 fingertip creeps on the 4 g cap and keeps losing contact: the arm lags the fast small orbit
 and the cap pushes the compliant finger about), short of the 1.5 turns (3 pi) the thread
