@@ -103,9 +103,37 @@ def test_in_hand_tasks_have_no_table_partner_and_the_palm_carries_the_cube():
     assert float(palm_force) * 0.1 * 10 * weight == pytest.approx(weight, rel=1e-3)
 
 
-def test_a_hinged_object_is_refused_with_the_supported_tasks():
-    with pytest.raises(ValueError, match="free cube.*WheelTurn"):
-        trainers.make("contact_gn").fit("dexenvs/WheelTurn-v1", trainers.Budget(seconds=5),
+def test_the_hinged_wheel_trains_and_its_policy_turns_in_the_env(tmp_path):
+    """WheelTurn: the template models the wheel on its hinge (no table partner, no resting
+    support), the goal is the wheel turned to the target angle, a few updates run and the saved
+    policy acts in MuJoCo."""
+    from dexenvs.harness import evaluate
+
+    trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=3,
+                            hidden=(16,), consistency_ramp=0.0, test_rollouts=2, test_every=0.5)
+    policy = trainer.fit("dexenvs/WheelTurn-v1", trainers.Budget(seconds=4), seed=0,
+                         progress=False)
+    t = trainer.template
+    assert t.hinge and t.table_z is None and t.n_pairs == len(t.link_names)
+    # the goal quaternion is the start orientation turned by (target - angle) about +z
+    g = trainer._pool["gquat"][0]
+    start = trainer._pool["oquat"][0]
+    turn = 2 * np.arccos(min(1.0, abs(float(np.dot(g, start)))))
+    angle = trainer._pool["qpos"][0][t.object_qpos]
+    assert turn == pytest.approx(np.pi / 2 - angle, abs=1e-6)
+    assert any(p.get("test_loss") is not None for p in trainer._curve)
+    folder = policy.save(tmp_path / "wheel")
+    result = evaluate(trainers.load_policy(folder), "dexenvs/WheelTurn-v1", episodes=1,
+                      max_steps=3)
+    assert len(result.episodes) == 1
+    with pytest.raises(ValueError, match="penalty.*hinged"):
+        trainers.make("contact_gn", contact_model="penalty").fit(
+            "dexenvs/WheelTurn-v1", trainers.Budget(seconds=2), progress=False)
+
+
+def test_an_env_without_a_modelled_object_is_refused():
+    with pytest.raises(ValueError, match="free cube.*hinged wheel"):
+        trainers.make("contact_gn").fit("dexenvs/Wipe-v2", trainers.Budget(seconds=2),
                                         progress=False)
 
 

@@ -16,9 +16,11 @@ import mujoco
 import numpy as np
 
 
-def mujoco_pair_forces(model: mujoco.MjModel, data: mujoco.MjData, object_geom: int,
+def mujoco_pair_forces(model: mujoco.MjModel, data: mujoco.MjData, object_geom,
                        partner_bodies: list[list[int]]) -> np.ndarray:
-    """(K, 3) world forces on ``object_geom`` from the geoms of each group of bodies."""
+    """(K, 3) world forces on the object, ``object_geom`` (one geom id, or several for an
+    object made of many geoms such as the wheel), from the geoms of each group of bodies."""
+    geoms = {int(object_geom)} if np.ndim(object_geom) == 0 else {int(g) for g in object_geom}
     owner = {}
     for k, bodies in enumerate(partner_bodies):
         for b in bodies:
@@ -27,9 +29,9 @@ def mujoco_pair_forces(model: mujoco.MjModel, data: mujoco.MjData, object_geom: 
     f6 = np.zeros(6)
     for i in range(data.ncon):
         c = data.contact[i]
-        if c.geom1 == object_geom:
+        if c.geom1 in geoms:
             other, sign = c.geom2, -1.0  # the force acts on geom2 along +normal
-        elif c.geom2 == object_geom:
+        elif c.geom2 in geoms:
             other, sign = c.geom1, 1.0
         else:
             continue
@@ -69,7 +71,7 @@ def force_agreement(policy, env_id: str, seeds, threshold: float = 0.05,
         u = env.unwrapped
         m = u.model
         policy.bind(u)
-        obj = int(m.geom("cube_geom").id)
+        obj = policy.template.object_geoms
         groups = [[int(m.body(name).id)] for name in policy.links]
         names = list(policy.links)
         if policy.template.table_z is not None:

@@ -8,12 +8,13 @@ points, the terms are (each a tensor ``(B, ...)``, already multiplied by its wei
 * ``gap_force``  ``(P_k - Q_k) ⊗ f_k``, the 9 products of the paper's Eq. (1): zero when the
   points meet *or* the force vanishes, so the optimiser may choose either;
 * ``force``      ``f_k`` (the force magnitude term of Eq. (1); a small regulariser);
-* ``overlap``    depth by which link shapes sink into the object box, and the object box
-  into the table (the overlap ``o`` of Eq. (1));
+* ``overlap``    depth by which link shapes sink into the object (a box, or a union of
+  shapes for a hinged wheel), and the object box into the table (the overlap ``o`` of Eq. (1));
 * ``table``      depth by which link shapes sink below the table top;
 * ``cone``       ``relu(|f_t| - mu f_n)``: deviation from the friction cone around the inward
   surface normal (pulling forces included: ``f_n < 0`` is outside the cone);
-* ``outside``    object points outside the box (relu of the face-plane distances), link points
+* ``outside``    object points outside the object (for the box: relu of the face-plane
+  distances), link points
   outside their link's collision shapes, table points off the table plane;
 * ``slip``       ``(v_P - v_Q) dt ⊗ f_k``: relative motion of the two contact points while a
   force is transmitted;
@@ -37,7 +38,6 @@ import torch
 from trainers.contact_gn.template import (
     State,
     TemplateModel,
-    box_normal,
     box_sdf,
     capsule_distance,
     quat_mul,
@@ -157,9 +157,10 @@ def _geometry(template: TemplateModel) -> _LinkGeometry:
     width = max(len(sl) for sl in slots)
     gather = torch.as_tensor([[offset[k] + i for k, i in sl] + [pad] * (width - len(sl))
                               for sl in slots], dtype=torch.long)
-    h = template.object_half
-    corners = torch.stack([torch.stack([x * h[0], y * h[1], z * h[2]])
-                           for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+    h = template.object_half  # the box's corners (for the table); none for other shapes
+    corners = t(np.zeros((0, 3))) if h is None else torch.stack(
+        [torch.stack([x * h[0], y * h[1], z * h[2]])
+         for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
     first = [shapes[0] for shapes in template.link_shapes]
     primary = (t([s.pos for s in first]), t([s.mat for s in first]), t([s.size for s in first]),
                torch.as_tensor([("capsule", "sphere", "box").index(s.kind) for s in first]))
@@ -195,7 +196,7 @@ def surface_anchors(template: TemplateModel, state: State, link_pos: torch.Tenso
     """The nearest points between each contact link and the object, as the contact proposal's
     reference: ``(object points (B, L, 3) in the object frame, link points (B, L, 3) in the link
     frames)``. The link point is the point of the link's first collision shape nearest to the
-    object's centre; the object point is the point of the box nearest to that link point.
+    object's centre; the object point is the point of the object nearest to that link point.
 
     The network proposes its contact points as offsets from these (``decode``): proposing
     absolute points starts every pair at the object's centre with zero force, a saddle of
@@ -216,8 +217,7 @@ def surface_anchors(template: TemplateModel, state: State, link_pos: torch.Tenso
     link_pt = pos + rotate(mat, local)
     world = link_pos + rotate(link_mat, link_pt)
     in_obj = rotate(rot.transpose(-1, -2).unsqueeze(1), world - state.pos.unsqueeze(1))
-    half = template.object_half
-    return torch.maximum(torch.minimum(in_obj, half), -half), link_pt
+    return template.object_shape.clamp(in_obj), link_pt
 
 
 def orientation_error(quat: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
@@ -254,7 +254,7 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     out["force"] = (w.force * c) * f.flatten(1)
 
     # points on their shapes
-    outside = [torch.relu(contacts.obj_points.abs() - template.object_half).flatten(1),
+    outside = [template.object_shape.outside(contacts.obj_points).flatten(1),
                torch.relu(_link_point_distance(template, contacts.partner_points[:, :n_links]))]
     if has_table:
         outside.append(contacts.partner_points[:, n_links:, 2] - template.table_z)
@@ -264,7 +264,7 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     world = link_pos[:, geo.sample_link] + rotate(link_mat[:, geo.sample_link],
                                                    geo.sample_points)
     in_obj = rotate(rot.transpose(-1, -2).unsqueeze(1), world - state.pos.unsqueeze(1))
-    overlap = [torch.relu(geo.sample_radii - box_sdf(in_obj, template.object_half))]
+    overlap = [torch.relu(geo.sample_radii - template.object_shape.sdf(in_obj))]
     if has_table:
         cz = state.pos[:, 2:3] + rotate(rot.unsqueeze(1), geo.corners)[..., 2]
         overlap.append(torch.relu(template.table_z - cz))
@@ -273,8 +273,8 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     out["overlap"] = (w.overlap * c) * torch.cat(overlap, -1)
 
     # friction cone around the inward normal (object surface for links, +z for the table)
-    normals = -rotate(rot.unsqueeze(1), box_normal(contacts.obj_points[:, :n_links],
-                                                   template.object_half))
+    normals = -rotate(rot.unsqueeze(1), template.object_shape.normal(
+        contacts.obj_points[:, :n_links]))
     if has_table:
         normals = torch.cat([normals, geo.up.expand(normals.shape[0], 1, 3)], 1)
     fn = (f * normals).sum(-1)

@@ -7,6 +7,10 @@
   proposed contact forces: semi-implicit Euler on the linear and angular velocity (world frame,
   with the gyroscopic term), then the position, and a first-order quaternion update followed by
   normalisation.
+* A **hinged object** (WheelTurn's wheel: one hinge to a fixed or mocap parent) turns about its
+  axis only: the proposed forces' torque about the axis, against the joint's viscous damping
+  (integrated implicitly) and dry friction (a regularised Coulomb term), drives its angular
+  velocity; its position stays put.
 * The **table is a contact partner** like any link: its contact point lies on the table plane.
 
 No MuJoCo call happens here after construction; every function is out-of-place torch arithmetic
@@ -30,7 +34,9 @@ from dexenvs.kinematics import TorchKinematics
 _BOX = int(mujoco.mjtGeom.mjGEOM_BOX)
 _CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
 _SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
+_CYLINDER = int(mujoco.mjtGeom.mjGEOM_CYLINDER)
 _FREE = int(mujoco.mjtJoint.mjJNT_FREE)
+_HINGE = int(mujoco.mjtJoint.mjJNT_HINGE)
 
 
 # ------------------------------------------------------------------------ quaternions
@@ -62,8 +68,9 @@ def rotate(mat: torch.Tensor, v: torch.Tensor) -> torch.Tensor:
 # ------------------------------------------------------------------------ shapes
 @dataclass(frozen=True)
 class Shape:
-    """A collision primitive in its body's frame: a box (``size`` = half extents), a capsule
-    (``size`` = radius, half length along local z) or a sphere (``size[0]`` = radius)."""
+    """A collision primitive in its body's frame: a box (``size`` = half extents), a capsule or
+    a cylinder (``size`` = radius, half length along local z) or a sphere (``size[0]`` =
+    radius)."""
 
     kind: str
     pos: np.ndarray
@@ -71,13 +78,17 @@ class Shape:
     size: np.ndarray
 
 
-def _shapes(model: mujoco.MjModel, body: int) -> list[Shape]:
+def _shapes(model: mujoco.MjModel, body: int, cylinders: bool = False) -> list[Shape]:
+    """The body's colliding box/capsule/sphere geoms (and cylinders when ``cylinders``)."""
+    kinds = {_BOX: "box", _CAPSULE: "capsule", _SPHERE: "sphere"}
+    if cylinders:
+        kinds[_CYLINDER] = "cylinder"
     out = []
     for g in range(model.ngeom):
         if model.geom_bodyid[g] != body or (model.geom_contype[g] == 0
                                             and model.geom_conaffinity[g] == 0):
             continue
-        kind = {_BOX: "box", _CAPSULE: "capsule", _SPHERE: "sphere"}.get(int(model.geom_type[g]))
+        kind = kinds.get(int(model.geom_type[g]))
         if kind is None:
             continue
         mat = np.zeros(9)
@@ -112,6 +123,120 @@ def capsule_distance(points: torch.Tensor, radius, half_length) -> torch.Tensor:
         - radius
 
 
+class BoxShape:
+    """The object as one box centred on its frame (the cube tasks); points in that frame."""
+
+    def __init__(self, half: torch.Tensor) -> None:
+        self.half = half
+
+    def sdf(self, p: torch.Tensor) -> torch.Tensor:
+        return box_sdf(p, self.half)
+
+    def clamp(self, p: torch.Tensor) -> torch.Tensor:
+        """The point of the solid box nearest to each point (the point itself inside)."""
+        return torch.maximum(torch.minimum(p, self.half), -self.half)
+
+    def normal(self, p: torch.Tensor) -> torch.Tensor:
+        return box_normal(p, self.half)
+
+    def outside(self, p: torch.Tensor) -> torch.Tensor:
+        """(..., 3): how far each point lies beyond each face pair (zero on or in the box)."""
+        return torch.relu(p.abs() - self.half)
+
+
+class UnionShape:
+    """The object as a union of capsules, spheres, cylinders and boxes (a wheel: hub, spokes
+    and rim segments); points in the object's frame. Each query goes to the shape with the
+    smallest signed distance."""
+
+    KINDS = ("capsule", "sphere", "cylinder", "box")
+
+    def __init__(self, shapes: Sequence[Shape], dtype: torch.dtype) -> None:
+        if not shapes:
+            raise ValueError("a union shape needs at least one shape")
+
+        def t(x):
+            return torch.as_tensor(np.asarray(x, dtype=float), dtype=dtype)
+
+        self.kind = torch.as_tensor([self.KINDS.index(s.kind) for s in shapes])
+        self.pos = t([s.pos for s in shapes])
+        self.mat = t([s.mat for s in shapes])
+        self.size = t([s.size for s in shapes])
+        self.radius = torch.where(self.kind == 3, torch.zeros_like(self.size[:, 0]),
+                                  self.size[:, 0])
+        self.half_len = torch.where(self.kind == 1, torch.zeros_like(self.size[:, 1]),
+                                    self.size[:, 1])
+        self.extent = float(max(np.linalg.norm(s.pos) + np.max(s.size) for s in shapes))
+
+    def _per_shape(self, p: torch.Tensor):
+        """Signed distance (..., S), nearest solid point (..., S, 3) and outward normal
+        (..., S, 3) of every shape, the latter two in the object frame."""
+        c = rotate(self.mat.transpose(-1, -2), p.unsqueeze(-2) - self.pos)  # shape frames
+        k, r, h = self.kind, self.radius, self.half_len
+        eps = 1e-12
+        # capsule / sphere: the axis point, then the radius toward c
+        axis = torch.cat([torch.zeros_like(c[..., :2]),
+                          torch.maximum(torch.minimum(c[..., 2:], h.unsqueeze(-1)),
+                                        -h.unsqueeze(-1))], -1)
+        v = c - axis
+        vn = v.pow(2).sum(-1).add(eps).sqrt()
+        round_sdf = vn - r
+        # on the axis itself the direction is undefined: take the shape's local x
+        on_axis = (v.pow(2).sum(-1) < 1e-14).unsqueeze(-1)
+        round_dir = torch.where(on_axis, torch.tensor([1.0, 0.0, 0.0], dtype=c.dtype),
+                                v / vn.unsqueeze(-1))
+        round_pt = torch.where((round_sdf > 0).unsqueeze(-1), axis + r.unsqueeze(-1) * round_dir,
+                               c)
+        # cylinder (axis z): radial and axial excess
+        rho = c[..., :2].pow(2).sum(-1).add(eps).sqrt()
+        dr, dz = rho - r, c[..., 2].abs() - h
+        cyl_sdf = (torch.relu(dr).pow(2) + torch.relu(dz).pow(2)).add(eps).sqrt() - eps ** 0.5 \
+            + torch.clamp(torch.maximum(dr, dz), max=0)
+        scale = torch.clamp(r / rho, max=1.0).unsqueeze(-1)
+        cyl_pt = torch.cat([c[..., :2] * scale,
+                            torch.maximum(torch.minimum(c[..., 2:], h.unsqueeze(-1)),
+                                          -h.unsqueeze(-1))], -1)
+        radial = torch.cat([c[..., :2] / rho.unsqueeze(-1), torch.zeros_like(c[..., 2:])], -1)
+        axial = torch.cat([torch.zeros_like(c[..., :2]), torch.sign(c[..., 2:] + 1e-12)], -1)
+        away = c - cyl_pt
+        away_n = away.pow(2).sum(-1, keepdim=True).add(eps).sqrt()
+        cyl_n = torch.where((cyl_sdf > 0).unsqueeze(-1), away / away_n,
+                            torch.where((dr > dz).unsqueeze(-1), radial, axial))
+        # box
+        bsize = self.size
+        box_pt = torch.maximum(torch.minimum(c, bsize), -bsize)
+        box_d = box_sdf(c, bsize)
+        box_n = box_normal(c, bsize)
+        is_cyl, is_box = (k == 2), (k == 3)
+        sdf = torch.where(is_box, box_d, torch.where(is_cyl, cyl_sdf, round_sdf))
+        pt = torch.where(is_box.unsqueeze(-1), box_pt,
+                         torch.where(is_cyl.unsqueeze(-1), cyl_pt, round_pt))
+        n = torch.where(is_box.unsqueeze(-1), box_n,
+                        torch.where(is_cyl.unsqueeze(-1), cyl_n, round_dir))
+        return sdf, self.pos + rotate(self.mat, pt), rotate(self.mat, n)
+
+    def _nearest(self, p: torch.Tensor):
+        sdf, pt, n = self._per_shape(p)
+        i = sdf.argmin(-1, keepdim=True)
+        pick = i.unsqueeze(-1).expand(*i.shape, 3)
+        return sdf.gather(-1, i).squeeze(-1), pt.gather(-2, pick).squeeze(-2), \
+            n.gather(-2, pick).squeeze(-2)
+
+    def sdf(self, p: torch.Tensor) -> torch.Tensor:
+        return self._per_shape(p)[0].min(-1).values
+
+    def clamp(self, p: torch.Tensor) -> torch.Tensor:
+        """The point of the solid nearest to each point (the point itself inside)."""
+        return self._nearest(p)[1]
+
+    def normal(self, p: torch.Tensor) -> torch.Tensor:
+        return self._nearest(p)[2]
+
+    def outside(self, p: torch.Tensor) -> torch.Tensor:
+        """(..., 1): distance of each point outside the solid (zero on or in it)."""
+        return torch.relu(self.sdf(p)).unsqueeze(-1)
+
+
 # ------------------------------------------------------------------------ state
 @dataclass
 class State:
@@ -132,7 +257,9 @@ class TemplateModel:
         model: the env's compiled MjModel.
         robot_joints: names of the robot joints the policy commands (hinges/slides).
         links: body names of the contact links (e.g. the five distal phalanges and the palm).
-        object_body: the free body the task moves (its centre of mass must be its frame origin).
+        object_body: the body the task moves: free (one centred box geom) or on one hinge
+            through its origin (a union of box/capsule/sphere/cylinder geoms); its centre of
+            mass must be its frame origin.
         table_z: height of the table top (the table is the plane z = table_z), or None for no
             table partner.
         qpos0: the model qpos the kinematics fills in for joints not commanded.
@@ -167,22 +294,48 @@ class TemplateModel:
                 raise ValueError(f"contact link {name!r} has no box/capsule/sphere collision geom")
         body = model.body(object_body)
         jnt = [j for j in range(model.njnt) if model.jnt_bodyid[j] == body.id]
-        if len(jnt) != 1 or model.jnt_type[jnt[0]] != _FREE:
-            raise ValueError(f"object body {object_body!r} must have exactly one free joint")
+        if len(jnt) != 1 or model.jnt_type[jnt[0]] not in (_FREE, _HINGE):
+            raise ValueError(f"object body {object_body!r} must have exactly one free or hinge "
+                             "joint")
         if np.abs(model.body_ipos[body.id]).max() > 1e-9:
             raise ValueError(f"object body {object_body!r}: its centre of mass must be at its "
                              f"frame origin, got ipos {model.body_ipos[body.id]}")
+        self.object_body = object_body
         self.object_qpos = int(model.jnt_qposadr[jnt[0]])
         self.object_dof = int(model.jnt_dofadr[jnt[0]])
         self.mass = float(model.body_mass[body.id])
         imat = np.zeros(9)
         mujoco.mju_quat2Mat(imat, model.body_iquat[body.id])
         imat = imat.reshape(3, 3)
-        self.inertia = self._t(imat @ np.diag(model.body_inertia[body.id]) @ imat.T)
-        shapes = _shapes(model, body.id)
-        if len(shapes) != 1 or shapes[0].kind != "box" or np.abs(shapes[0].pos).max() > 1e-9:
-            raise ValueError(f"object body {object_body!r} must have one centred box geom")
-        self.object_half = self._t(shapes[0].size)
+        inertia = imat @ np.diag(model.body_inertia[body.id]) @ imat.T
+        self.inertia = self._t(inertia)
+        self.hinge = model.jnt_type[jnt[0]] == _HINGE
+        if self.hinge:
+            if np.abs(model.jnt_pos[jnt[0]]).max() > 1e-9:
+                raise ValueError(f"object body {object_body!r}: its hinge must pass through the "
+                                 f"body's origin, got pos {model.jnt_pos[jnt[0]]}")
+            axis = np.asarray(model.jnt_axis[jnt[0]], dtype=float)
+            axis = axis / np.linalg.norm(axis)
+            self.axis_local = self._t(axis)
+            d = self.object_dof
+            self.hinge_inertia = float(axis @ inertia @ axis + model.dof_armature[d])
+            self.hinge_damping = float(model.dof_damping[d])
+            self.hinge_friction = float(model.dof_frictionloss[d])
+            shapes = _shapes(model, body.id, cylinders=True)
+            if not shapes:
+                raise ValueError(f"object body {object_body!r} has no box/capsule/sphere/"
+                                 "cylinder collision geom")
+            self.object_shape = UnionShape(shapes, dtype)
+            self.object_half = None
+        else:
+            shapes = _shapes(model, body.id)
+            if len(shapes) != 1 or shapes[0].kind != "box" or np.abs(shapes[0].pos).max() > 1e-9:
+                raise ValueError(f"object body {object_body!r} must have one centred box geom")
+            self.object_half = self._t(shapes[0].size)
+            self.object_shape = BoxShape(self.object_half)
+        self.object_geoms = tuple(
+            g for g in range(model.ngeom) if model.geom_bodyid[g] == body.id
+            and (model.geom_contype[g] or model.geom_conaffinity[g]))
         self.gravity = self._t(model.opt.gravity)
         self.table_z = None if table_z is None else float(table_z)
 
@@ -219,18 +372,33 @@ class TemplateModel:
         n = len(self.link_names)
         return pos[:, :n], mat[:, :n]
 
-    def initial_state(self, qpos: np.ndarray, qvel: np.ndarray) -> State:
+    def initial_state(self, qpos: np.ndarray, qvel: np.ndarray, object_pose=None) -> State:
         """The template state of MuJoCo ``qpos`` / ``qvel`` (arrays of shape (B, nq) and
         (B, nv)): the commanded joints, the object's pose, its world linear velocity and its
         angular velocity turned from the body frame (MuJoCo's free-joint convention) to the
-        world frame."""
+        world frame. A hinged object's pose depends on its parent (a mocap stand), so it comes
+        from the simulator: ``object_pose = (xpos (B, 3), xquat (B, 4))`` of the object body;
+        its angular velocity is the hinge rate about the axis."""
         qpos = self._t(np.atleast_2d(qpos))
         qvel = self._t(np.atleast_2d(qvel))
+        q = qpos[:, self.qpos_index]
+        if self.hinge:
+            if object_pose is None:
+                raise ValueError("a hinged object's world pose comes from the simulator: pass "
+                                 "object_pose=(data.xpos[body], data.xquat[body]) per rollout")
+            pos = self._t(np.reshape(object_pose[0], (-1, 3)))
+            quat = self._t(np.reshape(object_pose[1], (-1, 4)))
+            if pos.shape[0] != q.shape[0] or quat.shape[0] != q.shape[0]:
+                raise ValueError(f"object_pose needs one pose per rollout ({q.shape[0]}), got "
+                                 f"{tuple(pos.shape)} and {tuple(quat.shape)}")
+            axis = rotate(quat_to_mat(quat), self.axis_local)
+            return State(q=q, pos=pos, quat=quat, vel=torch.zeros_like(pos),
+                         omega=qvel[:, self.object_dof:self.object_dof + 1] * axis,
+                         qdot=torch.zeros_like(q))
         a, d = self.object_qpos, self.object_dof
         quat = qpos[:, a + 3:a + 7]
         omega_body = qvel[:, d + 3:d + 6]
-        return State(q=qpos[:, self.qpos_index], pos=qpos[:, a:a + 3], quat=quat,
-                     qdot=torch.zeros_like(qpos[:, self.qpos_index]),
+        return State(q=q, pos=qpos[:, a:a + 3], quat=quat, qdot=torch.zeros_like(q),
                      vel=qvel[:, d:d + 3], omega=rotate(quat_to_mat(quat), omega_body))
 
     # ------------------------------------------------------------------ dynamics
@@ -242,6 +410,8 @@ class TemplateModel:
         object where the forces act; ``forces`` (B, K, 3): world forces *on the object*."""
         dt = self.dt if dt is None else float(dt)
         q = state.q + dt * qdot
+        if self.hinge:
+            return self._hinge_step(state, q, qdot, points, forces, dt)
         total = forces.sum(1) + self.mass * self.gravity
         torque = torch.linalg.cross(points - state.pos.unsqueeze(1), forces, dim=-1).sum(1)
         rot = quat_to_mat(state.quat)
@@ -255,3 +425,29 @@ class TemplateModel:
         quat = state.quat + quat_mul(half, state.quat)
         quat = quat / quat.pow(2).sum(-1, keepdim=True).sqrt()
         return State(q=q, pos=pos, quat=quat, vel=vel, omega=omega, qdot=qdot)
+
+    def _hinge_step(self, state: State, q, qdot, points, forces, dt: float) -> State:
+        """The hinged object: the forces' torque about the axis (through the body's origin,
+        where its centre of mass is, so gravity has none) against the hinge's damping
+        (implicit, stable for any ``dt``) and dry friction. The friction impulse over a step,
+        ``delta = dt * frictionloss / I``, takes ``delta tanh(w / (2 delta))`` off the rate
+        before the damping: Coulomb's for ``|w| >> delta`` (a constant torque ``tau`` then
+        settles at ``(tau - frictionloss) / damping``), and half the rate near rest instead of
+        sticking, so a push from rest still has a gradient."""
+        rot = quat_to_mat(state.quat)
+        axis = rotate(rot, self.axis_local)
+        torque = torch.linalg.cross(points - state.pos.unsqueeze(1), forces, dim=-1).sum(1)
+        tau = (torque * axis).sum(-1)
+        w = (state.omega * axis).sum(-1)
+        inertia = self.hinge_inertia
+        w = w + dt * tau / inertia
+        delta = dt * self.hinge_friction / inertia
+        if delta > 0:
+            w = w - delta * torch.tanh(w / (2.0 * delta))
+        w = w / (1.0 + dt * self.hinge_damping / inertia)
+        omega = w.unsqueeze(-1) * axis
+        half = torch.cat([torch.zeros_like(omega[..., :1]), 0.5 * dt * omega], -1)
+        quat = state.quat + quat_mul(half, state.quat)
+        quat = quat / quat.pow(2).sum(-1, keepdim=True).sqrt()
+        return State(q=q, pos=state.pos, quat=quat, vel=torch.zeros_like(state.vel),
+                     omega=omega, qdot=qdot)

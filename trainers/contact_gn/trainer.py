@@ -60,7 +60,11 @@ LINKS = {
     "CubeTwoFinger": ("rh_ffdistal", "rh_thdistal"),
     "CubeGrasp": ("rh_ffdistal", "rh_mfdistal", "rh_rfdistal", "rh_lfdistal", "rh_thdistal",
                   "rh_palm"),
+    # the wheel is turned with the fingers (the palm above the wheel plane stays clear)
+    "WheelTurn": ("rh_ffdistal", "rh_mfdistal", "rh_rfdistal", "rh_lfdistal", "rh_thdistal"),
 }
+#: the bodies contact_gn can model as its object: free cubes and the hinged wheel
+OBJECT_BODIES = ("cube", "wheel")
 DEFAULT_LINKS = LINKS["CubeGrasp"]
 
 
@@ -147,10 +151,13 @@ def template_for(env, links, dtype):
     from trainers.contact_gn.template import TemplateModel
 
     m = env.model
-    if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "cube") < 0:
+    found = [b for b in OBJECT_BODIES if mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, b) >= 0]
+    if not found:
         raise ValueError(f"contact_gn models a free cube (CubeTwoFinger, CubeGrasp, CubeReorient, "
-                         f"CubeFlipX/Y/Z); {env.spec.id if env.spec else env!r} has no 'cube' "
-                         "body (a hinged object such as WheelTurn's wheel is not modelled)")
+                         f"CubeFlipX/Y/Z) or a hinged wheel (WheelTurn); "
+                         f"{env.spec.id if env.spec else env!r} has no body named "
+                         f"{' or '.join(repr(b) for b in OBJECT_BODIES)}")
+    obj = found[0]
     act_joint = [m.joint(int(j)).name for j in m.actuator_trnid[env.active_actuators, 0]]
     robot = build_robot_model(env)
     couplings = []
@@ -162,10 +169,13 @@ def template_for(env, links, dtype):
     # The table is a partner when the cube rests on it at reset (not for the in-hand tasks).
     # Its plane sits 1 mm below the top: MuJoCo's soft contact lets a resting cube sink about
     # 0.7 mm, which would otherwise count as overlap in every reset state.
-    cube = m.body("cube").id
-    bottom = float(env.data.xpos[cube, 2]) - float(m.geom_size[m.body_geomadr[cube], 2])
-    table_z = TABLE_TOP - 1e-3 if abs(bottom - TABLE_TOP) < 5e-3 else None
-    t = TemplateModel(m, act_joint, list(links), "cube", table_z,
+    # A hinged object hangs on its hinge: no table partner either.
+    body = m.body(obj).id
+    table_z = None
+    if obj == "cube":
+        bottom = float(env.data.xpos[body, 2]) - float(m.geom_size[m.body_geomadr[body], 2])
+        table_z = TABLE_TOP - 1e-3 if abs(bottom - TABLE_TOP) < 5e-3 else None
+    t = TemplateModel(m, act_joint, list(links), obj, table_z,
                       qpos0=env.data.qpos.copy(),
                       dtype=torch.float64 if dtype == "float64" else torch.float32,
                       couplings=couplings, extra_bodies=[palm])
@@ -193,14 +203,39 @@ def limit_command(template, qdot, previous):
     return previous + torch.maximum(torch.minimum(qdot - previous, step), -step)
 
 
-def goal_of(task, env) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """(goal position, goal quaternion) of the task at its current reset."""
+def goal_of(task, env, template=None) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(goal position, goal quaternion) of the task in its current state. A hinged object's
+    goal is a hinge angle (shape (1,), WheelTurn's); with its ``template`` it becomes the pose
+    the object reaches turned from where it is now to that angle."""
     g = np.asarray(task.desired_goal(env), dtype=float)
     if g.shape == (7,):
         return g[:3], g[3:]
     if g.shape == (3,):
         return g, None
-    raise ValueError(f"contact_gn supports goals of a position (3) or a pose (7), got {g.shape}")
+    if g.shape == (1,) and template is not None and template.hinge:
+        import mujoco
+
+        d = env.data
+        body = env.model.body(template.object_body).id
+        turn = float(g[0]) - float(d.qpos[template.object_qpos])
+        mat = d.xmat[body].reshape(3, 3)
+        axis = mat @ template.axis_local.numpy()
+        rot = np.zeros(4)
+        mujoco.mju_axisAngle2Quat(rot, axis, turn)
+        quat = np.zeros(4)
+        mujoco.mju_mulQuat(quat, rot, d.xquat[body])
+        return d.xpos[body].copy(), quat
+    raise ValueError(f"contact_gn supports goals of a position (3), a pose (7) or, for a hinged "
+                     f"object, a hinge angle (1), got {g.shape}")
+
+
+def object_pose(template, env) -> tuple[np.ndarray, np.ndarray] | None:
+    """The object body's world (position, quaternion) when the template needs it (a hinged
+    object, whose pose its mocap parent sets); None for a free object (qpos has it)."""
+    if not template.hinge:
+        return None
+    body = env.model.body(template.object_body).id
+    return env.data.xpos[body].copy(), env.data.xquat[body].copy()
 
 
 def n_features(template) -> int:
@@ -265,7 +300,12 @@ def force_unit(template) -> float:
     """Newtons per scaled force output: ten object weights, so a raw network output of 1 at
     the default ``output_scale`` 0.1 is one weight (a 36 g cube weighs 0.36 N; a fixed
     newton scale made the initial force noise comparable to it and the first rollouts
-    chaotic)."""
+    chaotic). A hinged object's weight rests on its hinge, so its unit is ten times the force
+    at its outer edge that its hinge friction plus damping at 1 rad/s resist (WheelTurn's
+    wheel: 0.13 N m at about 0.1 m, so about 12 N)."""
+    if template.hinge:
+        resist = template.hinge_friction + template.hinge_damping * 1.0
+        return 10.0 * max(resist, 1e-3) / template.object_shape.extent
     return 10.0 * template.mass * float(template.gravity.norm())
 
 
@@ -278,6 +318,8 @@ def resting_bias(net, template, output_scale: float) -> None:
     import torch
 
     n, k = template.n_joints, len(template.link_names)
+    if template.hinge:  # the hinge carries the object
+        return
     if template.table_z is not None:
         base = n + 9 * k  # the table pair's 9 outputs: object point, partner offset, force
     elif template.link_names[-1].endswith("palm"):
@@ -370,13 +412,15 @@ class ContactGNPolicy(BasePolicy):
                                "policy.bind(env.unwrapped) first (the harness does)")
         env, t = self._env, self.template
         d = env.data
-        state = t.initial_state(d.qpos[None], d.qvel[None])
+        pose = object_pose(t, env)
+        state = t.initial_state(d.qpos[None], d.qvel[None],
+                                None if pose is None else (pose[0][None], pose[1][None]))
         if self._targets is None:  # a new episode: the robot starts at rest
             self._targets = d.ctrl[env.active_actuators].copy()
             self._command = torch.zeros(1, t.n_joints, dtype=t.dtype)
             self._offset = np.zeros(t.n_joints)
         state = dataclasses.replace(state, qdot=self._command)
-        goal_pos, goal_quat = goal_of(env.task, env)
+        goal_pos, goal_quat = goal_of(env.task, env, t)
         gp = None if goal_pos is None else torch.as_tensor(goal_pos[None])
         gq = None if goal_quat is None else torch.as_tensor(goal_quat[None])
         with torch.no_grad():
@@ -490,6 +534,10 @@ class ContactGNTrainer(Trainer):
             env.reset(seed=self.draw_env_seed())
             self.links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
             self.template = template_for(base, self.links, cfg.dtype)
+            if cfg.contact_model == "penalty" and self.template.hinge:
+                raise ValueError("contact_model='penalty' models a free box pushed by soft "
+                                 "contacts; the hinged object of "
+                                 f"{env_id} needs contact_model='proposed'")
             self._pool = self._draw_states(env, cfg.pool)
             self._test_pool = self._draw_states(env, cfg.test_rollouts)
             limit = env.spec.max_episode_steps if env.spec is not None else None
@@ -522,16 +570,28 @@ class ContactGNTrainer(Trainer):
     def _draw_states(self, env, n: int) -> dict:
         """``n`` reset states (qpos, qvel, goal) of the env from fresh training seeds."""
         base = env.unwrapped
-        qpos, qvel, gpos, gquat = [], [], [], []
+        qpos, qvel, gpos, gquat, opos, oquat = [], [], [], [], [], []
+        t = self.template
         for _ in range(n):
             env.reset(seed=self.draw_env_seed())
             qpos.append(base.data.qpos.copy())
             qvel.append(base.data.qvel.copy())
-            gp, gq = goal_of(base.task, base)
+            gp, gq = goal_of(base.task, base, t)
             gpos.append(gp)
             gquat.append(gq)
+            pose = object_pose(t, base)
+            if pose is not None:
+                opos.append(pose[0])
+                oquat.append(pose[1])
         return {"qpos": np.array(qpos), "qvel": np.array(qvel), "gpos": np.array(gpos),
-                "gquat": None if gquat[0] is None else np.array(gquat)}
+                "gquat": None if gquat[0] is None else np.array(gquat),
+                "opos": np.array(opos) if opos else None,
+                "oquat": np.array(oquat) if oquat else None}
+
+    def _initial(self, pool: dict, idx):
+        """Template states of the pool entries ``idx``."""
+        pose = None if pool["opos"] is None else (pool["opos"][idx], pool["oquat"][idx])
+        return self.template.initial_state(pool["qpos"][idx], pool["qvel"][idx], pose)
 
     def test_loss(self, terms: dict | None = None) -> float | None:
         """Loss of the held-out rollouts at full consistency (comparable across solvers and
@@ -574,7 +634,7 @@ class ContactGNTrainer(Trainer):
         t, cfg = self.template, self.config
         if start is None:
             pool = self._pool if pool is None else pool
-            start = t.initial_state(pool["qpos"][idx], pool["qvel"][idx])
+            start = self._initial(pool, idx)
             gpos = torch.as_tensor(pool["gpos"][idx], dtype=t.dtype)
             gquat = None if pool["gquat"] is None else torch.as_tensor(pool["gquat"][idx],
                                                                        dtype=t.dtype)
@@ -636,7 +696,7 @@ class ContactGNTrainer(Trainer):
         if buf is None or len(buf["age"]) < max(n_cont, 1):
             n_cont = 0
         idx = self.rng.integers(len(pool["qpos"]), size=cfg.batch - n_cont)
-        state = t.initial_state(pool["qpos"][idx], pool["qvel"][idx])
+        state = self._initial(pool, idx)
         gpos = torch.as_tensor(pool["gpos"][idx], dtype=t.dtype)
         gquat = None if pool["gquat"] is None else torch.as_tensor(pool["gquat"][idx],
                                                                    dtype=t.dtype)
