@@ -154,3 +154,39 @@ def test_rollouts_continue_from_where_earlier_ones_ended():
     assert off._continued is None
     with pytest.raises(ValueError, match="continue_fraction"):
         trainers.make("contact_gn", continue_fraction=1.0)
+
+
+def test_the_whole_hand_must_stay_out_of_the_wheel():
+    """For WheelTurn the overlap term also covers the hand's non-contact bodies (palm,
+    proximal and middle phalanges, ...): with the wheel moved onto the palm it is positive,
+    and without the collision bodies (``collisions="none"``) it is not."""
+    import gymnasium as gym
+
+    from trainers.contact_gn.residuals import Contacts, Weights, step_residuals
+    from trainers.contact_gn.trainer import LINKS, object_pose, template_for
+
+    env = gym.make("dexenvs/WheelTurn-v1")
+    try:
+        env.reset(seed=0)
+        u = env.unwrapped
+        overlap = {}
+        for mode in ("auto", "none"):
+            t = template_for(u, LINKS["WheelTurn"], "float64", collisions=mode)
+            assert bool(t.collision_names) == (mode == "auto")
+            assert "rh_palm" in t.collision_names or mode == "none"
+            pose = object_pose(t, u)
+            s = t.initial_state(u.data.qpos[None], u.data.qvel[None],
+                                (pose[0][None], pose[1][None]))
+            palm = u.data.xpos[u.model.body("rh_palm").id]
+            s.pos = torch.as_tensor(palm[None], dtype=t.dtype)  # the wheel's hub in the palm
+            k = t.n_pairs
+            zero = torch.zeros(1, k, 3, dtype=t.dtype)
+            contacts = Contacts(zero, zero.clone(), zero.clone())
+            terms = step_residuals(t, s, s, torch.zeros(1, t.n_joints, dtype=t.dtype),
+                                   contacts, None, None, Weights())
+            overlap[mode] = float(terms["overlap"].abs().sum())
+    finally:
+        env.close()
+    assert overlap["auto"] > overlap["none"] + 1.0, overlap
+    with pytest.raises(ValueError, match="collisions"):
+        template_for(u, LINKS["WheelTurn"], "float64", collisions="some")

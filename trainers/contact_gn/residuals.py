@@ -8,8 +8,9 @@ points, the terms are (each a tensor ``(B, ...)``, already multiplied by its wei
 * ``gap_force``  ``(P_k - Q_k) ⊗ f_k``, the 9 products of the paper's Eq. (1): zero when the
   points meet *or* the force vanishes, so the optimiser may choose either;
 * ``force``      ``f_k`` (the force magnitude term of Eq. (1); a small regulariser);
-* ``overlap``    depth by which link shapes sink into the object (a box, or a union of
-  shapes for a hinged wheel), and the object box into the table (the overlap ``o`` of Eq. (1));
+* ``overlap``    depth by which link shapes (and the template's collision bodies, e.g. the
+  rest of the hand above WheelTurn's wheel) sink into the object (a box, or a union of shapes
+  for a hinged wheel), and the object box into the table (the overlap ``o`` of Eq. (1));
 * ``table``      depth by which link shapes sink below the table top;
 * ``cone``       ``relu(|f_t| - mu f_n)``: deviation from the friction cone around the inward
   surface normal (pulling forces included: ``f_n < 0`` is outside the cone);
@@ -171,6 +172,38 @@ def _geometry(template: TemplateModel) -> _LinkGeometry:
     return geo
 
 
+def _collision_samples(template: TemplateModel) -> tuple[torch.Tensor, torch.Tensor,
+                                                         torch.Tensor]:
+    """Sample points of the collision bodies' shapes (body frames): ``(owner (N,), points
+    (N, 3), radii (N,))``. A capsule gives its axis ends and centre with its radius; a box a
+    3 x 3 x 3 grid of points over its volume (radius 0), so a thin rim cannot slip between
+    the corners of a palm-sized box; a sphere its centre."""
+    cache = getattr(template, "_collision_samples", None)
+    if cache is not None:
+        return cache
+    pts, radii, owner = [], [], []
+    for body, shapes in enumerate(template.collision_shapes):
+        for sh in shapes:
+            if sh.kind == "capsule":
+                local, r = [[0, 0, -sh.size[1]], [0, 0, 0], [0, 0, sh.size[1]]], sh.size[0]
+            elif sh.kind == "sphere":
+                local, r = [[0, 0, 0]], sh.size[0]
+            else:
+                h = sh.size
+                local = [[x * h[0], y * h[1], z * h[2]] for x in (-1, 0, 1) for y in (-1, 0, 1)
+                         for z in (-1, 0, 1)]
+                r = 0.0
+            pts.append(sh.pos + np.asarray(local, dtype=float) @ sh.mat.T)
+            radii += [float(r)] * len(local)
+            owner += [body] * len(local)
+    dt = template.dtype
+    out = (torch.as_tensor(owner, dtype=torch.long),
+           torch.as_tensor(np.concatenate(pts) if pts else np.zeros((0, 3)), dtype=dt),
+           torch.as_tensor(radii, dtype=dt))
+    template._collision_samples = out
+    return out
+
+
 def _link_point_distance(template: TemplateModel, points: torch.Tensor) -> torch.Tensor:
     """Signed distance (B, L) of link-frame points (B, L, 3), one per link, to the nearest of
     that link's collision shapes."""
@@ -233,12 +266,14 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
                    contacts: Contacts, goal_pos: torch.Tensor | None,
                    goal_quat: torch.Tensor | None, weights: Weights,
                    consistency: float = 1.0, poses=None,
-                   poses_next=None) -> dict[str, torch.Tensor]:
+                   poses_next=None, collision_poses=None) -> dict[str, torch.Tensor]:
     """The weighted residual terms of one step (``state`` -> ``nxt`` under ``qdot`` and
     ``contacts``), each of shape (B, ...). The physical terms are also scaled by
     ``consistency``; the task terms are measured on ``nxt``. ``poses`` / ``poses_next``: the
     contact links' (positions, rotations) at ``state.q`` / ``nxt.q`` when already computed
-    (:meth:`TemplateModel.link_poses`)."""
+    (:meth:`TemplateModel.link_poses`); ``collision_poses``: the collision bodies'
+    (positions, rotations) at ``state.q``, which the ``overlap`` term then also covers
+    (computed when the template has collision bodies and they are not given)."""
     w, c = weights, consistency
     geo = _geometry(template)
     n_links = len(template.link_names)
@@ -265,6 +300,16 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
                                                    geo.sample_points)
     in_obj = rotate(rot.transpose(-1, -2).unsqueeze(1), world - state.pos.unsqueeze(1))
     overlap = [torch.relu(geo.sample_radii - template.object_shape.sdf(in_obj))]
+    if template.collision_names:
+        if collision_poses is None:
+            pos_all, mat_all = template.body_poses(state.q)
+            first = n_links + len(template.extra_names)
+            collision_poses = (pos_all[:, first:], mat_all[:, first:])
+        owner, pts, radii = _collision_samples(template)
+        cpos, cmat = collision_poses
+        cworld = cpos[:, owner] + rotate(cmat[:, owner], pts)
+        c_obj = rotate(rot.transpose(-1, -2).unsqueeze(1), cworld - state.pos.unsqueeze(1))
+        overlap.append(torch.relu(radii - template.object_shape.sdf(c_obj)))
     if has_table:
         cz = state.pos[:, 2:3] + rotate(rot.unsqueeze(1), geo.corners)[..., 2]
         overlap.append(torch.relu(template.table_z - cz))

@@ -263,13 +263,17 @@ class TemplateModel:
         table_z: height of the table top (the table is the plane z = table_z), or None for no
             table partner.
         qpos0: the model qpos the kinematics fills in for joints not commanded.
+        collision_bodies: robot bodies that are no contact partner but whose collision shapes
+            must stay out of the object (the ``overlap`` residual); bodies without a box,
+            capsule or sphere geom are skipped.
     """
 
     def __init__(self, model: mujoco.MjModel, robot_joints: Sequence[str], links: Sequence[str],
                  object_body: str, table_z: float | None, qpos0=None,
                  dtype: torch.dtype = torch.float64,
                  couplings: Sequence[tuple[str, str, float]] = (),
-                 extra_bodies: Sequence[str] = ()) -> None:
+                 extra_bodies: Sequence[str] = (),
+                 collision_bodies: Sequence[str] = ()) -> None:
         self.dtype = dtype
         self.dt = float(model.opt.timestep)  # overwritten by the trainer to the control dt
         jids = [model.joint(j).id for j in robot_joints]
@@ -284,7 +288,12 @@ class TemplateModel:
         self.coupled_driver = torch.as_tensor(
             [list(robot_joints).index(d) for _, d, _ in couplings], dtype=torch.long)
         self.coupled_ratio = self._t([r for _, _, r in couplings])
-        self.kin = TorchKinematics(model, bodies=list(links) + list(extra_bodies), sites=[],
+        # robot bodies that only collide (their shapes must stay out of the object)
+        self.collision_names = tuple(b for b in collision_bodies
+                                     if b not in links and _shapes(model, model.body(b).id))
+        self.collision_shapes = [_shapes(model, model.body(b).id) for b in self.collision_names]
+        self.kin = TorchKinematics(model, bodies=list(links) + list(extra_bodies)
+                                   + list(self.collision_names), sites=[],
                                    dtype=dtype)
         self.link_names = tuple(links)
         self.extra_names = tuple(extra_bodies)
@@ -361,8 +370,8 @@ class TemplateModel:
         return qpos
 
     def body_poses(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """World positions (B, L + E, 3) and rotations (B, L + E, 3, 3): the contact links,
-        then the extra bodies."""
+        """World positions (B, L + E + C, 3) and rotations (B, L + E + C, 3, 3): the contact
+        links, then the extra bodies, then the collision bodies."""
         fk = self.kin.forward(self.full_qpos(q))
         return fk.body_pos, fk.body_mat
 

@@ -29,9 +29,14 @@ weight ramps from ``consistency_start`` to 1 over the first ``consistency_ramp``
 is logged (the curve ``leaderboards/bench_contact_gn.py`` compares solvers on). No MuJoCo call
 is made in the loop.
 
+The object is the task's free cube, or WheelTurn's wheel on its hinge: the template then turns
+it about the hinge axis only, its pose comes from the simulator (its stand is a mocap body), the
+goal is the wheel turned to the target angle, and there is no table partner or resting support.
+
 ``contact_model="penalty"`` is the paper's differentiable-physics baseline instead: the network
 outputs joint velocities only and the object moves under soft penalty contacts
 (:mod:`trainers.contact_gn.penalty`); the residual is the task, joint-limit and command terms.
+It models a free box only, so it refuses WheelTurn.
 
 Deployment (:class:`ContactGNPolicy`, acting in ``joint_pos``): each env step the policy reads
 the true state from the env (``bind``), integrates the commanded velocities into joint
@@ -141,8 +146,11 @@ class ContactGNConfig:
 
 
 # ------------------------------------------------------------------------ env -> template
-def template_for(env, links, dtype):
-    """The template model of an env (unwrapped DexEnv) with the given contact links."""
+def template_for(env, links, dtype, collisions: str = "auto"):
+    """The template model of an env (unwrapped DexEnv) with the given contact links;
+    ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
+    robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
+    for the cube tasks, whose committed rows were measured without)."""
     import mujoco
     import torch
 
@@ -175,10 +183,19 @@ def template_for(env, links, dtype):
     if obj == "cube":
         bottom = float(env.data.xpos[body, 2]) - float(m.geom_size[m.body_geomadr[body], 2])
         table_z = TABLE_TOP - 1e-3 if abs(bottom - TABLE_TOP) < 5e-3 else None
+    if collisions not in ("auto", "all", "none"):
+        raise ValueError(f"collisions must be auto, all or none, got {collisions!r}")
+    if collisions == "all" or (collisions == "auto" and obj != "cube"):
+        geoms = set(robot.collision_geoms)
+        bodies = [m.body(int(m.geom_bodyid[g])).name for g in range(m.ngeom)
+                  if m.geom(g).name in geoms]
+        collide = list(dict.fromkeys(b for b in bodies if b not in links))
+    else:
+        collide = []
     t = TemplateModel(m, act_joint, list(links), obj, table_z,
                       qpos0=env.data.qpos.copy(),
                       dtype=torch.float64 if dtype == "float64" else torch.float32,
-                      couplings=couplings, extra_bodies=[palm])
+                      couplings=couplings, extra_bodies=[palm], collision_bodies=collide)
     t.dt = float(env.control_dt)
     t.act_low = env.ctrl_low[env.active_actuators].copy()
     t.act_high = env.ctrl_high[env.active_actuators].copy()
@@ -257,7 +274,7 @@ def encode(template, state, goal_pos, goal_quat, poses=None):
     from trainers.contact_gn.template import quat_to_mat, rotate
 
     pos, mat = template.body_poses(state.q) if poses is None else poses
-    palm = pos[:, -1]
+    palm = pos[:, len(template.link_names)]  # the first extra body
     n_links = len(template.link_names)
     link_pos, link_mat = pos[:, :n_links], mat[:, :n_links]
     anchors = surface_anchors(template, state, link_pos, link_mat)
@@ -643,6 +660,7 @@ class ContactGNTrainer(Trainer):
         n_rollouts = start.q.shape[0]
 
         n_links = len(t.link_names)
+        n_first = n_links + len(t.extra_names)  # the collision bodies' first index
         penalty = cfg.contact_model == "penalty"
 
         def residual():
@@ -670,7 +688,8 @@ class ContactGNTrainer(Trainer):
                 terms.append(step_residuals(
                     t, state, nxt, qdot, contacts, gpos, gquat, self.weights, consistency,
                     poses=(poses[0][:, :n_links], poses[1][:, :n_links]),
-                    poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links])))
+                    poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links]),
+                    collision_poses=(poses[0][:, n_first:], poses[1][:, n_first:])))
                 state, poses = nxt, poses_next
             if terms_out is not None:
                 terms_out[:] = terms
