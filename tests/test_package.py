@@ -113,7 +113,8 @@ def test_committed_leaderboard_has_the_rl_baseline_rows():
 #: The contact_gn rows (issue 8): the method's two solvers and, on CubeGrasp, the penalty baseline.
 CONTACT_GN_ROWS = {"CubeTwoFinger-v1": ("gn", "adam", "penalty"),
                    "CubeGrasp-v2": ("gn", "adam", "penalty"),
-                   **{f"CubeFlip{a}-v1": ("gn", "adam") for a in "XYZ"}}
+                   **{f"CubeFlip{a}-v1": ("gn", "adam") for a in "XYZ"},
+                   "WheelTurn-v1": ("gn", "adam")}
 
 
 def test_committed_leaderboard_has_the_contact_gn_rows_and_their_measurements():
@@ -136,4 +137,5 @@ def test_committed_leaderboard_has_the_contact_gn_rows_and_their_measurements():
             assert result.training["wall_seconds"] >= 295
         agreement = summary["agreement"]["pairs"]
         assert agreement and all("contact_agreement" in v for v in agreement.values())
-        assert ("table" in agreement) == ("Flip" not in name)  # in the hand: no table pair
+        # a table pair only where the cube rests on the table (not in the hand, not the wheel)
+        assert ("table" in agreement) == name.startswith(("CubeTwoFinger", "CubeGrasp"))
