@@ -166,6 +166,7 @@ class PickPlaceScript(PinchScript):
     WRIST: dict[str, float] = {}  # wrist joints held (the IK steers the arm around them)
     LIFT = 0.08  # box centre above its start height while carried
     PLACE_GAP = 0.004  # the box's bottom this far above the plate at the end of lowering
+    TOUCH = 0.002  # the box counts as on the plate with its bottom this close to it
     TURN_MARGIN = 0.15  # rad kept from the command windows when choosing the placing turn
     TURN_YAWS = tuple(0.15 * np.arange(-8, 9))  # hand turns over the plate tried (rad) ...
     TURN_PITCHES = (0.0, 0.2, -0.2)  # ... least first
@@ -194,6 +195,8 @@ class PickPlaceScript(PinchScript):
         self.goal = self.task.plate_top + np.array([0.0, 0.0, float(half[2]) + self.PLACE_GAP])
         self.turn = self._place_turn()
         self.offset = None  # box centre minus the planned grasp base, measured after the lift
+        self.half_z = float(half[2])
+        self.touch_z = None  # the planned base height when the box first touched the plate
 
     def _place_turn(self) -> np.ndarray:
         """The turn (w-x-y-z) of the hand, about the box, from its grasping pose to its placing
@@ -241,5 +244,13 @@ class PickPlaceScript(PinchScript):
         above = self.goal + np.array([0.0, 0.0, max(lifted_box[2] - self.goal[2], 0.04)])
         box = lerp(lerp(lifted_box, above, s_carry), self.goal, s_lower)
         base = box - turn @ self.offset + np.array([0.0, 0.0, 0.06 * s_back])
+        # A box that slipped down in the pinch reaches the plate before the lowering ends:
+        # from then on the hand goes no lower (pressing on would squeeze the fingers round the
+        # box and push the thumb past its stop)
+        bottom = float(self.task.box.pos(self.env.data)[2]) - self.half_z
+        if self.touch_z is None and bottom - float(self.task.plate_top[2]) < self.TOUCH:
+            self.touch_z = float(base[2])
+        if self.touch_z is not None:
+            base[2] = max(float(base[2]), self.touch_z)
         return Plan(self._rows(base, 1.0 - s_release, turn), quat_mul(q_turn, self.quat),
                     self._joints(1.0 - s_release))
