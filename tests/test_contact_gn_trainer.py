@@ -190,3 +190,5 @@ def test_the_whole_hand_must_stay_out_of_the_wheel():
     assert overlap["auto"] > overlap["none"] + 1.0, overlap
     with pytest.raises(ValueError, match="collisions"):
         template_for(u, LINKS["WheelTurn"], "float64", collisions="some")
+    with pytest.raises(ValueError, match="collisions must be auto, all or none"):
+        trainers.make("contact_gn", collisions="some")

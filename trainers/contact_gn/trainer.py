@@ -113,6 +113,11 @@ class ContactGNConfig:
     """torch threads (the method's claim is one CPU core)."""
     stiffness: float = 100.0
     """Deployment: N/m turning a proposed force into a position offset of the link."""
+    collisions: str = "auto"
+    """Which hand bodies other than the contact links must stay out of the object (the
+    ``overlap`` residual): ``all`` (every robot body with a collision shape), ``none``, or
+    ``auto`` (all for a hinged object such as WheelTurn's wheel, none for the cube tasks,
+    whose committed rows were measured without)."""
     continue_fraction: float = 0.0
     """Fraction of each batch started from the end states of earlier rollouts (the template
     states the policy reached, up to the env's episode length), so training covers the whole
@@ -131,6 +136,8 @@ class ContactGNConfig:
         if self.contact_model not in ("proposed", "penalty"):
             raise ValueError(f"contact_model must be proposed or penalty, got "
                              f"{self.contact_model!r}")
+        if self.collisions not in ("auto", "all", "none"):
+            raise ValueError(f"collisions must be auto, all or none, got {self.collisions!r}")
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"dtype must be float64 or float32, got {self.dtype!r}")
         for name in ("batch", "horizon", "pool", "threads", "cg_iterations", "test_rollouts"):
@@ -550,7 +557,7 @@ class ContactGNTrainer(Trainer):
             base = env.unwrapped
             env.reset(seed=self.draw_env_seed())
             self.links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
-            self.template = template_for(base, self.links, cfg.dtype)
+            self.template = template_for(base, self.links, cfg.dtype, cfg.collisions)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
