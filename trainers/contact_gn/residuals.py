@@ -115,6 +115,22 @@ class _LinkGeometry:
     primary: tuple  # each link's first shape: pos (L, 3), mat (L, 3, 3), size (L, 3), kind (L,)
 
 
+def _shape_samples(shape, box_grid: tuple[int, ...]) -> tuple[np.ndarray, float]:
+    """Sample points of a collision shape in its body's frame and the radius around them: a
+    capsule's axis ends and centre, a sphere's centre, or the grid ``box_grid`` (fractions of
+    the half extents per axis, e.g. ``(-1, 1)`` for the corners) over a box (radius 0)."""
+    if shape.kind == "capsule":
+        local, r = [[0, 0, -shape.size[1]], [0, 0, 0], [0, 0, shape.size[1]]], shape.size[0]
+    elif shape.kind == "sphere":
+        local, r = [[0, 0, 0]], shape.size[0]
+    else:
+        h = shape.size
+        local = [[x * h[0], y * h[1], z * h[2]] for x in box_grid for y in box_grid
+                 for z in box_grid]
+        r = 0.0
+    return shape.pos + np.asarray(local, dtype=float) @ shape.mat.T, float(r)
+
+
 def _geometry(template: TemplateModel) -> _LinkGeometry:
     cache = getattr(template, "_geometry", None)
     if cache is not None:
@@ -132,17 +148,9 @@ def _geometry(template: TemplateModel) -> _LinkGeometry:
         for s in shapes:
             slots[-1].append((s.kind, len(by_kind[s.kind])))
             by_kind[s.kind].append((link, s))
-            if s.kind == "capsule":
-                local, r = [[0, 0, -s.size[1]], [0, 0, 0], [0, 0, s.size[1]]], s.size[0]
-            elif s.kind == "sphere":
-                local, r = [[0, 0, 0]], s.size[0]
-            else:  # box: its corners
-                h = s.size
-                local = [[x * h[0], y * h[1], z * h[2]] for x in (-1, 1) for y in (-1, 1)
-                         for z in (-1, 1)]
-                r = 0.0
-            pts.append(s.pos + np.asarray(local, dtype=float) @ s.mat.T)
-            radii += [float(r)] * len(local)
+            local, r = _shape_samples(s, (-1, 1))  # a box: its corners
+            pts.append(local)
+            radii += [r] * len(local)
             owner += [link] * len(local)
 
     def table(kind):
@@ -184,17 +192,9 @@ def _collision_samples(template: TemplateModel) -> tuple[torch.Tensor, torch.Ten
     pts, radii, owner = [], [], []
     for body, shapes in enumerate(template.collision_shapes):
         for sh in shapes:
-            if sh.kind == "capsule":
-                local, r = [[0, 0, -sh.size[1]], [0, 0, 0], [0, 0, sh.size[1]]], sh.size[0]
-            elif sh.kind == "sphere":
-                local, r = [[0, 0, 0]], sh.size[0]
-            else:
-                h = sh.size
-                local = [[x * h[0], y * h[1], z * h[2]] for x in (-1, 0, 1) for y in (-1, 0, 1)
-                         for z in (-1, 0, 1)]
-                r = 0.0
-            pts.append(sh.pos + np.asarray(local, dtype=float) @ sh.mat.T)
-            radii += [float(r)] * len(local)
+            local, r = _shape_samples(sh, (-1, 0, 1))
+            pts.append(local)
+            radii += [r] * len(local)
             owner += [body] * len(local)
     dt = template.dtype
     out = (torch.as_tensor(owner, dtype=torch.long),
