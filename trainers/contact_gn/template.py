@@ -167,6 +167,8 @@ class UnionShape:
         self.half_len = torch.where(self.kind == 1, torch.zeros_like(self.size[:, 1]),
                                     self.size[:, 1])
         self.extent = float(max(np.linalg.norm(s.pos) + np.max(s.size) for s in shapes))
+        self._x = t([1.0, 0.0, 0.0])  # the fallback direction on a capsule's axis
+        self._has_box = bool((self.kind == 3).any())
 
     def _per_shape(self, p: torch.Tensor):
         """Signed distance (..., S), nearest solid point (..., S, 3) and outward normal
@@ -183,8 +185,7 @@ class UnionShape:
         round_sdf = vn - r
         # on the axis itself the direction is undefined: take the shape's local x
         on_axis = (v.pow(2).sum(-1) < 1e-14).unsqueeze(-1)
-        round_dir = torch.where(on_axis, torch.tensor([1.0, 0.0, 0.0], dtype=c.dtype),
-                                v / vn.unsqueeze(-1))
+        round_dir = torch.where(on_axis, self._x, v / vn.unsqueeze(-1))
         round_pt = torch.where((round_sdf > 0).unsqueeze(-1), axis + r.unsqueeze(-1) * round_dir,
                                c)
         # cylinder (axis z): radial and axial excess
@@ -202,17 +203,17 @@ class UnionShape:
         away_n = away.pow(2).sum(-1, keepdim=True).add(eps).sqrt()
         cyl_n = torch.where((cyl_sdf > 0).unsqueeze(-1), away / away_n,
                             torch.where((dr > dz).unsqueeze(-1), radial, axial))
-        # box
-        bsize = self.size
-        box_pt = torch.maximum(torch.minimum(c, bsize), -bsize)
-        box_d = box_sdf(c, bsize)
-        box_n = box_normal(c, bsize)
-        is_cyl, is_box = (k == 2), (k == 3)
-        sdf = torch.where(is_box, box_d, torch.where(is_cyl, cyl_sdf, round_sdf))
-        pt = torch.where(is_box.unsqueeze(-1), box_pt,
-                         torch.where(is_cyl.unsqueeze(-1), cyl_pt, round_pt))
-        n = torch.where(is_box.unsqueeze(-1), box_n,
-                        torch.where(is_cyl.unsqueeze(-1), cyl_n, round_dir))
+        is_cyl = (k == 2)
+        sdf = torch.where(is_cyl, cyl_sdf, round_sdf)
+        pt = torch.where(is_cyl.unsqueeze(-1), cyl_pt, round_pt)
+        n = torch.where(is_cyl.unsqueeze(-1), cyl_n, round_dir)
+        if self._has_box:  # box members (the wheel has none: skip the work)
+            bsize = self.size
+            is_box = (k == 3)
+            sdf = torch.where(is_box, box_sdf(c, bsize), sdf)
+            pt = torch.where(is_box.unsqueeze(-1), torch.maximum(torch.minimum(c, bsize), -bsize),
+                             pt)
+            n = torch.where(is_box.unsqueeze(-1), box_normal(c, bsize), n)
         return sdf, self.pos + rotate(self.mat, pt), rotate(self.mat, n)
 
     def _nearest(self, p: torch.Tensor):
