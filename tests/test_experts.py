@@ -19,7 +19,7 @@ from trainers.expert import ExpertPolicy
 #: smoke-tested; the leaderboard has every expert's rate on the 100 frozen seeds.
 SOLVED = {
     "dexenvs/CubeGrasp-v2": (1_000_000, 1_000_001),
-    "dexenvs/CubeTwoFinger-v1": (1_000_015,),
+    "dexenvs/CubeTwoFinger-v1": (1_000_000,),
     "dexenvs/WheelTurn-v1": (1_000_000, 1_000_001),
     "dexenvs/PickPlace-v2": (1_000_000,),
     "dexenvs/Wipe-v2": (1_000_000,),

@@ -48,7 +48,7 @@ HAND_LIMIT_MARGIN = 0.02
 #: task class name -> (module, script class) of its expert
 SCRIPTS: dict[str, tuple[str, str]] = {
     "CubeGrasp": ("dexenvs.experts.cube", "GraspScript"),
-    "CubeTwoFinger": ("dexenvs.experts.cube", "TwoFingerScript"),
+    "CubeTwoFinger": ("dexenvs.experts.sampling", "TwoFingerSampling"),
     "WheelTurn": ("dexenvs.experts.wheel", "WheelScript"),
     "BottleOpen": ("dexenvs.experts.bottle", "BottleScript"),
     "BottleCap": ("dexenvs.experts.bottle", "BottleScript"),

@@ -1,0 +1,171 @@
+"""Sampling-based experts: predictive sampling (the simplest planner of MuJoCo MPC) in the space
+of the hand's joint targets, for the cube tasks that no hand-written stroke solves.
+
+Each control step the planner rolls a few candidate plans forward on a private copy of the
+simulator state (:class:`mujoco.MjData`, the env's own model) and keeps the cheapest:
+
+* a plan is ``horizon`` control steps of joint targets for the driven hand actuators;
+* the candidates are the nominal plan (last step's best, shifted by one step) and
+  ``samples - 1`` perturbations of it: each adds one Gaussian increment per actuator to every
+  step's change (so a candidate drifts steadily in one direction over the horizon), then the
+  changes are rate-limited (:attr:`SamplingScript.RATE`, times the speed factor) and the
+  targets kept :data:`~dexenvs.experts.HAND_LIMIT_MARGIN` inside the actuator ranges;
+* a candidate's cost sums, over its steps, the task cost (:meth:`SamplingScript.cost`, from
+  the true object state) and penalties on what the harness's safety rules flag: joint speed
+  above :attr:`SamplingScript.SPEED_FRACTION` of its limit, finger acceleration above
+  :attr:`SamplingScript.ACCELERATION`, joints past their ranges.
+
+The first step of the cheapest plan is executed. The planner is deterministic: its noise is
+seeded from the reset state, so a seed replays exactly (demonstrations rely on it). It costs
+``samples x horizon`` simulated control steps per env step (16 x 10 by default, about 0.25 s
+on one core here), so an episode of 100 steps takes about 25 s.
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import mujoco
+import numpy as np
+
+from dexenvs.core.rotations import quat_angle, quat_yaw, wrap_angle
+from dexenvs.experts.base import Plan, Script
+
+
+class SamplingScript(Script):
+    """Predictive sampling over the env's driven hand actuators; subclasses give
+    :meth:`cost`."""
+
+    SAMPLES = 16  # candidate plans per control step (the nominal one included)
+    HORIZON = 10  # control steps each candidate looks ahead
+    NOISE = 0.03  # rad per control step: std of a candidate's extra increment per actuator
+    RATE = 1.5  # rad/s: the most a joint target changes (times the speed factor)
+    SPEED_FRACTION = 0.9  # joint speeds above this fraction of their limit are penalised
+    ACCELERATION = 40.0  # rad/s^2: finger accelerations above this are penalised
+    SAFETY_WEIGHT = 10.0  # cost per unit of excess speed, acceleration/10 or range (rad)
+
+    def start(self) -> None:
+        from dexenvs.experts import HAND_LIMIT_MARGIN
+
+        env, m = self.env, self.env.model
+        self._data = mujoco.MjData(m)
+        acts = [i for i in env.active_actuators if "_A_" in env.actuator_names[i]]
+        if len(acts) != len(env.active_actuators):
+            raise ValueError(f"{type(self).__name__} plans the hand's joint targets only; "
+                             f"this env also drives {env.mount!r} mount actuators")
+        self._acts = np.asarray(acts, dtype=int)
+        self._names = [env.actuator_names[i].split("_A_", 1)[1] for i in acts]
+        low, high = env.ctrl_low[self._acts], env.ctrl_high[self._acts]
+        margin = np.minimum(HAND_LIMIT_MARGIN, 0.25 * (high - low))
+        self._low, self._high = low + margin, high - margin
+        self._dof = np.asarray(env.robot_dofadr, dtype=int)
+        self._qadr = np.asarray(env.robot_qadr, dtype=int)
+        jids = [m.joint(j).id for j in env.robot_joints]
+        limited = m.jnt_limited[jids].astype(bool)
+        self._range = np.where(limited[:, None], env.robot_joint_range, [-np.inf, np.inf])
+        self._vmax = self.SPEED_FRACTION * np.asarray(env.robot_velocity_limits, dtype=float)
+        ctrl = env.data.ctrl[self._acts].copy()
+        self._nominal = np.repeat(ctrl[None], self.HORIZON, axis=0)
+        # noise seeded from the reset state: the same seed gives the same plans
+        digest = hashlib.sha256(env.data.qpos.tobytes() + env.data.qvel.tobytes()).digest()
+        self._rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))
+        self._t_prev: float | None = None
+        self.last_cost = float("nan")
+
+    # -------------------------------------------------------------- task cost (subclasses)
+    def cost(self, d: mujoco.MjData) -> float:
+        """The task cost of the simulated state ``d`` (lower is better)."""
+        raise NotImplementedError
+
+    # ----------------------------------------------------------------------- planning
+    def plan(self, t: float) -> Plan:
+        speed = 1.0 if self._t_prev is None else max(t - self._t_prev, 1e-6)
+        self._t_prev = t
+        best = self._search(speed)
+        self._nominal = np.vstack([best[1:], best[-1:]])
+        joints = {n: float(v) for n, v in zip(self._names, best[0], strict=True)}
+        return Plan(self.keypoints(), None, joints)
+
+    def _search(self, speed: float) -> np.ndarray:
+        env = self.env
+        current = env.data.ctrl[self._acts].copy()
+        step = self.RATE * env.control_dt * speed
+        base = np.diff(np.vstack([current, self._nominal]), axis=0)  # (H, A) changes
+        best, best_cost = None, np.inf
+        for k in range(self.SAMPLES):
+            changes = base if k == 0 else (
+                base + self.NOISE * speed * self._rng.standard_normal(len(self._acts)))
+            plan = np.clip(current + np.cumsum(np.clip(changes, -step, step), axis=0),
+                           self._low, self._high)
+            c = self._rollout(plan)
+            if c < best_cost:
+                best, best_cost = plan, c
+        self.last_cost = float(best_cost)
+        return best
+
+    def _rollout(self, plan: np.ndarray) -> float:
+        env, m, d = self.env, self.env.model, self._data
+        mujoco.mj_copyData(d, m, env.data)
+        dt, total = env.control_dt, 0.0
+        vel = d.qvel[self._dof].copy()
+        for targets in plan:
+            d.ctrl[self._acts] = targets
+            for _ in range(env.n_substeps):
+                mujoco.mj_step(m, d)
+            new = d.qvel[self._dof]
+            q = d.qpos[self._qadr]
+            excess = (np.maximum(np.abs(new) - self._vmax, 0.0).sum()
+                      + 0.1 * np.maximum(np.abs(new - vel) / dt - self.ACCELERATION, 0.0).sum()
+                      + np.maximum(q - self._range[:, 1], 0.0).sum()
+                      + np.maximum(self._range[:, 0] - q, 0.0).sum())
+            vel = new.copy()
+            total += self.cost(d) + self.SAFETY_WEIGHT * excess
+        return total
+
+    # ------------------------------------------------------------------------ helpers
+    def _cube_pose(self, d: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
+        adr = self.task.cube_qadr
+        return d.qpos[adr:adr + 3], d.qpos[adr + 3:adr + 7]
+
+
+class TwoFingerSampling(SamplingScript):
+    """CubeTwoFinger: turn the cube on the table to the goal yaw with first finger and thumb.
+
+    Cost per step: yaw error (rad) + 10 x horizontal drift (m) + 100 x drift beyond 2 cm (the
+    success rule allows 3) + 30 x lift above 3 mm (the cube must stay on the table) + 2 x mean
+    distance of the two fingertips to the cube centre (keeps them at the cube)."""
+
+    def start(self) -> None:
+        super().start()
+        env = self.env
+        self._tips = [env.keypoint_sites["ff_tip"], env.keypoint_sites["th_tip"]]
+
+    def cost(self, d: mujoco.MjData) -> float:
+        task = self.task
+        pos, quat = self._cube_pose(d)
+        yaw = abs(wrap_angle(quat_yaw(quat) - task.goal_yaw))
+        drift = float(np.hypot(*(pos[:2] - task.start[:2])))
+        lift = max(0.0, float(pos[2] - task.start[2]) - 0.003)
+        tips = np.mean([np.linalg.norm(d.site_xpos[s] - pos) for s in self._tips])
+        return yaw + 10.0 * drift + 100.0 * max(0.0, drift - 0.02) + 30.0 * lift + 2.0 * tips
+
+
+class ReorientSampling(SamplingScript):
+    """CubeReorient and the CubeFlips: turn the cube in the upturned palm to the goal
+    orientation.
+
+    Cost per step: orientation error (rad) + 10 x distance to the target position (m) + 100 x
+    that distance beyond 1.5 cm (the success rule allows 2) + 100 x how far the cube's centre
+    is below the palm centre less 1 cm (it is dropping)."""
+
+    def start(self) -> None:
+        super().start()
+        self._palm_z = float(self.env.data.site_xpos[self.env.palm_site][2])
+
+    def cost(self, d: mujoco.MjData) -> float:
+        task = self.task
+        pos, quat = self._cube_pose(d)
+        rot = quat_angle(quat, task.goal_quat)
+        err = float(np.linalg.norm(pos - task.target_pos))
+        drop = max(0.0, self._palm_z - 0.01 - float(pos[2]))
+        return rot + 10.0 * err + 100.0 * max(0.0, err - 0.015) + 100.0 * drop
