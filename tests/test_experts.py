@@ -63,7 +63,7 @@ def test_every_env_has_an_expert_or_says_why_not():
                     Expert(env.unwrapped)
             finally:
                 env.close()
-    assert set(NO_EXPERT) == {"CubeReorient", "CubeFlip"}
+    assert not NO_EXPERT  # every task family has an expert
 
 
 @pytest.mark.parametrize("env_id", WITH_EXPERT)

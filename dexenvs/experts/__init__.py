@@ -49,6 +49,8 @@ HAND_LIMIT_MARGIN = 0.02
 SCRIPTS: dict[str, tuple[str, str]] = {
     "CubeGrasp": ("dexenvs.experts.cube", "GraspScript"),
     "CubeTwoFinger": ("dexenvs.experts.sampling", "TwoFingerSampling"),
+    "CubeReorient": ("dexenvs.experts.sampling", "ReorientSampling"),
+    "CubeFlip": ("dexenvs.experts.sampling", "ReorientSampling"),
     "WheelTurn": ("dexenvs.experts.wheel", "WheelScript"),
     "BottleOpen": ("dexenvs.experts.bottle", "BottleScript"),
     "BottleCap": ("dexenvs.experts.bottle", "BottleScript"),
@@ -60,14 +62,9 @@ __all__ = ["HAND_LIMIT_MARGIN", "KEYPOINTS", "NO_EXPERT", "SCRIPTS", "Expert", "
            "script_class"]
 
 
-#: task families without a scripted expert, and why
-NO_EXPERT: dict[str, str] = {
-    "CubeReorient": "in-hand reorientation to an arbitrary goal needs finger gaiting, which "
-                    "no hand-written script here achieves (learn it, e.g. with the RL "
-                    "baselines)",
-    "CubeFlip": "in-hand quarter turns in the upturned palm: the scripted couple-turn and a "
-                "predictive-sampling planner both stayed far below a usable success rate",
-}
+#: task families without an expert, and why (every family has one at present; the reorientation
+#: family's is the sampling planner of :mod:`dexenvs.experts.sampling`)
+NO_EXPERT: dict[str, str] = {}
 
 
 def script_class(task_name: str) -> type[Script]:

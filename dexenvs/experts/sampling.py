@@ -23,6 +23,7 @@ on one core here), so an episode of 100 steps takes about 25 s.
 
 from __future__ import annotations
 
+import copy
 import hashlib
 
 import mujoco
@@ -43,12 +44,22 @@ class SamplingScript(Script):
     SPEED_FRACTION = 0.9  # joint speeds above this fraction of their limit are penalised
     ACCELERATION = 40.0  # rad/s^2: finger accelerations above this are penalised
     SAFETY_WEIGHT = 10.0  # cost per unit of excess speed, acceleration/10 or range (rad)
+    PERTURBED = None  # how many actuators a candidate perturbs (None: all)
+    RANGE_MARGIN = 0.0  # rad: joints closer than this to their range's ends are penalised
+    TERMINAL = 1.0  # weight of the last step's task cost (the others weigh 1)
+    COARSE = 1  # the planning model's time step is this many times the env's (fewer substeps)
 
     def start(self) -> None:
         from dexenvs.experts import HAND_LIMIT_MARGIN
 
         env, m = self.env, self.env.model
-        self._data = mujoco.MjData(m)
+        self._model = copy.copy(m)
+        if env.n_substeps % self.COARSE:
+            raise ValueError(f"COARSE={self.COARSE} must divide the env's {env.n_substeps} "
+                             f"substeps")
+        self._model.opt.timestep = m.opt.timestep * self.COARSE
+        self._substeps = env.n_substeps // self.COARSE
+        self._data = mujoco.MjData(self._model)
         acts = [i for i in env.active_actuators if "_A_" in env.actuator_names[i]]
         if len(acts) != len(env.active_actuators):
             raise ValueError(f"{type(self).__name__} plans the hand's joint targets only; "
@@ -62,7 +73,8 @@ class SamplingScript(Script):
         self._qadr = np.asarray(env.robot_qadr, dtype=int)
         jids = [m.joint(j).id for j in env.robot_joints]
         limited = m.jnt_limited[jids].astype(bool)
-        self._range = np.where(limited[:, None], env.robot_joint_range, [-np.inf, np.inf])
+        inner = np.asarray(env.robot_joint_range) + [self.RANGE_MARGIN, -self.RANGE_MARGIN]
+        self._range = np.where(limited[:, None], inner, [-np.inf, np.inf])
         self._vmax = self.SPEED_FRACTION * np.asarray(env.robot_velocity_limits, dtype=float)
         ctrl = env.data.ctrl[self._acts].copy()
         self._nominal = np.repeat(ctrl[None], self.HORIZON, axis=0)
@@ -93,8 +105,7 @@ class SamplingScript(Script):
         base = np.diff(np.vstack([current, self._nominal]), axis=0)  # (H, A) changes
         best, best_cost = None, np.inf
         for k in range(self.SAMPLES):
-            changes = base if k == 0 else (
-                base + self.NOISE * speed * self._rng.standard_normal(len(self._acts)))
+            changes = base if k == 0 else base + self.NOISE * speed * self._noise()
             plan = np.clip(current + np.cumsum(np.clip(changes, -step, step), axis=0),
                            self._low, self._high)
             c = self._rollout(plan)
@@ -103,14 +114,23 @@ class SamplingScript(Script):
         self.last_cost = float(best_cost)
         return best
 
+    def _noise(self) -> np.ndarray:
+        n = len(self._acts)
+        z = self._rng.standard_normal(n)
+        if self.PERTURBED is not None and self.PERTURBED < n:
+            keep = np.zeros(n)
+            keep[self._rng.choice(n, size=self.PERTURBED, replace=False)] = 1.0
+            z *= keep
+        return z
+
     def _rollout(self, plan: np.ndarray) -> float:
-        env, m, d = self.env, self.env.model, self._data
+        env, m, d = self.env, self._model, self._data
         mujoco.mj_copyData(d, m, env.data)
         dt, total = env.control_dt, 0.0
         vel = d.qvel[self._dof].copy()
-        for targets in plan:
+        for i, targets in enumerate(plan):
             d.ctrl[self._acts] = targets
-            for _ in range(env.n_substeps):
+            for _ in range(self._substeps):
                 mujoco.mj_step(m, d)
             new = d.qvel[self._dof]
             q = d.qpos[self._qadr]
@@ -119,7 +139,8 @@ class SamplingScript(Script):
                       + np.maximum(q - self._range[:, 1], 0.0).sum()
                       + np.maximum(self._range[:, 0] - q, 0.0).sum())
             vel = new.copy()
-            total += self.cost(d) + self.SAFETY_WEIGHT * excess
+            weight = self.TERMINAL if i == len(plan) - 1 else 1.0
+            total += weight * self.cost(d) + self.SAFETY_WEIGHT * excess
         return total
 
     # ------------------------------------------------------------------------ helpers
@@ -158,6 +179,11 @@ class ReorientSampling(SamplingScript):
     that distance beyond 1.5 cm (the success rule allows 2) + 100 x how far the cube's centre
     is below the palm centre less 1 cm (it is dropping)."""
 
+    POSITION = 3.0  # cost per metre from the target position
+    SLACK = 0.018  # m: beyond this distance from the target the position cost is steep
+    SAMPLES, PERTURBED, NOISE, RATE, TERMINAL, COARSE = 24, 4, 0.06, 2.0, 3.0, 2
+    RANGE_MARGIN = 0.005  # contact pushed LFJ4 1.2 mrad past its stop without it
+
     def start(self) -> None:
         super().start()
         self._palm_z = float(self.env.data.site_xpos[self.env.palm_site][2])
@@ -168,4 +194,4 @@ class ReorientSampling(SamplingScript):
         rot = quat_angle(quat, task.goal_quat)
         err = float(np.linalg.norm(pos - task.target_pos))
         drop = max(0.0, self._palm_z - 0.01 - float(pos[2]))
-        return rot + 10.0 * err + 100.0 * max(0.0, err - 0.015) + 100.0 * drop
+        return rot + self.POSITION * err + 100.0 * max(0.0, err - self.SLACK) + 100.0 * drop
