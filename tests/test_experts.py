@@ -63,7 +63,7 @@ def test_every_env_has_an_expert_or_says_why_not():
                     Expert(env.unwrapped)
             finally:
                 env.close()
-    assert not NO_EXPERT  # every task family has an expert
+    assert set(NO_EXPERT) == {"CubeReorient"}
 
 
 @pytest.mark.parametrize("env_id", WITH_EXPERT)
@@ -200,3 +200,73 @@ def test_harness_binds_the_expert_and_workers_agree(tmp_path):
     assert one.trainer == two.trainer == "expert"
     assert [e["return"] for e in one.episodes] == [e["return"] for e in two.episodes]
     assert one.safe_deploy_rate == 1.0
+
+
+# ------------------------------------------------------------------ the sampling planner
+def test_sampling_planner_follows_its_cost_within_the_rate_limit():
+    """A planner whose cost rewards flexing FFJ2 drives FFJ2's target up at the rate limit and
+    keeps every target inside the margin; the same seed replays the same actions."""
+    from dexenvs.experts.sampling import SamplingScript
+
+    class Flex(SamplingScript):
+        SAMPLES, HORIZON = 6, 3
+
+        def start(self):
+            super().start()
+            self._j = self.env.model.joint("rh_FFJ2").qposadr[0]
+
+        def cost(self, d):
+            return -float(d.qpos[self._j])
+
+    env = gym.make("dexenvs/CubeTwoFinger-v1")
+    try:
+        u = env.unwrapped
+        expert = Expert(u)
+        expert.script = Flex(u)
+        act = u.actuator_names.index("rh_A_FFJ2")
+        runs = []
+        for _ in range(2):
+            env.reset(seed=7)
+            expert.reset()
+            ctrl = [u.data.ctrl[act]]
+            actions = []
+            for _ in range(8):
+                actions.append(expert.act())
+                env.step(actions[-1])
+                ctrl.append(u.data.ctrl[act])
+            runs.append(np.array(actions))
+        steps = np.diff(ctrl)
+        limit = Flex.RATE * u.control_dt
+        assert np.all(steps <= limit + 1e-4) and steps.sum() > 0.8 * 8 * limit, steps
+        assert ctrl[-1] <= u.ctrl_high[act] - HAND_LIMIT_MARGIN + 1e-5
+        np.testing.assert_array_equal(runs[0], runs[1])
+    finally:
+        env.close()
+
+
+def test_sampling_planner_speed_factor_scales_its_rate():
+    from dexenvs.experts.sampling import SamplingScript
+
+    class Open(SamplingScript):
+        SAMPLES, HORIZON = 4, 2
+
+        def cost(self, d):
+            return float(d.qpos[self.env.model.joint("rh_THJ4").qposadr[0]])
+
+    env = gym.make("dexenvs/CubeTwoFinger-v1")
+    try:
+        u = env.unwrapped
+        act = u.actuator_names.index("rh_A_THJ4")
+        moved = []
+        for speed in (1.0, 2.0):
+            expert = Expert(u, speed=speed)
+            expert.script = Open(u, speed)
+            env.reset(seed=3)
+            expert.reset()
+            before = u.data.ctrl[act]
+            for _ in range(3):
+                env.step(expert.act())
+            moved.append(before - u.data.ctrl[act])
+        assert moved[0] > 0 and moved[1] == pytest.approx(2 * moved[0], rel=0.05), moved
+    finally:
+        env.close()

@@ -49,7 +49,6 @@ HAND_LIMIT_MARGIN = 0.02
 SCRIPTS: dict[str, tuple[str, str]] = {
     "CubeGrasp": ("dexenvs.experts.cube", "GraspScript"),
     "CubeTwoFinger": ("dexenvs.experts.sampling", "TwoFingerSampling"),
-    "CubeReorient": ("dexenvs.experts.sampling", "ReorientSampling"),
     "CubeFlip": ("dexenvs.experts.sampling", "ReorientSampling"),
     "WheelTurn": ("dexenvs.experts.wheel", "WheelScript"),
     "BottleOpen": ("dexenvs.experts.bottle", "BottleScript"),
@@ -62,9 +61,13 @@ __all__ = ["HAND_LIMIT_MARGIN", "KEYPOINTS", "NO_EXPERT", "SCRIPTS", "Expert", "
            "script_class"]
 
 
-#: task families without an expert, and why (every family has one at present; the reorientation
-#: family's is the sampling planner of :mod:`dexenvs.experts.sampling`)
-NO_EXPERT: dict[str, str] = {}
+#: task families without an expert, and why
+NO_EXPERT: dict[str, str] = {
+    "CubeReorient": "reorientation to a goal drawn over all rotations within the 4 s episode: "
+                    "the sampling planner that flips the cube (dexenvs.experts.sampling) "
+                    "brings the error down (e.g. 2.95 -> 0.34 rad) but solved none of 4 "
+                    "frozen seeds; learn it, e.g. with the RL baselines",
+}
 
 
 def script_class(task_name: str) -> type[Script]:
@@ -93,7 +96,7 @@ class Expert:
             raise ValueError(f"speed must be a finite number > 0, got {speed!r}")
         self.env = env
         self.speed = float(speed)
-        self.script = script_class(type(env.task).__name__)(env)
+        self.script = script_class(type(env.task).__name__)(env, self.speed)
         self.ik = IKExecutor(env, "default", solver, orientation=self.script.orientation)
         if self.ik.keypoints and self.ik.keypoints[0] == "palm":
             palm_task = self.ik.frame_tasks[0]

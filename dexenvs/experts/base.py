@@ -58,9 +58,12 @@ class Script:
     #: fingertips weigh 1 each
     palm_cost: tuple[float, float] = (1.0, 0.5)
 
-    def __init__(self, env: DexEnv) -> None:
+    def __init__(self, env: DexEnv, speed: float = 1.0) -> None:
         self.env = env
         self.task = env.task
+        #: the expert's speed factor (``plan`` already gets a scaled clock; scripts that are not
+        #: clocked, such as the sampling planner, scale their rates by it)
+        self.speed = float(speed)
 
     def start(self) -> None:
         """Called after every env reset, before the first plan."""

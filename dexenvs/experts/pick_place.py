@@ -176,8 +176,8 @@ class PickPlaceScript(PinchScript):
     #: 0.4 rad down
     TILT = (0.98007, 0.0, 0.19867, 0.0)
 
-    def __init__(self, env) -> None:
-        super().__init__(env)
+    def __init__(self, env, speed: float = 1.0) -> None:
+        super().__init__(env, speed)
         self.reach: YawReach | None = None
         self.turn_reach: YawReach | None = None
 

@@ -1,24 +1,32 @@
 """Sampling-based experts: predictive sampling (the simplest planner of MuJoCo MPC) in the space
-of the hand's joint targets, for the cube tasks that no hand-written stroke solves.
+of the hand's joint targets, for the cube tasks that no hand-written stroke solves
+(CubeTwoFinger, whose stroke script was capped at 12 % by the tips' reach, and the in-hand
+CubeFlips).
 
 Each control step the planner rolls a few candidate plans forward on a private copy of the
-simulator state (:class:`mujoco.MjData`, the env's own model) and keeps the cheapest:
+simulator state (:class:`mujoco.MjData` of a copy of the env's model, optionally with a
+coarser time step) and keeps the cheapest:
 
 * a plan is ``horizon`` control steps of joint targets for the driven hand actuators;
 * the candidates are the nominal plan (last step's best, shifted by one step) and
   ``samples - 1`` perturbations of it: each adds one Gaussian increment per actuator to every
   step's change (so a candidate drifts steadily in one direction over the horizon), then the
-  changes are rate-limited (:attr:`SamplingScript.RATE`, times the speed factor) and the
+  changes are rate-limited (:attr:`SamplingScript.RATE`, times the expert's speed factor:
+  the planner has no clock to scale) and the
   targets kept :data:`~dexenvs.experts.HAND_LIMIT_MARGIN` inside the actuator ranges;
 * a candidate's cost sums, over its steps, the task cost (:meth:`SamplingScript.cost`, from
   the true object state) and penalties on what the harness's safety rules flag: joint speed
   above :attr:`SamplingScript.SPEED_FRACTION` of its limit, finger acceleration above
-  :attr:`SamplingScript.ACCELERATION`, joints past their ranges.
+  :attr:`SamplingScript.ACCELERATION`, joints within :attr:`SamplingScript.RANGE_MARGIN` of
+  their ranges' ends.
 
-The first step of the cheapest plan is executed. The planner is deterministic: its noise is
-seeded from the reset state, so a seed replays exactly (demonstrations rely on it). It costs
-``samples x horizon`` simulated control steps per env step (16 x 10 by default, about 0.25 s
-on one core here), so an episode of 100 steps takes about 25 s.
+The first step of the cheapest plan is executed (as a :class:`~dexenvs.experts.base.Plan` of
+joint targets; the keypoint targets are the current keypoints, so a mount, if the env drives
+one, holds the palm still). The planner is deterministic: its noise is seeded from the reset
+state, so a seed replays exactly (demonstrations rely on it). It costs ``samples x horizon``
+simulated control steps per env step: 16 x 10 at the env's time step for CubeTwoFinger, 24 x 10
+at twice it for the flips, about 0.25 s on one core here, so a 100-step episode takes about
+25 s.
 """
 
 from __future__ import annotations
@@ -60,10 +68,9 @@ class SamplingScript(Script):
         self._model.opt.timestep = m.opt.timestep * self.COARSE
         self._substeps = env.n_substeps // self.COARSE
         self._data = mujoco.MjData(self._model)
+        # the driven hand actuators; a mount's (floating or arm) are left to the IK, which
+        # holds the palm where it is (the plan's keypoint targets are the current keypoints)
         acts = [i for i in env.active_actuators if "_A_" in env.actuator_names[i]]
-        if len(acts) != len(env.active_actuators):
-            raise ValueError(f"{type(self).__name__} plans the hand's joint targets only; "
-                             f"this env also drives {env.mount!r} mount actuators")
         self._acts = np.asarray(acts, dtype=int)
         self._names = [env.actuator_names[i].split("_A_", 1)[1] for i in acts]
         low, high = env.ctrl_low[self._acts], env.ctrl_high[self._acts]
@@ -81,7 +88,6 @@ class SamplingScript(Script):
         # noise seeded from the reset state: the same seed gives the same plans
         digest = hashlib.sha256(env.data.qpos.tobytes() + env.data.qvel.tobytes()).digest()
         self._rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))
-        self._t_prev: float | None = None
         self.last_cost = float("nan")
 
     # -------------------------------------------------------------- task cost (subclasses)
@@ -91,9 +97,7 @@ class SamplingScript(Script):
 
     # ----------------------------------------------------------------------- planning
     def plan(self, t: float) -> Plan:
-        speed = 1.0 if self._t_prev is None else max(t - self._t_prev, 1e-6)
-        self._t_prev = t
-        best = self._search(speed)
+        best = self._search(self.speed)
         self._nominal = np.vstack([best[1:], best[-1:]])
         joints = {n: float(v) for n, v in zip(self._names, best[0], strict=True)}
         return Plan(self.keypoints(), None, joints)
@@ -172,12 +176,19 @@ class TwoFingerSampling(SamplingScript):
 
 
 class ReorientSampling(SamplingScript):
-    """CubeReorient and the CubeFlips: turn the cube in the upturned palm to the goal
-    orientation.
+    """The CubeFlips (and any CubeReorient goal): turn the cube in the upturned palm to the
+    goal orientation.
 
-    Cost per step: orientation error (rad) + 10 x distance to the target position (m) + 100 x
-    that distance beyond 1.5 cm (the success rule allows 2) + 100 x how far the cube's centre
-    is below the palm centre less 1 cm (it is dropping)."""
+    Cost per step: orientation error (rad) + 3 x distance to the target position (m) + 100 x
+    that distance beyond 1.8 cm (the success rule allows 2) + 100 x how far the cube's centre
+    is below the palm centre less 1 cm (it is dropping); the last step of a plan counts 3
+    times. Candidates perturb 4 of the 20 actuators each (random, so the search is not lost in
+    20 dimensions), and the planning model takes 4 ms steps (the env's 2 ms, 10 substeps
+    instead of 20), which buys 24 candidates for the time of 12.
+
+    Registered for the CubeFlip family. CubeReorient is not (see
+    :data:`dexenvs.experts.NO_EXPERT`): its goals, drawn over all rotations, are too far for
+    4 s."""
 
     POSITION = 3.0  # cost per metre from the target position
     SLACK = 0.018  # m: beyond this distance from the target the position cost is steep

@@ -53,8 +53,8 @@ class WipeScript(PinchScript):
     palm_cost = (0.2, 0.1)
     TILT = (0.98007, 0.0, 0.19867, 0.0)  # fingers pitched 0.4 rad down
 
-    def __init__(self, env) -> None:
-        super().__init__(env)
+    def __init__(self, env, speed: float = 1.0) -> None:
+        super().__init__(env, speed)
         self.reach: YawReach | None = None
 
     def start(self) -> None:
