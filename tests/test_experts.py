@@ -270,3 +270,23 @@ def test_sampling_planner_speed_factor_scales_its_rate():
         assert moved[0] > 0 and moved[1] == pytest.approx(2 * moved[0], rel=0.05), moved
     finally:
         env.close()
+
+
+def test_sampling_planner_keypoint_targets_are_where_its_step_goes():
+    """The plan's keypoint targets are the planning model's keypoints after the chosen step:
+    near the keypoints the env reaches (the planning model is the env's, at twice its time
+    step for the flips)."""
+    env = gym.make("dexenvs/CubeFlipZ-v1")
+    try:
+        expert = Expert(env.unwrapped)
+        env.reset(seed=1_000_000)
+        expert.reset()
+        before = expert.script.keypoints()
+        for _ in range(5):
+            env.step(expert.act())
+        planned = expert.last_plan.targets
+        reached = expert.script.keypoints()
+        assert np.abs(reached - planned).max() < 2e-3
+        assert np.abs(reached - before).max() > 5e-3  # the fingers did move
+    finally:
+        env.close()

@@ -21,12 +21,12 @@ coarser time step) and keeps the cheapest:
   their ranges' ends.
 
 The first step of the cheapest plan is executed (as a :class:`~dexenvs.experts.base.Plan` of
-joint targets; the keypoint targets are the current keypoints, so a mount, if the env drives
-one, holds the palm still). The planner is deterministic: its noise is seeded from the reset
-state, so a seed replays exactly (demonstrations rely on it). It costs ``samples x horizon``
-simulated control steps per env step: 16 x 10 at the env's time step for CubeTwoFinger, 24 x 10
-at twice it for the flips, about 0.25 s on one core here, so a 100-step episode takes about
-25 s.
+joint targets, whose keypoint targets are where that step takes the keypoints in the planning
+model; a mount, if the env drives one, is not planned: it holds the palm). The planner is
+deterministic: its noise is seeded from the reset state, so a seed replays exactly
+(demonstrations rely on it). It costs ``samples x horizon`` simulated control steps per env
+step: 16 x 10 at the env's time step for CubeTwoFinger, 24 x 10 at twice it for the flips,
+about 0.25 s on one core here, so a 100-step episode takes about 25 s.
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ import mujoco
 import numpy as np
 
 from dexenvs.core.rotations import quat_angle, quat_yaw, wrap_angle
-from dexenvs.experts.base import Plan, Script
+from dexenvs.experts.base import KEYPOINTS, Plan, Script
 
 
 class SamplingScript(Script):
@@ -76,6 +76,7 @@ class SamplingScript(Script):
         low, high = env.ctrl_low[self._acts], env.ctrl_high[self._acts]
         margin = np.minimum(HAND_LIMIT_MARGIN, 0.25 * (high - low))
         self._low, self._high = low + margin, high - margin
+        self._sites = env.keypoint_sites
         self._dof = np.asarray(env.robot_dofadr, dtype=int)
         self._qadr = np.asarray(env.robot_qadr, dtype=int)
         jids = [m.joint(j).id for j in env.robot_joints]
@@ -97,26 +98,28 @@ class SamplingScript(Script):
 
     # ----------------------------------------------------------------------- planning
     def plan(self, t: float) -> Plan:
-        best = self._search(self.speed)
+        best, keypoints = self._search(self.speed)
         self._nominal = np.vstack([best[1:], best[-1:]])
         joints = {n: float(v) for n, v in zip(self._names, best[0], strict=True)}
-        return Plan(self.keypoints(), None, joints)
+        return Plan(keypoints, None, joints)
 
-    def _search(self, speed: float) -> np.ndarray:
+    def _search(self, speed: float) -> tuple[np.ndarray, np.ndarray]:
+        """The cheapest plan (H, A) and the keypoints (6, 3) its first step reaches in the
+        planning model (the plan's keypoint targets, which demonstrations record)."""
         env = self.env
         current = env.data.ctrl[self._acts].copy()
         step = self.RATE * env.control_dt * speed
         base = np.diff(np.vstack([current, self._nominal]), axis=0)  # (H, A) changes
-        best, best_cost = None, np.inf
+        best, best_cost, best_kp = None, np.inf, None
         for k in range(self.SAMPLES):
             changes = base if k == 0 else base + self.NOISE * speed * self._noise()
             plan = np.clip(current + np.cumsum(np.clip(changes, -step, step), axis=0),
                            self._low, self._high)
-            c = self._rollout(plan)
+            c, kp = self._rollout(plan)
             if c < best_cost:
-                best, best_cost = plan, c
+                best, best_cost, best_kp = plan, c, kp
         self.last_cost = float(best_cost)
-        return best
+        return best, best_kp
 
     def _noise(self) -> np.ndarray:
         n = len(self._acts)
@@ -127,7 +130,8 @@ class SamplingScript(Script):
             z *= keep
         return z
 
-    def _rollout(self, plan: np.ndarray) -> float:
+    def _rollout(self, plan: np.ndarray) -> tuple[float, np.ndarray]:
+        """The cost of ``plan`` and the keypoints after its first step."""
         env, m, d = self.env, self._model, self._data
         mujoco.mj_copyData(d, m, env.data)
         dt, total = env.control_dt, 0.0
@@ -143,9 +147,11 @@ class SamplingScript(Script):
                       + np.maximum(q - self._range[:, 1], 0.0).sum()
                       + np.maximum(self._range[:, 0] - q, 0.0).sum())
             vel = new.copy()
+            if i == 0:
+                first = np.stack([d.site_xpos[self._sites[k]] for k in KEYPOINTS])
             weight = self.TERMINAL if i == len(plan) - 1 else 1.0
             total += weight * self.cost(d) + self.SAFETY_WEIGHT * excess
-        return total
+        return total, first
 
     # ------------------------------------------------------------------------ helpers
     def _cube_pose(self, d: mujoco.MjData) -> tuple[np.ndarray, np.ndarray]:
