@@ -22,6 +22,11 @@ under the robot's joint, velocity and collision limits, and the expert returns t
 ``joint_pos`` action. ``expert.last_plan`` holds the keypoint targets of the last step (the
 demonstration recorder stores them). The trainer ``expert`` (``trainers.expert``) wraps this
 as a saved, harness-evaluated policy.
+
+Most scripts are hand-written phase machines. CubeTwoFinger and the CubeFlips, which no
+hand-written stroke solves, are planned instead: :mod:`dexenvs.experts.sampling` runs
+predictive sampling over the hand's joint targets on a copy of the simulator each step (about
+0.25 s a step on one core). CubeReorient has no expert (:data:`NO_EXPERT` says why).
 """
 
 from __future__ import annotations

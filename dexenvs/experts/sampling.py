@@ -53,7 +53,10 @@ class SamplingScript(Script):
     ACCELERATION = 40.0  # rad/s^2: finger accelerations above this are penalised
     SAFETY_WEIGHT = 10.0  # cost per unit of excess speed, acceleration/10 or range (rad)
     PERTURBED = None  # how many actuators a candidate perturbs (None: all)
-    RANGE_MARGIN = 0.0  # rad: joints closer than this to their range's ends are penalised
+    #: rad: joints closer than this to their range's ends are penalised (without it, contact
+    #: pushed CubeTwoFinger's thumb joints 1-4 mrad past their stops in 5 of 100 episodes,
+    #: and a flip's LFJ4 1.2 mrad past; the harness allows 1)
+    RANGE_MARGIN = 0.005
     TERMINAL = 1.0  # weight of the last step's task cost (the others weigh 1)
     COARSE = 1  # the planning model's time step is this many times the env's (fewer substeps)
 
@@ -199,7 +202,6 @@ class ReorientSampling(SamplingScript):
     POSITION = 3.0  # cost per metre from the target position
     SLACK = 0.018  # m: beyond this distance from the target the position cost is steep
     SAMPLES, PERTURBED, NOISE, RATE, TERMINAL, COARSE = 24, 4, 0.06, 2.0, 3.0, 2
-    RANGE_MARGIN = 0.005  # contact pushed LFJ4 1.2 mrad past its stop without it
 
     def start(self) -> None:
         super().start()
