@@ -14,12 +14,14 @@ from dexenvs.harness import evaluate
 from trainers.api import CheckpointError
 from trainers.expert import ExpertPolicy
 
-#: seeds each expert solves (a regression check: the experts are deterministic). BottleCap's
+#: seeds each expert solves (a regression check: the experts are deterministic; one flip covers
+#: the three, which share the planner and its settings). BottleCap's
 #: expert solves none (its cap does not turn under the fingertips' soft friction), so it is only
 #: smoke-tested; the leaderboard has every expert's rate on the 100 frozen seeds.
 SOLVED = {
     "dexenvs/CubeGrasp-v2": (1_000_000, 1_000_001),
     "dexenvs/CubeTwoFinger-v1": (1_000_000,),
+    "dexenvs/CubeFlipZ-v1": (1_000_002,),
     "dexenvs/WheelTurn-v1": (1_000_000, 1_000_001),
     "dexenvs/PickPlace-v2": (1_000_000,),
     "dexenvs/Wipe-v2": (1_000_000,),

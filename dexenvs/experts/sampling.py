@@ -16,7 +16,7 @@ coarser time step) and keeps the cheapest:
   targets kept :data:`~dexenvs.experts.HAND_LIMIT_MARGIN` inside the actuator ranges;
 * a candidate's cost sums, over its steps, the task cost (:meth:`SamplingScript.cost`, from
   the true object state) and penalties on what the harness's safety rules flag: joint speed
-  above :attr:`SamplingScript.SPEED_FRACTION` of its limit, finger acceleration above
+  above :attr:`SamplingScript.SPEED_FRACTION` of its limit, joint acceleration above
   :attr:`SamplingScript.ACCELERATION`, joints within :attr:`SamplingScript.RANGE_MARGIN` of
   their ranges' ends.
 
@@ -50,7 +50,8 @@ class SamplingScript(Script):
     NOISE = 0.03  # rad per control step: std of a candidate's extra increment per actuator
     RATE = 1.5  # rad/s: the most a joint target changes (times the speed factor)
     SPEED_FRACTION = 0.9  # joint speeds above this fraction of their limit are penalised
-    ACCELERATION = 40.0  # rad/s^2: finger accelerations above this are penalised
+    ACCELERATION = 40.0  # rad/s^2: joint accelerations above this are penalised (the hand's
+    # safety limit is 60)
     SAFETY_WEIGHT = 10.0  # cost per unit of excess speed, acceleration/10 or range (rad)
     PERTURBED = None  # how many actuators a candidate perturbs (None: all)
     #: rad: joints closer than this to their range's ends are penalised (without it, contact
@@ -71,8 +72,8 @@ class SamplingScript(Script):
         self._model.opt.timestep = m.opt.timestep * self.COARSE
         self._substeps = env.n_substeps // self.COARSE
         self._data = mujoco.MjData(self._model)
-        # the driven hand actuators; a mount's (floating or arm) are left to the IK, which
-        # holds the palm where it is (the plan's keypoint targets are the current keypoints)
+        # the driven hand actuators; a mount's (floating or arm) are not planned: they hold
+        # their commands in the rollouts, and the IK keeps the palm at the planned keypoint
         acts = [i for i in env.active_actuators if "_A_" in env.actuator_names[i]]
         self._acts = np.asarray(acts, dtype=int)
         self._names = [env.actuator_names[i].split("_A_", 1)[1] for i in acts]
