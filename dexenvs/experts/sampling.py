@@ -170,6 +170,11 @@ class TwoFingerSampling(SamplingScript):
     success rule allows 3) + 30 x lift above 3 mm (the cube must stay on the table) + 2 x mean
     distance of the two fingertips to the cube centre (keeps them at the cube)."""
 
+    #: m: beyond this horizontal drift the cost is steep (success allows 3 cm). Most of the 14
+    #: failures on the frozen seeds stop at it with the cube not yet turned; at 2.5 cm, 10 of
+    #: them succeed (not yet run on all 100 seeds)
+    DRIFT = 0.02
+
     def start(self) -> None:
         super().start()
         env = self.env
@@ -182,7 +187,8 @@ class TwoFingerSampling(SamplingScript):
         drift = float(np.hypot(*(pos[:2] - task.start[:2])))
         lift = max(0.0, float(pos[2] - task.start[2]) - 0.003)
         tips = np.mean([np.linalg.norm(d.site_xpos[s] - pos) for s in self._tips])
-        return yaw + 10.0 * drift + 100.0 * max(0.0, drift - 0.02) + 30.0 * lift + 2.0 * tips
+        return (yaw + 10.0 * drift + 100.0 * max(0.0, drift - self.DRIFT) + 30.0 * lift
+                + 2.0 * tips)
 
 
 class ReorientSampling(SamplingScript):
