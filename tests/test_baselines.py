@@ -221,11 +221,13 @@ def test_subprocess_envs_and_the_time_budget(monkeypatch):
         original(self)
 
     monkeypatch.setattr(SB3Trainer, "_teardown", teardown)
-    trainer = trainers.make("sb3_ppo", n_envs=2, n_steps=4096, batch_size=64, n_epochs=1,
+    # A 2 x 32768-step rollout takes minutes on any machine this runs on (CI once finished
+    # 2 x 4096 steps inside 15 s), so a 10 s budget must stop inside it.
+    trainer = trainers.make("sb3_ppo", n_envs=2, n_steps=32768, batch_size=64, n_epochs=1,
                             net_arch=(16,))
-    policy = trainer.fit(ENV, trainers.Budget(seconds=15), seed=1, progress=False)
-    assert policy.usage["wall_seconds"] < 15 + 5  # a full 8192-step rollout takes ~20-40 s
-    assert 0 < policy.usage["env_steps"] < 8192
+    policy = trainer.fit(ENV, trainers.Budget(seconds=10), seed=1, progress=False)
+    assert policy.usage["wall_seconds"] < 10 + 5
+    assert 0 < policy.usage["env_steps"] < 2 * 32768
     assert len(seen) == 2 and not any(p.is_alive() for p in seen)
     assert policy.usage["cpu_threads"] == min(2, trainer._cpu_threads())
 
