@@ -228,6 +228,11 @@ class SB3Trainer(BaselineTrainer):
             policy, vec, learning_rate=cfg.learning_rate, gamma=cfg.gamma,
             policy_kwargs=policy_kwargs(self.algo, self._net(cfg)), seed=base_seed,
             device=cfg.device, verbose=0, **self._algo_kwargs(cfg))
+        # a logger with no outputs: SB3's default one makes an empty SB3-<date> folder in the
+        # temp directory on every learn call (the progress and curve come from this trainer)
+        from stable_baselines3.common.logger import Logger
+
+        self.model.set_logger(Logger(folder=None, output_formats=[]))
         self._chunk_steps = self._chunk(cfg, n_envs)
         self._curve: list[dict] = []
 
