@@ -52,7 +52,11 @@ class SamplingScript(Script):
     SPEED_FRACTION = 0.9  # joint speeds above this fraction of their limit are penalised
     ACCELERATION = 40.0  # rad/s^2: joint accelerations above this are penalised (the hand's
     # safety limit is 60)
-    SAFETY_WEIGHT = 10.0  # cost per unit of excess speed, acceleration/10 or range (rad)
+    SAFETY_WEIGHT = 10.0  # cost per unit of excess speed (rad/s) or acceleration/10
+    #: cost per rad that a joint is inside RANGE_MARGIN of a stop: steep, 1 mrad weighs as 1 rad
+    #: of task error (at 10 per rad, contact still pushed a thumb joint 1 mrad past THJ3's stop
+    #: in 1 of 100 CubeTwoFinger episodes)
+    RANGE_WEIGHT = 1000.0
     PERTURBED = None  # how many actuators a candidate perturbs (None: all)
     #: rad: joints closer than this to their range's ends are penalised (without it, contact
     #: pushed CubeTwoFinger's thumb joints 1-4 mrad past their stops in 5 of 100 episodes,
@@ -147,14 +151,15 @@ class SamplingScript(Script):
             new = d.qvel[self._dof]
             q = d.qpos[self._qadr]
             excess = (np.maximum(np.abs(new) - self._vmax, 0.0).sum()
-                      + 0.1 * np.maximum(np.abs(new - vel) / dt - self.ACCELERATION, 0.0).sum()
-                      + np.maximum(q - self._range[:, 1], 0.0).sum()
-                      + np.maximum(self._range[:, 0] - q, 0.0).sum())
+                      + 0.1 * np.maximum(np.abs(new - vel) / dt - self.ACCELERATION, 0.0).sum())
+            past = (np.maximum(q - self._range[:, 1], 0.0).sum()
+                    + np.maximum(self._range[:, 0] - q, 0.0).sum())
             vel = new.copy()
             if i == 0:
                 first = np.stack([d.site_xpos[self._sites[k]] for k in KEYPOINTS])
             weight = self.TERMINAL if i == len(plan) - 1 else 1.0
-            total += weight * self.cost(d) + self.SAFETY_WEIGHT * excess
+            total += (weight * self.cost(d) + self.SAFETY_WEIGHT * excess
+                      + self.RANGE_WEIGHT * past)
         return total, first
 
     # ------------------------------------------------------------------------ helpers
@@ -208,6 +213,9 @@ class ReorientSampling(SamplingScript):
     POSITION = 3.0  # cost per metre from the target position
     SLACK = 0.018  # m: beyond this distance from the target the position cost is steep
     SAMPLES, PERTURBED, NOISE, RATE, TERMINAL, COARSE = 24, 4, 0.06, 2.0, 3.0, 2
+    #: the flips' leaderboard rows were measured with the old, weak range weight; the steep
+    #: one is not yet run on them
+    RANGE_WEIGHT = 10.0
 
     def start(self) -> None:
         super().start()
