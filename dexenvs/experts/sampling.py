@@ -213,9 +213,6 @@ class ReorientSampling(SamplingScript):
     POSITION = 3.0  # cost per metre from the target position
     SLACK = 0.018  # m: beyond this distance from the target the position cost is steep
     SAMPLES, PERTURBED, NOISE, RATE, TERMINAL, COARSE = 24, 4, 0.06, 2.0, 3.0, 2
-    #: the flips' leaderboard rows were measured with the old, weak range weight; the steep
-    #: one is not yet run on them
-    RANGE_WEIGHT = 10.0
 
     def start(self) -> None:
         super().start()
