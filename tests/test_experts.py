@@ -292,3 +292,26 @@ def test_sampling_planner_keypoint_targets_are_where_its_step_goes():
         assert np.abs(reached - before).max() > 5e-3  # the fingers did move
     finally:
         env.close()
+
+
+def test_sampling_planner_keeps_contact_from_pushing_a_joint_past_its_stop():
+    """Frozen seed 1,000,035 of CubeTwoFinger: with the joint-margin cost as weak as the speed
+    terms' (10 per rad), contact pushed THJ3 1 mrad past its stop at step 11 (unsafe in the
+    harness); the steep cost (RANGE_WEIGHT) keeps it inside."""
+    from dexenvs.experts.sampling import SamplingScript
+    from dexenvs.harness.safety import SafetyMonitor
+
+    assert SamplingScript.RANGE_WEIGHT >= 1000.0
+    env = gym.make("dexenvs/CubeTwoFinger-v1")
+    try:
+        expert = Expert(env.unwrapped)
+        monitor = SafetyMonitor(env.unwrapped)
+        env.reset(seed=1_000_035)
+        expert.reset()
+        monitor.reset()
+        for _ in range(16):
+            env.step(expert.act())
+            monitor.check()
+        assert monitor.violation is None, monitor.violation.describe()
+    finally:
+        env.close()
