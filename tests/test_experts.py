@@ -68,17 +68,23 @@ def test_every_env_has_an_expert_or_says_why_not():
     assert set(NO_EXPERT) == {"CubeReorient"}
 
 
-@pytest.mark.parametrize("env_id", WITH_EXPERT)
-def test_expert_runs_within_the_limits(env_id):
+def _monitored(env, seed: int):
+    """An expert and the harness's safety monitor on ``env``, reset at ``seed``."""
     from dexenvs.harness.safety import SafetyMonitor
 
+    expert = Expert(env.unwrapped)
+    monitor = SafetyMonitor(env.unwrapped)
+    env.reset(seed=seed)
+    expert.reset()
+    monitor.reset()
+    return expert, monitor
+
+
+@pytest.mark.parametrize("env_id", WITH_EXPERT)
+def test_expert_runs_within_the_limits(env_id):
     env = gym.make(env_id)
     try:
-        expert = Expert(env.unwrapped)
-        monitor = SafetyMonitor(env.unwrapped)
-        env.reset(seed=1_000_000)
-        expert.reset()
-        monitor.reset()
+        expert, monitor = _monitored(env, 1_000_000)
         u = env.unwrapped
         hand = np.array([i for i in u.active_actuators if "_A_" in u.actuator_names[i]])
         low = u.ctrl_low[hand] + HAND_LIMIT_MARGIN - 1e-5  # float32 actions
@@ -299,16 +305,11 @@ def test_sampling_planner_keeps_contact_from_pushing_a_joint_past_its_stop():
     terms' (10 per rad), contact pushed THJ3 1 mrad past its stop at step 11 (unsafe in the
     harness); the steep cost (RANGE_WEIGHT) keeps it inside."""
     from dexenvs.experts.sampling import SamplingScript
-    from dexenvs.harness.safety import SafetyMonitor
 
     assert SamplingScript.RANGE_WEIGHT >= 1000.0
     env = gym.make("dexenvs/CubeTwoFinger-v1")
     try:
-        expert = Expert(env.unwrapped)
-        monitor = SafetyMonitor(env.unwrapped)
-        env.reset(seed=1_000_035)
-        expert.reset()
-        monitor.reset()
+        expert, monitor = _monitored(env, 1_000_035)
         for _ in range(16):
             env.step(expert.act())
             monitor.check()
