@@ -316,3 +316,45 @@ def test_sampling_planner_keeps_contact_from_pushing_a_joint_past_its_stop():
         assert monitor.violation is None, monitor.violation.describe()
     finally:
         env.close()
+
+
+def test_sampling_planner_recentres_only_on_a_stall_at_the_hinge():
+    """The stall rule fires when the task error has stopped falling with the object at the
+    cost's position hinge, recentres for RECENTER_STEPS steps (its rollouts then pay
+    RECENTER_WEIGHT per metre of position error), and fires on nothing else."""
+    env = gym.make("dexenvs/CubeTwoFinger-v1")
+    try:
+        env.reset(seed=3)
+        expert = Expert(env.unwrapped)
+        expert.reset()
+        script = expert.script
+        assert script.RECENTER
+        w, at_hinge = script.STALL_WINDOW, script.HINGE - 0.5 * script.STALL_NEAR
+
+        def run(errors, dist):
+            script.start()
+            fired_at = []
+            for k, err in enumerate(errors):
+                script.errors = lambda d, err=err: (err, dist)
+                script._stall_rule()
+                if script.recentred > len(fired_at):
+                    fired_at.append(k)
+            return fired_at
+
+        stalled = [0.5] * (2 * w + script.RECENTER_STEPS + 2)
+        # fires once the window is full; progress is measured afresh after the recentring
+        assert run(stalled, at_hinge) == [w, 2 * w + script.RECENTER_STEPS + 1]
+        assert run(stalled, script.HINGE - 2.0 * script.STALL_NEAR) == []  # not at the hinge
+        assert run([0.5 - 0.01 * k for k in range(3 * w)], at_hinge) == []  # still turning
+        assert run([0.05] * (3 * w), at_hinge) == []  # solved
+        # while recentring, a rollout costs RECENTER_WEIGHT x the position error more per step
+        run(stalled[:w + 1], at_hinge)
+        assert script._recentring == script.RECENTER_STEPS
+        del script.errors  # back to the class's method for the rollout
+        plan = np.repeat(env.unwrapped.data.ctrl[script._acts][None], script.HORIZON, axis=0)
+        with_rule, _ = script._rollout(plan)
+        script._recentring = 0
+        without, _ = script._rollout(plan)
+        assert with_rule > without
+    finally:
+        env.close()
