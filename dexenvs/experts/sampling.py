@@ -20,15 +20,6 @@ coarser time step) and keeps the cheapest:
   :attr:`SamplingScript.ACCELERATION`, joints within :attr:`SamplingScript.RANGE_MARGIN` of
   their ranges' ends.
 
-A planner can also **recentre on a stall** (:attr:`SamplingScript.RECENTER`; CubeTwoFinger):
-when the task error has fallen by less than :attr:`SamplingScript.STALL_PROGRESS` over the
-last :attr:`SamplingScript.STALL_WINDOW` steps while the object sits within
-:attr:`SamplingScript.STALL_NEAR` of the cost's position hinge, the next
-:attr:`SamplingScript.RECENTER_STEPS` steps add :attr:`SamplingScript.RECENTER_WEIGHT` per metre
-of position error to the cost. A turn that has pushed the object to the hinge cannot go on
-without pushing it further; pulling it back pays off only beyond the horizon, so the planner
-alone never does it.
-
 The first step of the cheapest plan is executed (as a :class:`~dexenvs.experts.base.Plan` of
 joint targets, whose keypoint targets are where that step takes the keypoints in the planning
 model; a mount, if the env drives one, is not planned: it holds the palm). The planner is
@@ -73,15 +64,6 @@ class SamplingScript(Script):
     RANGE_MARGIN = 0.005
     TERMINAL = 1.0  # weight of the last step's task cost (the others weigh 1)
     COARSE = 1  # the planning model's time step is this many times the env's (fewer substeps)
-    HINGE = 0.0  # m: the task cost's position hinge (subclasses), for the stall rule
-    #: recentre on a stall (see the module docstring); the rule's numbers follow
-    RECENTER = False
-    STALL_WINDOW = 10  # control steps over which progress is measured
-    STALL_PROGRESS = 0.03  # rad: less progress than this over the window is a stall ...
-    STALL_NEAR = 0.004  # m: ... while the position error is within this of HINGE ...
-    STALL_SOLVED = 0.1  # rad: ... and the task error above this (the success threshold)
-    RECENTER_STEPS = 8  # control steps of recentring
-    RECENTER_WEIGHT = 50.0  # cost per metre of position error while recentring
 
     def start(self) -> None:
         from dexenvs.experts import HAND_LIMIT_MARGIN
@@ -116,44 +98,18 @@ class SamplingScript(Script):
         digest = hashlib.sha256(env.data.qpos.tobytes() + env.data.qvel.tobytes()).digest()
         self._rng = np.random.default_rng(int.from_bytes(digest[:8], "little"))
         self.last_cost = float("nan")
-        self._errors: list[float] = []  # task error at each step since the last recentring
-        self._recentring = 0  # steps of recentring left
-        self.recentred = 0  # how many times this episode the stall rule fired
 
     # -------------------------------------------------------------- task cost (subclasses)
-    def errors(self, d: mujoco.MjData) -> tuple[float, float]:
-        """(task error in rad, position error in m) of the simulated state ``d``: what the
-        stall rule watches (subclasses that set :attr:`RECENTER`)."""
-        raise NotImplementedError
-
     def cost(self, d: mujoco.MjData) -> float:
         """The task cost of the simulated state ``d`` (lower is better)."""
         raise NotImplementedError
 
     # ----------------------------------------------------------------------- planning
     def plan(self, t: float) -> Plan:
-        if self.RECENTER:
-            self._stall_rule()
         best, keypoints = self._search(self.speed)
         self._nominal = np.vstack([best[1:], best[-1:]])
         joints = {n: float(v) for n, v in zip(self._names, best[0], strict=True)}
         return Plan(keypoints, None, joints)
-
-    def _stall_rule(self) -> None:
-        """Start or count down a recentring (see the module docstring)."""
-        err, dist = self.errors(self.env.data)
-        self._errors.append(err)
-        if self._recentring:
-            self._recentring -= 1
-            if not self._recentring:
-                self._errors = []  # progress is measured afresh after a recentring
-            return
-        w = self.STALL_WINDOW
-        if (len(self._errors) > w and err > self.STALL_SOLVED
-                and dist > self.HINGE - self.STALL_NEAR
-                and self._errors[-w - 1] - err < self.STALL_PROGRESS):
-            self._recentring = self.RECENTER_STEPS
-            self.recentred += 1
 
     def _search(self, speed: float) -> tuple[np.ndarray, np.ndarray]:
         """The cheapest plan (H, A) and the keypoints (6, 3) its first step reaches in the
@@ -204,8 +160,6 @@ class SamplingScript(Script):
             weight = self.TERMINAL if i == len(plan) - 1 else 1.0
             total += (weight * self.cost(d) + self.SAFETY_WEIGHT * excess
                       + self.RANGE_WEIGHT * past)
-            if self._recentring:
-                total += self.RECENTER_WEIGHT * self.errors(d)[1]
         return total, first
 
     # ------------------------------------------------------------------------ helpers
@@ -219,30 +173,22 @@ class TwoFingerSampling(SamplingScript):
 
     Cost per step: yaw error (rad) + 10 x horizontal drift (m) + 100 x drift beyond 2.5 cm (the
     success rule allows 3) + 30 x lift above 3 mm (the cube must stay on the table) + 2 x mean
-    distance of the two fingertips to the cube centre (keeps them at the cube). It recentres on
-    a stall (:attr:`SamplingScript.RECENTER`): without that, most of the failures on the
-    frozen seeds stopped 0.15-0.8 rad short of the goal yaw with the cube at the drift hinge."""
+    distance of the two fingertips to the cube centre (keeps them at the cube)."""
 
     #: m: beyond this horizontal drift the cost is steep (success allows 3 cm). At 2 cm, most
     #: of the 14 failures on the frozen seeds stopped at it with the cube not yet turned
     DRIFT = 0.025
-    HINGE = DRIFT
-    RECENTER = True
 
     def start(self) -> None:
         super().start()
         env = self.env
         self._tips = [env.keypoint_sites["ff_tip"], env.keypoint_sites["th_tip"]]
 
-    def errors(self, d: mujoco.MjData) -> tuple[float, float]:
-        pos, quat = self._cube_pose(d)
-        return (abs(wrap_angle(quat_yaw(quat) - self.task.goal_yaw)),
-                float(np.hypot(*(pos[:2] - self.task.start[:2]))))
-
     def cost(self, d: mujoco.MjData) -> float:
         task = self.task
-        pos, _quat = self._cube_pose(d)
-        yaw, drift = self.errors(d)
+        pos, quat = self._cube_pose(d)
+        yaw = abs(wrap_angle(quat_yaw(quat) - task.goal_yaw))
+        drift = float(np.hypot(*(pos[:2] - task.start[:2])))
         lift = max(0.0, float(pos[2] - task.start[2]) - 0.003)
         tips = np.mean([np.linalg.norm(d.site_xpos[s] - pos) for s in self._tips])
         return (yaw + 10.0 * drift + 100.0 * max(0.0, drift - self.DRIFT) + 30.0 * lift
@@ -266,20 +212,16 @@ class ReorientSampling(SamplingScript):
 
     POSITION = 3.0  # cost per metre from the target position
     SLACK = 0.018  # m: beyond this distance from the target the position cost is steep
-    HINGE = SLACK  # (the stall rule is off: RECENTER is False, see the README's variants)
     SAMPLES, PERTURBED, NOISE, RATE, TERMINAL, COARSE = 24, 4, 0.06, 2.0, 3.0, 2
 
     def start(self) -> None:
         super().start()
         self._palm_z = float(self.env.data.site_xpos[self.env.palm_site][2])
 
-    def errors(self, d: mujoco.MjData) -> tuple[float, float]:
-        pos, quat = self._cube_pose(d)
-        return (quat_angle(quat, self.task.goal_quat),
-                float(np.linalg.norm(pos - self.task.target_pos)))
-
     def cost(self, d: mujoco.MjData) -> float:
-        pos, _quat = self._cube_pose(d)
-        rot, err = self.errors(d)
+        task = self.task
+        pos, quat = self._cube_pose(d)
+        rot = quat_angle(quat, task.goal_quat)
+        err = float(np.linalg.norm(pos - task.target_pos))
         drop = max(0.0, self._palm_z - 0.01 - float(pos[2]))
         return rot + self.POSITION * err + 100.0 * max(0.0, err - self.SLACK) + 100.0 * drop
