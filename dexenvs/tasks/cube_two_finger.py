@@ -80,7 +80,8 @@ class CubeTwoFinger(CubeTask):
     abduction runs out. A pinch-and-twist therefore turns the cube far less than the 45-90
     degrees asked, and strokes cannot be chained (that needs a quarter-turn window). Policies
     that succeed push with off-centre contacts instead: the sampling-planner expert
-    (:mod:`dexenvs.experts.sampling`) 89 %, PPO 28 %, a hand-written stroke script 12 %.
+    (:mod:`dexenvs.experts.sampling`) 87 % on mujoco 4.1.0 (89 % on 4.0.1), PPO 28 %, a
+    hand-written stroke script 12 %.
     The same study finds a 2.35 rad window with the cube 2 cm further toward the wrist and
     1.5 cm higher relative to the hand; a next version of the task could move the hand there.
     """
