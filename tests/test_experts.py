@@ -65,7 +65,7 @@ def test_every_env_has_an_expert_or_says_why_not():
                     Expert(env.unwrapped)
             finally:
                 env.close()
-    assert set(NO_EXPERT) == {"CubeReorient"}
+    assert not NO_EXPERT  # every task family has an expert now
 
 
 def _monitored(env, seed: int):

@@ -23,10 +23,10 @@ under the robot's joint, velocity and collision limits, and the expert returns t
 demonstration recorder stores them). The trainer ``expert`` (``trainers.expert``) wraps this
 as a saved, harness-evaluated policy.
 
-Most scripts are hand-written phase machines. CubeTwoFinger and the CubeFlips, which no
-hand-written stroke solves, are planned instead: :mod:`dexenvs.experts.sampling` runs
+Most scripts are hand-written phase machines. CubeTwoFinger, CubeReorient and the CubeFlips,
+which no hand-written stroke solves, are planned instead: :mod:`dexenvs.experts.sampling` runs
 predictive sampling over the hand's joint targets on a copy of the simulator each step (about
-0.25 s a step on one core). CubeReorient has no expert (:data:`NO_EXPERT` says why).
+0.25 s a step on one core).
 """
 
 from __future__ import annotations
@@ -54,6 +54,7 @@ HAND_LIMIT_MARGIN = 0.02
 SCRIPTS: dict[str, tuple[str, str]] = {
     "CubeGrasp": ("dexenvs.experts.cube", "GraspScript"),
     "CubeTwoFinger": ("dexenvs.experts.sampling", "TwoFingerSampling"),
+    "CubeReorient": ("dexenvs.experts.sampling", "ReorientSampling"),
     "CubeFlip": ("dexenvs.experts.sampling", "ReorientSampling"),
     "WheelTurn": ("dexenvs.experts.wheel", "WheelScript"),
     "BottleOpen": ("dexenvs.experts.bottle", "BottleScript"),
@@ -66,13 +67,8 @@ __all__ = ["HAND_LIMIT_MARGIN", "KEYPOINTS", "NO_EXPERT", "SCRIPTS", "Expert", "
            "script_class"]
 
 
-#: task families without an expert, and why
-NO_EXPERT: dict[str, str] = {
-    "CubeReorient": "reorientation to a goal drawn over all rotations within the 4 s episode: "
-                    "the sampling planner that flips the cube (dexenvs.experts.sampling) "
-                    "brings the error down (e.g. 2.95 -> 0.34 rad) but solved none of 4 "
-                    "frozen seeds; learn it, e.g. with the RL baselines",
-}
+#: task families without an expert, and why (none at present; kept so a new task can say so)
+NO_EXPERT: dict[str, str] = {}
 
 
 def script_class(task_name: str) -> type[Script]:

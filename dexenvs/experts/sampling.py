@@ -206,9 +206,9 @@ class ReorientSampling(SamplingScript):
     20 dimensions), and the planning model takes 4 ms steps (the env's 2 ms, 10 substeps
     instead of 20), which buys 24 candidates for the time of 12.
 
-    Registered for the CubeFlip family. CubeReorient is not (see
-    :data:`dexenvs.experts.NO_EXPERT`): its goals, drawn over all rotations, are too far for
-    4 s."""
+    Registered for CubeReorient and the CubeFlip family. CubeReorient's goals are drawn over
+    all rotations (2.2 rad from the start on average, against the flips' 1.57), so within the
+    4 s episode it solves fewer of them (the leaderboard has the rates)."""
 
     POSITION = 3.0  # cost per metre from the target position
     SLACK = 0.018  # m: beyond this distance from the target the position cost is steep
