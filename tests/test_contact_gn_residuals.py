@@ -158,3 +158,44 @@ def test_the_consistency_scale_multiplies_only_the_physical_terms(parts):
     tenth = step_residuals(t, state, nxt, qdot, contacts, None, None, Weights(), 0.1)
     assert torch.allclose(tenth["outside"], 0.1 * full["outside"])
     assert torch.equal(tenth["command"], full["command"])
+
+
+def _sliding(t, q0, link_pos, along: float):
+    """The resting cube sliding at 1 m/s along +x on the table, whose friction is at the
+    cone's edge: against the motion (``along=-1``) or with it (``along=+1``). (At 1 m/s the
+    friction impulse of one 40 ms step, 0.31 m/s, leaves it sliding the same way.) The support
+    point sits ``-along * mu * h`` off the bottom face's centre, where the friction's torque
+    about the centre is balanced by the weight's, so the cube does not tip."""
+    state, contacts, qdot = _resting(t, q0, link_pos)
+    state = dataclasses.replace(state, vel=torch.tensor([[1.0, 0.0, 0.0]], dtype=F64))
+    forces, obj = contacts.forces.clone(), contacts.obj_points.clone()
+    partner = contacts.partner_points.clone()
+    forces[0, 2, 0] = along * DEFAULT.friction * forces[0, 2, 2]
+    shift = -along * DEFAULT.friction * float(t.object_half[0])
+    obj[0, 2, 0] += shift
+    partner[0, 2, 0] += shift
+    return state, Contacts(obj, partner, forces), qdot
+
+
+def _slip(t, state, contacts, qdot, model):
+    pts = state.pos.unsqueeze(1) + contacts.obj_points
+    nxt = t.step(state, qdot, pts, contacts.forces)
+    terms = step_residuals(t, state, nxt, qdot, contacts, nxt.pos.detach(),
+                           nxt.quat.detach(), DEFAULT, friction_model=model)
+    return float(terms["slip"].abs().max()), float(terms["cone"].abs().max())
+
+
+def test_coulomb_slip_allows_sliding_against_friction_at_the_cone_edge(parts):
+    t, q0, link_pos = parts
+    state, contacts, qdot = _sliding(t, q0, link_pos, along=-1.0)
+    coulomb, cone = _slip(t, state, contacts, qdot, "coulomb")
+    stick, _ = _slip(t, state, contacts, qdot, "stick")
+    assert cone < 1e-6
+    assert coulomb < 1e-5       # Coulomb's law: sliding with kinetic friction is consistent
+    assert stick > 1e-2         # the stick model forbids any sliding under a force
+    # friction pushing the cube along its motion (a static partner dragging it) is not
+    state, contacts, qdot = _sliding(t, q0, link_pos, along=1.0)
+    assert _slip(t, state, contacts, qdot, "coulomb")[0] > 1e-2
+    # nor is sliding with friction inside the cone (it would stick)
+    state, contacts, qdot = _sliding(t, q0, link_pos, along=-0.3)
+    assert _slip(t, state, contacts, qdot, "coulomb")[0] > 1e-3

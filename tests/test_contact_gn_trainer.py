@@ -60,6 +60,22 @@ def test_bad_config_and_budget_are_refused():
         trainers.make("contact_gn", solver="lbfgs")
     with pytest.raises(ValueError, match="time budget"):
         trainers.make("contact_gn").fit(ENV, trainers.Budget(steps=10))
+    with pytest.raises(ValueError, match="friction_model must be stick or coulomb"):
+        trainers.make("contact_gn", friction_model="viscous")
+    with pytest.raises(ValueError, match="unknown residual weight 'slipp'.*valid:.*slip"):
+        trainers.make("contact_gn", weights={"slipp": 1.0})
+    with pytest.raises(ValueError, match="weight 'slip' must be a finite number >= 0"):
+        trainers.make("contact_gn", weights={"slip": -1.0})
+
+
+def test_weight_overrides_and_the_friction_model_reach_the_residual():
+    trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
+                            hidden=(8,), test_rollouts=2, friction_model="coulomb",
+                            weights={"slip": 1000.0, "task_rot": 2.0}, task_scale=3.0)
+    trainer.fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    assert trainer.weights.slip == 1000.0
+    assert trainer.weights.task_rot == 6.0  # the override, then task_scale
+    assert trainer.weights.gap_force == 100.0  # the others keep their defaults
 
 
 def test_weights_of_another_shape_are_refused(trained, tmp_path):

@@ -18,7 +18,12 @@ points, the terms are (each a tensor ``(B, ...)``, already multiplied by its wei
   distances), link points
   outside their link's collision shapes, table points off the table plane;
 * ``slip``       ``(v_P - v_Q) dt ⊗ f_k``: relative motion of the two contact points while a
-  force is transmitted;
+  force is transmitted (``friction_model="stick"``); or, with ``"coulomb"``, what Coulomb's
+  law forbids of a sliding contact: with ``s`` the step's relative displacement and ``s_t``
+  its tangential part, ``|s_t| f_t + mu f_n s_t`` (zero when the contact sticks, or when it
+  slides with the friction at the cone's edge and against the motion) and ``s_n f_n``
+  (normal motion under a normal force). A static palm cannot then drag the object along by
+  friction, and a cube may slide on the table against its friction;
 * ``joint_limit`` ``relu(q - q_high) + relu(q_low - q)``;
 * ``command``    the commanded joint velocities (a small regulariser);
 * ``task_pos`` / ``task_rot`` the object's position error and orientation error (the vector
@@ -266,14 +271,16 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
                    contacts: Contacts, goal_pos: torch.Tensor | None,
                    goal_quat: torch.Tensor | None, weights: Weights,
                    consistency: float = 1.0, poses=None,
-                   poses_next=None, collision_poses=None) -> dict[str, torch.Tensor]:
+                   poses_next=None, collision_poses=None,
+                   friction_model: str = "stick") -> dict[str, torch.Tensor]:
     """The weighted residual terms of one step (``state`` -> ``nxt`` under ``qdot`` and
     ``contacts``), each of shape (B, ...). The physical terms are also scaled by
     ``consistency``; the task terms are measured on ``nxt``. ``poses`` / ``poses_next``: the
     contact links' (positions, rotations) at ``state.q`` / ``nxt.q`` when already computed
     (:meth:`TemplateModel.link_poses`); ``collision_poses``: the collision bodies'
     (positions, rotations) at ``state.q``, which the ``overlap`` term then also covers
-    (computed when the template has collision bodies and they are not given)."""
+    (computed when the template has collision bodies and they are not given);
+    ``friction_model``: ``stick`` or ``coulomb``, what the ``slip`` term asks (module doc)."""
     w, c = weights, consistency
     geo = _geometry(template)
     n_links = len(template.link_names)
@@ -335,7 +342,14 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     if has_table:
         Q_next = torch.cat([Q_next, contacts.partner_points[:, n_links:]], 1)
     rel = (P_next - P) - (Q_next - Q)
-    out["slip"] = (w.slip * c) * (rel.unsqueeze(-1) * f.unsqueeze(-2)).flatten(1)
+    if friction_model == "coulomb":
+        rel_n = (rel * normals).sum(-1)
+        rel_t = rel - rel_n.unsqueeze(-1) * normals
+        rel_t_norm = rel_t.pow(2).sum(-1).add(1e-16).sqrt() - 1e-8  # smooth |s_t|, 0 at 0
+        coulomb = rel_t_norm.unsqueeze(-1) * ft + (w.friction * fn).unsqueeze(-1) * rel_t
+        out["slip"] = (w.slip * c) * torch.cat([coulomb.flatten(1), rel_n * fn], -1)
+    else:
+        out["slip"] = (w.slip * c) * (rel.unsqueeze(-1) * f.unsqueeze(-2)).flatten(1)
 
     out.update(task_residuals(template, nxt, qdot, goal_pos, goal_quat, weights))
     return out

@@ -125,6 +125,14 @@ class ContactGNConfig:
     CubeGrasp diverged after 150 s (held-out loss 8 -> 3e4) from the odd states it fed back."""
     task_scale: float = 1.0
     """Multiplies the task weights (``Weights.task_pos``, ``Weights.task_rot``)."""
+    friction_model: str = "stick"
+    """What the ``slip`` residual asks of a contact that transmits a force: ``stick`` (no
+    relative motion at all, the product of displacement and force) or ``coulomb`` (no motion,
+    or sliding with the friction at the cone's edge and against the motion, as Coulomb's law
+    has it; see :func:`trainers.contact_gn.residuals.step_residuals`)."""
+    weights: dict[str, float] = dataclasses.field(default_factory=dict)
+    """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
+    e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
     test_rollouts: int = 32
     """Held-out rollouts (their own reset states) whose loss at full consistency is logged."""
     test_every: float = 10.0
@@ -138,6 +146,18 @@ class ContactGNConfig:
                              f"{self.contact_model!r}")
         if self.collisions not in ("auto", "all", "none"):
             raise ValueError(f"collisions must be auto, all or none, got {self.collisions!r}")
+        if self.friction_model not in ("stick", "coulomb"):
+            raise ValueError(f"friction_model must be stick or coulomb, got "
+                             f"{self.friction_model!r}")
+        from trainers.contact_gn.residuals import Weights
+
+        known = {f.name for f in dataclasses.fields(Weights)}
+        for name, value in self.weights.items():
+            if name not in known:
+                raise ValueError(f"unknown residual weight {name!r}; valid: "
+                                 f"{', '.join(sorted(known))}")
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"weight {name!r} must be a finite number >= 0, got {value!r}")
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"dtype must be float64 or float32, got {self.dtype!r}")
         for name in ("batch", "horizon", "pool", "threads", "cg_iterations", "test_rollouts"):
@@ -574,7 +594,7 @@ class ContactGNTrainer(Trainer):
         if cfg.contact_model == "proposed":
             resting_bias(self.net, t, cfg.output_scale)
         self.params = list(self.net.parameters())
-        w = Weights()
+        w = dataclasses.replace(Weights(), **{k: float(v) for k, v in cfg.weights.items()})
         self.weights = dataclasses.replace(w, task_pos=w.task_pos * cfg.task_scale,
                                            task_rot=w.task_rot * cfg.task_scale)
         if cfg.solver == "gn":
@@ -694,6 +714,7 @@ class ContactGNTrainer(Trainer):
                 poses_next = t.body_poses(nxt.q)
                 terms.append(step_residuals(
                     t, state, nxt, qdot, contacts, gpos, gquat, self.weights, consistency,
+                    friction_model=cfg.friction_model,
                     poses=(poses[0][:, :n_links], poses[1][:, :n_links]),
                     poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links]),
                     collision_poses=(poses[0][:, n_first:], poses[1][:, n_first:])))
