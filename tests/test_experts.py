@@ -15,7 +15,7 @@ from trainers.api import CheckpointError
 from trainers.expert import ExpertPolicy
 
 #: seeds each expert solves (a regression check: the experts are deterministic; one flip covers
-#: the three, which share the planner and its settings). BottleCap's
+#: the three and CubeReorient, which share the planner and its settings). BottleCap's
 #: expert solves none (its cap does not turn under the fingertips' soft friction), so it is only
 #: smoke-tested; the leaderboard has every expert's rate on the 100 frozen seeds.
 SOLVED = {
