@@ -144,3 +144,91 @@ def test_the_penalty_baseline_trains_and_deploys(tmp_path):
     assert len(result.episodes) == 1
     with pytest.raises(ValueError, match="contact_model"):
         trainers.make("contact_gn", contact_model="soft")
+
+
+@pytest.mark.parametrize("pairs", [1, 4])
+def test_the_resting_bias_spreads_the_table_pairs_and_they_carry_the_cube(scene, pairs):
+    """An untrained network with ``table_pairs`` pairs: the table points sit on the table plane
+    under their object points, spread on a ring over the bottom face (one pair: its centre),
+    sharing the weight; the cube at rest is then consistent (no gap, cone, slip or overlap) and
+    one template step leaves it (almost) where it was."""
+    import dataclasses
+
+    from trainers.contact_gn.residuals import Weights, step_residuals
+    from trainers.contact_gn.template import quat_to_mat, rotate
+    from trainers.contact_gn.trainer import (
+        decode,
+        encode,
+        make_network,
+        n_features,
+        n_outputs,
+        resting_bias,
+    )
+
+    env, base, state = scene
+    t = template_for(env.unwrapped, LINKS["CubeTwoFinger"], "float64", table_pairs=pairs)
+    assert t.n_pairs == 2 + pairs
+    net = make_network(n_features(t), n_outputs(t, "proposed"), (16,), F64)
+    with torch.no_grad():  # no motion and zero link forces whatever the input
+        net[-1].weight.zero_()
+    resting_bias(net, t, 0.1)
+    x, anchors = encode(t, state, state.pos, state.quat)
+    qdot, contacts = decode(t, net(x), state, 0.1, 2.0, anchors)
+    table = slice(2, 2 + pairs)
+    f, obj = contacts.forces[0, table], contacts.obj_points[0, table]
+    weight = -t.mass * float(t.gravity[2])
+    assert torch.allclose(f.sum(0), torch.tensor([0.0, 0.0, weight], dtype=F64), atol=1e-12)
+    h = float(t.object_half[0])
+    assert torch.allclose(obj[:, 2], torch.full((pairs,), -h, dtype=F64))
+    radii = obj[:, :2].norm(dim=-1)
+    assert torch.allclose(radii, torch.full((pairs,), 0.0 if pairs == 1 else 0.5 * h,
+                                            dtype=F64), atol=1e-12)
+    world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), obj[None])
+    partner = contacts.partner_points[0, table]
+    assert torch.allclose(partner[:, :2], world[0, :, :2], atol=1e-12)
+    assert torch.allclose(partner[:, 2], torch.full((pairs,), t.table_z, dtype=F64))
+    # the cube rests 1 mm above the template's table plane (see template_for): put it on it
+    state = dataclasses.replace(state, pos=state.pos - torch.tensor(
+        [[0.0, 0.0, float(world[0, :, 2].min()) - t.table_z]], dtype=F64),
+        vel=torch.zeros_like(state.vel), omega=torch.zeros_like(state.omega))
+    qdot = torch.zeros_like(qdot)
+    points = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1),
+                                             contacts.obj_points)
+    nxt = t.step(state, qdot, points, contacts.forces)
+    assert float((nxt.pos - state.pos).norm()) < 1e-9
+    assert float(nxt.omega.norm()) < 1e-3  # rad/s: the settled cube tilts by a few mrad
+    terms = step_residuals(t, state, nxt, qdot, contacts, nxt.pos, nxt.quat, Weights(),
+                           friction_model="coulomb")
+    assert float(terms["cone"].abs().max()) < 1e-9
+    # the settled cube's few-mrad tilt leaves traces (a 1 mm slip under its weight would be
+    # 0.035; 1 mm of overlap 0.3)
+    assert float(terms["slip"].abs().max()) < 1e-4
+    assert float(terms["overlap"].abs().max()) < 1e-4
+    table_gap = terms["gap_force"].reshape(-1, 3, 3)[2:]
+    assert float(table_gap.abs().max()) < 1e-5
+
+
+def test_a_policy_keeps_its_table_pairs_and_refuses_a_bad_count(tmp_path):
+    import trainers
+    from trainers.api import CheckpointError
+    from trainers.contact_gn.trainer import ContactGNPolicy
+
+    trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
+                            hidden=(8,), test_rollouts=2, table_pairs=3)
+    policy = trainer.fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    loaded = trainers.load_policy(policy.save(tmp_path / "p"))
+    assert loaded.table_pairs == 3
+    env = gym.make(ENV)
+    try:
+        env.reset(seed=0)
+        loaded.bind(env.unwrapped)
+        loaded.act(None)
+        assert loaded.last_forces.shape == (2 + 3, 3)
+    finally:
+        env.close()
+    with pytest.raises(CheckpointError, match="table_pairs must be >= 1"):
+        ContactGNPolicy(weights={}, links=["a"], hidden=[8], output_scale=0.1,
+                        velocity_scale=1.0, stiffness=1.0, table_pairs=0, env_id=ENV,
+                        action_mode="joint_pos")
+    with pytest.raises(ValueError, match="table_pairs must be >= 1"):
+        trainers.make("contact_gn", table_pairs=0)

@@ -85,7 +85,11 @@ def force_agreement(policy, env_id: str, seeds, threshold: float = 0.05,
             while not done:
                 obs, _, term, trunc, _ = env.step(policy.act(obs))
                 done = term or trunc
-                proposed.append(policy.last_forces.copy())
+                forces = policy.last_forces
+                if len(forces) > len(policy.links):  # the table pairs, summed
+                    forces = np.concatenate([forces[:len(policy.links)],
+                                             forces[len(policy.links):].sum(0, keepdims=True)])
+                proposed.append(forces.copy())
                 simulated.append(mujoco_pair_forces(m, u.data, obj, groups))
     finally:
         env.close()

@@ -328,7 +328,8 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     normals = -rotate(rot.unsqueeze(1), template.object_shape.normal(
         contacts.obj_points[:, :n_links]))
     if has_table:
-        normals = torch.cat([normals, geo.up.expand(normals.shape[0], 1, 3)], 1)
+        normals = torch.cat([normals, geo.up.expand(normals.shape[0],
+                                                     f.shape[1] - n_links, 3)], 1)
     fn = (f * normals).sum(-1)
     ft = f - fn.unsqueeze(-1) * normals
     ft_norm = ft.pow(2).sum(-1).add(1e-12).sqrt() - 1e-6  # smooth |f_t|, zero at zero

@@ -348,6 +348,10 @@ class TemplateModel:
             and (model.geom_contype[g] or model.geom_conaffinity[g]))
         self.gravity = self._t(model.opt.gravity)
         self.table_z = None if table_z is None else float(table_z)
+        #: contact pairs between the object and the table (when there is a table): one, or
+        #: several spread over the face that rests on it, whose friction then also resists
+        #: the object's spin about the vertical (a single point has no torsional friction)
+        self.table_pairs = 1
 
     def _t(self, x) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x, dtype=float), dtype=self.dtype)
@@ -358,7 +362,7 @@ class TemplateModel:
 
     @property
     def n_pairs(self) -> int:
-        return len(self.link_names) + (self.table_z is not None)
+        return len(self.link_names) + (self.table_pairs if self.table_z is not None else 0)
 
     # ------------------------------------------------------------------ kinematics
     def full_qpos(self, q: torch.Tensor) -> torch.Tensor:

@@ -130,6 +130,12 @@ class ContactGNConfig:
     relative motion at all, the product of displacement and force) or ``coulomb`` (no motion,
     or sliding with the friction at the cone's edge and against the motion, as Coulomb's law
     has it; see :func:`trainers.contact_gn.residuals.step_residuals`)."""
+    table_pairs: int = 1
+    """Contact pairs between the object and the table, for the tasks where it rests on one:
+    1 (the bottom face's centre at the start) or more, starting spread on a ring over the
+    bottom face, so that their friction resists spinning the object about the vertical (with
+    one point nothing does, and a few grams of finger force spin a light cube in the template
+    that MuJoCo's face contact holds still; use with ``friction_model=coulomb``)."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
     e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
@@ -160,7 +166,8 @@ class ContactGNConfig:
                 raise ValueError(f"weight {name!r} must be a finite number >= 0, got {value!r}")
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"dtype must be float64 or float32, got {self.dtype!r}")
-        for name in ("batch", "horizon", "pool", "threads", "cg_iterations", "test_rollouts"):
+        for name in ("batch", "horizon", "pool", "threads", "cg_iterations", "test_rollouts",
+                     "table_pairs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
         if not self.hidden or any(h < 1 for h in self.hidden):
@@ -173,11 +180,12 @@ class ContactGNConfig:
 
 
 # ------------------------------------------------------------------------ env -> template
-def template_for(env, links, dtype, collisions: str = "auto"):
+def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int = 1):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
-    for the cube tasks, whose committed rows were measured without)."""
+    for the cube tasks, whose committed rows were measured without); ``table_pairs``: contact
+    pairs between the object and the table, where there is one."""
     import mujoco
     import torch
 
@@ -223,6 +231,7 @@ def template_for(env, links, dtype, collisions: str = "auto"):
                       qpos0=env.data.qpos.copy(),
                       dtype=torch.float64 if dtype == "float64" else torch.float32,
                       couplings=couplings, extra_bodies=[palm], collision_bodies=collide)
+    t.table_pairs = int(table_pairs)
     t.dt = float(env.control_dt)
     t.act_low = env.ctrl_low[env.active_actuators].copy()
     t.act_high = env.ctrl_high[env.active_actuators].copy()
@@ -354,9 +363,10 @@ def force_unit(template) -> float:
 
 
 def resting_bias(net, template, output_scale: float) -> None:
-    """Start the network at static equilibrium: the object's support (the table pair, or the
-    palm pair for an in-hand task) proposes a force carrying the object's weight, the table
-    pair at the bottom face's centre, so the first rollouts do not drop the object (a fall of
+    """Start the network at static equilibrium: the object's support (the table pairs, or the
+    palm pair for an in-hand task) proposes forces carrying the object's weight, one table pair
+    at the bottom face's centre (several: evenly spread on a ring of half the face's
+    half-width, sharing the weight), so the first rollouts do not drop the object (a fall of
     metres over a rollout dwarfs every other residual and the optimiser spends its first steps
     undoing it). The other pairs start at zero force."""
     import torch
@@ -364,18 +374,25 @@ def resting_bias(net, template, output_scale: float) -> None:
     n, k = template.n_joints, len(template.link_names)
     if template.hinge:  # the hinge carries the object
         return
+    weight = -template.mass * float(template.gravity[2])
     if template.table_z is not None:
-        base = n + 9 * k  # the table pair's 9 outputs: object point, partner offset, force
+        bases = [n + 9 * (k + i) for i in range(template.table_pairs)]
+        share = weight / template.table_pairs
     elif template.link_names[-1].endswith("palm"):
-        base = n + 9 * (k - 1)
+        bases, share = [n + 9 * (k - 1)], weight
     else:
         return
-    weight = -template.mass * float(template.gravity[2])
+    half = template.object_half.detach().numpy()
     with torch.no_grad():
         bias = net[-1].bias
-        if template.table_z is not None:
-            bias[base + 2] = -float(template.object_half[2]) / output_scale
-        bias[base + 8] = weight / (output_scale * force_unit(template))
+        for i, base in enumerate(bases):
+            if template.table_z is not None:
+                if len(bases) > 1:
+                    a = 2.0 * np.pi * (i + 0.5) / len(bases)
+                    bias[base + 0] = 0.5 * half[0] * np.cos(a) / output_scale
+                    bias[base + 1] = 0.5 * half[1] * np.sin(a) / output_scale
+                bias[base + 2] = -float(half[2]) / output_scale
+            bias[base + 8] = share / (output_scale * force_unit(template))
 
 
 def decode(template, out, state, output_scale, velocity_scale, anchors):
@@ -395,12 +412,12 @@ def decode(template, out, state, output_scale, velocity_scale, anchors):
     obj = torch.cat([obj[:, :n_links] + obj_anchor, obj[:, n_links:]], 1)
     partner = torch.cat([partner[:, :n_links] + link_anchor, partner[:, n_links:]], 1)
     if template.table_z is not None:
-        # table point: the object point's world position plus an offset, on the table plane
+        # table points: each object point's world position plus an offset, on the table plane
         rot = quat_to_mat(state.quat)
-        p_world = state.pos + rotate(rot, obj[:, n_links])
-        xy = p_world[:, :2] + partner[:, n_links, :2]
-        z = torch.full_like(xy[:, :1], template.table_z) + partner[:, n_links, 2:3]
-        partner = torch.cat([partner[:, :n_links], torch.cat([xy, z], -1).unsqueeze(1)], 1)
+        p_world = state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), obj[:, n_links:])
+        xy = p_world[..., :2] + partner[:, n_links:, :2]
+        z = torch.full_like(xy[..., :1], template.table_z) + partner[:, n_links:, 2:3]
+        partner = torch.cat([partner[:, :n_links], torch.cat([xy, z], -1)], 1)
     return qdot, Contacts(obj, partner, force)
 
 
@@ -410,12 +427,15 @@ class ContactGNPolicy(BasePolicy):
 
     def __init__(self, *, weights: dict[str, np.ndarray], links, hidden, output_scale: float,
                  velocity_scale: float, stiffness: float, loss_curve=None,
-                 contact_model: str = "proposed", **info) -> None:
+                 contact_model: str = "proposed", table_pairs: int = 1, **info) -> None:
         super().__init__(**info)
         if contact_model not in ("proposed", "penalty"):
             raise CheckpointError(f"contact_model must be proposed or penalty, got "
                                   f"{contact_model!r}")
         self.contact_model = contact_model
+        if int(table_pairs) < 1:
+            raise CheckpointError(f"table_pairs must be >= 1, got {table_pairs!r}")
+        self.table_pairs = int(table_pairs)
         self.weights = {k: np.asarray(v) for k, v in weights.items()}
         self.links = tuple(links)
         self.hidden = tuple(int(h) for h in hidden)
@@ -431,7 +451,7 @@ class ContactGNPolicy(BasePolicy):
         import torch
 
         self._env = env
-        self.template = template_for(env, self.links, "float64")
+        self.template = template_for(env, self.links, "float64", table_pairs=self.table_pairs)
         n_in = n_features(self.template)
         n_out = n_outputs(self.template, self.contact_model)
         net = make_network(n_in, n_out, self.hidden, torch.float64)
@@ -525,7 +545,7 @@ class ContactGNPolicy(BasePolicy):
         return {"links": list(self.links), "hidden": list(self.hidden),
                 "output_scale": self.output_scale, "velocity_scale": self.velocity_scale,
                 "stiffness": self.stiffness, "loss_curve": self.loss_curve,
-                "contact_model": self.contact_model}
+                "contact_model": self.contact_model, "table_pairs": self.table_pairs}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -539,8 +559,13 @@ class ContactGNPolicy(BasePolicy):
             raise CheckpointError("contact_gn manifest: extra needs links, hidden, "
                                   "output_scale, velocity_scale and stiffness") from None
         weights = {k[len("net/"):]: v for k, v in arrays.items() if k.startswith("net/")}
+        try:
+            table_pairs = int(extra.get("table_pairs", 1))
+        except (TypeError, ValueError):
+            raise CheckpointError("contact_gn manifest: table_pairs must be an integer") from None
         return cls(weights=weights, loss_curve=extra.get("loss_curve"),
-                   contact_model=str(extra.get("contact_model", "proposed")), **kw,
+                   contact_model=str(extra.get("contact_model", "proposed")),
+                   table_pairs=table_pairs, **kw,
                    **cls._common(manifest))
 
 
@@ -577,7 +602,8 @@ class ContactGNTrainer(Trainer):
             base = env.unwrapped
             env.reset(seed=self.draw_env_seed())
             self.links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
-            self.template = template_for(base, self.links, cfg.dtype, cfg.collisions)
+            self.template = template_for(base, self.links, cfg.dtype, cfg.collisions,
+                                         cfg.table_pairs)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -852,7 +878,7 @@ class ContactGNTrainer(Trainer):
                  for i, p in enumerate(self._curve)
                  if i % every == 0 or "test_loss" in p or i == len(self._curve) - 1]
         return ContactGNPolicy(weights=weights, links=self.links, hidden=cfg.hidden,
-                               contact_model=cfg.contact_model,
+                               contact_model=cfg.contact_model, table_pairs=cfg.table_pairs,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
