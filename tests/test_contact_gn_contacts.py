@@ -232,3 +232,33 @@ def test_a_policy_keeps_its_table_pairs_and_refuses_a_bad_count(tmp_path):
                         action_mode="joint_pos")
     with pytest.raises(ValueError, match="table_pairs must be >= 1"):
         trainers.make("contact_gn", table_pairs=0)
+
+
+def test_table_corners_put_the_four_table_pairs_at_the_lowest_corners(scene):
+    """``table_corners``: whatever the network proposes for the table points, they are the
+    bottom face's corners of the resting cube (MuJoCo's box-plane contacts), also when the
+    cube lies turned over; the option needs four pairs."""
+    import dataclasses
+
+    import trainers
+    from trainers.contact_gn.template import quat_mul, quat_to_mat
+    from trainers.contact_gn.trainer import decode, encode, make_network, n_features, n_outputs
+
+    env, _, state = scene
+    t = template_for(env.unwrapped, LINKS["CubeTwoFinger"], "float64", table_pairs=4,
+                     table_corners=True)
+    net = make_network(n_features(t), n_outputs(t, "proposed"), (16,), F64)
+    torch.nn.init.normal_(net[-1].weight, std=1.0)  # arbitrary proposals
+    h = float(t.object_half[0])
+    flip = torch.tensor([[0.0, 1.0, 0.0, 0.0]], dtype=F64)  # upside down about x
+    for quat in (state.quat, quat_mul(flip, state.quat)):
+        s = dataclasses.replace(state, quat=quat)
+        x, anchors = encode(t, s, s.pos, s.quat)
+        _, contacts = decode(t, net(x), s, 0.1, 2.0, anchors)
+        obj = contacts.obj_points[0, 2:]
+        assert torch.allclose(obj.abs(), torch.full((4, 3), h, dtype=F64))
+        z = (quat_to_mat(s.quat)[0] @ obj.T)[2]  # the corners' heights from the centre
+        assert torch.allclose(z, torch.full((4,), float(z.min()), dtype=F64), atol=2e-3 * h)
+        assert float(z.max()) < 0.0  # the bottom face, not the top
+    with pytest.raises(ValueError, match="table_corners needs table_pairs=4"):
+        trainers.make("contact_gn", table_corners=True)

@@ -136,6 +136,11 @@ class ContactGNConfig:
     bottom face, so that their friction resists spinning the object about the vertical (with
     one point nothing does, and a few grams of finger force spin a light cube in the template
     that MuJoCo's face contact holds still; use with ``friction_model=coulomb``)."""
+    table_corners: bool = False
+    """With ``table_pairs=4``: the table pairs act at the cube's four lowest corners (where
+    MuJoCo's box-plane contact puts its contacts) instead of at proposed points, which the
+    optimiser otherwise gathers at the face's centre, where they resist no spin. Their
+    forces, and the table points' offsets, are still proposed."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
     e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
@@ -170,6 +175,9 @@ class ContactGNConfig:
                      "table_pairs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        if self.table_corners and self.table_pairs != 4:
+            raise ValueError(f"table_corners needs table_pairs=4 (one per corner of the "
+                             f"bottom face), got table_pairs={self.table_pairs}")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"hidden must be positive layer sizes, got {self.hidden!r}")
         if not 0 <= self.continue_fraction < 1:
@@ -180,12 +188,14 @@ class ContactGNConfig:
 
 
 # ------------------------------------------------------------------------ env -> template
-def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int = 1):
+def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int = 1,
+                 table_corners: bool = False):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
     for the cube tasks, whose committed rows were measured without); ``table_pairs``: contact
-    pairs between the object and the table, where there is one."""
+    pairs between the object and the table, where there is one; ``table_corners``: those
+    four pairs act at the box's lowest corners (see :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -232,6 +242,9 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                       dtype=torch.float64 if dtype == "float64" else torch.float32,
                       couplings=couplings, extra_bodies=[palm], collision_bodies=collide)
     t.table_pairs = int(table_pairs)
+    t.table_corners = bool(table_corners) and table_z is not None
+    if t.table_corners and (t.table_pairs != 4 or t.object_half is None):
+        raise ValueError("table_corners needs table_pairs=4 and a box object")
     t.dt = float(env.control_dt)
     t.act_low = env.ctrl_low[env.active_actuators].copy()
     t.act_high = env.ctrl_high[env.active_actuators].copy()
@@ -409,7 +422,16 @@ def decode(template, out, state, output_scale, velocity_scale, anchors):
     c = output_scale * out[:, n:].reshape(-1, k, 9)
     obj, partner, force = c[..., 0:3], c[..., 3:6], c[..., 6:9] * force_unit(template)
     obj_anchor, link_anchor = anchors
-    obj = torch.cat([obj[:, :n_links] + obj_anchor, obj[:, n_links:]], 1)
+    table_obj = obj[:, n_links:]
+    if getattr(template, "table_corners", False):
+        # the four corners lowest in the world (a piecewise-constant choice)
+        from trainers.contact_gn.residuals import _geometry
+
+        corners = _geometry(template).corners  # (8, 3), object frame
+        low = rotate(quat_to_mat(state.quat).unsqueeze(1), corners)[..., 2]  # (B, 8)
+        idx = low.topk(4, dim=-1, largest=False).indices
+        table_obj = corners[idx]
+    obj = torch.cat([obj[:, :n_links] + obj_anchor, table_obj], 1)
     partner = torch.cat([partner[:, :n_links] + link_anchor, partner[:, n_links:]], 1)
     if template.table_z is not None:
         # table points: each object point's world position plus an offset, on the table plane
@@ -427,7 +449,8 @@ class ContactGNPolicy(BasePolicy):
 
     def __init__(self, *, weights: dict[str, np.ndarray], links, hidden, output_scale: float,
                  velocity_scale: float, stiffness: float, loss_curve=None,
-                 contact_model: str = "proposed", table_pairs: int = 1, **info) -> None:
+                 contact_model: str = "proposed", table_pairs: int = 1,
+                 table_corners: bool = False, **info) -> None:
         super().__init__(**info)
         if contact_model not in ("proposed", "penalty"):
             raise CheckpointError(f"contact_model must be proposed or penalty, got "
@@ -436,6 +459,7 @@ class ContactGNPolicy(BasePolicy):
         if int(table_pairs) < 1:
             raise CheckpointError(f"table_pairs must be >= 1, got {table_pairs!r}")
         self.table_pairs = int(table_pairs)
+        self.table_corners = bool(table_corners)
         self.weights = {k: np.asarray(v) for k, v in weights.items()}
         self.links = tuple(links)
         self.hidden = tuple(int(h) for h in hidden)
@@ -451,7 +475,8 @@ class ContactGNPolicy(BasePolicy):
         import torch
 
         self._env = env
-        self.template = template_for(env, self.links, "float64", table_pairs=self.table_pairs)
+        self.template = template_for(env, self.links, "float64", table_pairs=self.table_pairs,
+                                     table_corners=self.table_corners)
         n_in = n_features(self.template)
         n_out = n_outputs(self.template, self.contact_model)
         net = make_network(n_in, n_out, self.hidden, torch.float64)
@@ -545,7 +570,8 @@ class ContactGNPolicy(BasePolicy):
         return {"links": list(self.links), "hidden": list(self.hidden),
                 "output_scale": self.output_scale, "velocity_scale": self.velocity_scale,
                 "stiffness": self.stiffness, "loss_curve": self.loss_curve,
-                "contact_model": self.contact_model, "table_pairs": self.table_pairs}
+                "contact_model": self.contact_model, "table_pairs": self.table_pairs,
+                "table_corners": self.table_corners}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -565,7 +591,8 @@ class ContactGNPolicy(BasePolicy):
             raise CheckpointError("contact_gn manifest: table_pairs must be an integer") from None
         return cls(weights=weights, loss_curve=extra.get("loss_curve"),
                    contact_model=str(extra.get("contact_model", "proposed")),
-                   table_pairs=table_pairs, **kw,
+                   table_pairs=table_pairs, table_corners=bool(extra.get("table_corners", False)),
+                   **kw,
                    **cls._common(manifest))
 
 
@@ -603,7 +630,7 @@ class ContactGNTrainer(Trainer):
             env.reset(seed=self.draw_env_seed())
             self.links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
             self.template = template_for(base, self.links, cfg.dtype, cfg.collisions,
-                                         cfg.table_pairs)
+                                         cfg.table_pairs, cfg.table_corners)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -879,6 +906,7 @@ class ContactGNTrainer(Trainer):
                  if i % every == 0 or "test_loss" in p or i == len(self._curve) - 1]
         return ContactGNPolicy(weights=weights, links=self.links, hidden=cfg.hidden,
                                contact_model=cfg.contact_model, table_pairs=cfg.table_pairs,
+                               table_corners=cfg.table_corners,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
