@@ -352,6 +352,8 @@ class TemplateModel:
         #: several spread over the face that rests on it, whose friction then also resists
         #: the object's spin about the vertical (a single point has no torsional friction)
         self.table_pairs = 1
+        #: the table pairs act at the box's four lowest corners instead of proposed points
+        self.table_corners = False
 
     def _t(self, x) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x, dtype=float), dtype=self.dtype)

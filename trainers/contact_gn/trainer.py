@@ -423,7 +423,7 @@ def decode(template, out, state, output_scale, velocity_scale, anchors):
     obj, partner, force = c[..., 0:3], c[..., 3:6], c[..., 6:9] * force_unit(template)
     obj_anchor, link_anchor = anchors
     table_obj = obj[:, n_links:]
-    if getattr(template, "table_corners", False):
+    if template.table_corners:
         # the four corners lowest in the world (a piecewise-constant choice)
         from trainers.contact_gn.residuals import _geometry
 
