@@ -68,7 +68,7 @@ def test_bad_config_and_budget_are_refused():
         trainers.make("contact_gn", weights={"slip": -1.0})
 
 
-def test_weight_overrides_and_the_friction_model_reach_the_residual():
+def test_weight_overrides_apply_before_task_scale():
     trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
                             hidden=(8,), test_rollouts=2, friction_model="coulomb",
                             weights={"slip": 1000.0, "task_rot": 2.0}, task_scale=3.0)
