@@ -282,7 +282,7 @@ def test_sampling_planner_speed_factor_scales_its_rate():
 
 def test_sampling_planner_keypoint_targets_are_where_its_step_goes():
     """The plan's keypoint targets are the planning model's keypoints after the chosen step:
-    near the keypoints the env reaches (the planning model is the env's, at twice its time
+    near the keypoints the env reaches (the planning model is the env's, at four times its time
     step for the flips)."""
     env = gym.make("dexenvs/CubeFlipZ-v1")
     try:

@@ -25,8 +25,8 @@ joint targets, whose keypoint targets are where that step takes the keypoints in
 model; a mount, if the env drives one, is not planned: it holds the palm). The planner is
 deterministic: its noise is seeded from the reset state, so a seed replays exactly
 (demonstrations rely on it). It costs ``samples x horizon`` simulated control steps per env
-step: 16 x 10 at the env's time step for CubeTwoFinger, 24 x 10 at twice it for the flips,
-about 0.25 s on one core here, so a 100-step episode takes about 25 s.
+step: 16 x 10 at the env's time step for CubeTwoFinger, 48 x 10 at four times it for the
+flips, about 0.25 s on one core here, so a 100-step episode takes about 25 s.
 """
 
 from __future__ import annotations
@@ -203,8 +203,11 @@ class ReorientSampling(SamplingScript):
     that distance beyond 1.8 cm (the success rule allows 2) + 100 x how far the cube's centre
     is below the palm centre less 1 cm (it is dropping); the last step of a plan counts 3
     times. Candidates perturb 4 of the 20 actuators each (random, so the search is not lost in
-    20 dimensions), and the planning model takes 4 ms steps (the env's 2 ms, 10 substeps
-    instead of 20), which buys 24 candidates for the time of 12.
+    20 dimensions), and the planning model takes 8 ms steps (the env's 2 ms: 5 substeps
+    instead of 20), which buys 48 candidates for the time of 12. On FlipZ's development seeds
+    0-15, 48 candidates at 8 ms solved 8 (mean final error 0.22 rad) against 5 (0.54 rad) for
+    24 at 4 ms, the same cost; 48 at 4 ms (twice the cost) solved 2 of the first 8, and 60 at
+    10 ms 4 of the first 12.
 
     Registered for CubeReorient and the CubeFlip family. CubeReorient's goals are drawn over
     all rotations (2.2 rad from the start on average, against the flips' 1.57), so within the
@@ -212,7 +215,7 @@ class ReorientSampling(SamplingScript):
 
     POSITION = 3.0  # cost per metre from the target position
     SLACK = 0.018  # m: beyond this distance from the target the position cost is steep
-    SAMPLES, PERTURBED, NOISE, RATE, TERMINAL, COARSE = 24, 4, 0.06, 2.0, 3.0, 2
+    SAMPLES, PERTURBED, NOISE, RATE, TERMINAL, COARSE = 48, 4, 0.06, 2.0, 3.0, 4
 
     def start(self) -> None:
         super().start()
