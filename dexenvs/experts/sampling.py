@@ -25,8 +25,8 @@ joint targets, whose keypoint targets are where that step takes the keypoints in
 model; a mount, if the env drives one, is not planned: it holds the palm). The planner is
 deterministic: its noise is seeded from the reset state, so a seed replays exactly
 (demonstrations rely on it). It costs ``samples x horizon`` simulated control steps per env
-step: 16 x 10 at the env's time step for CubeTwoFinger, 48 x 10 at four times it for the
-flips, about 0.25 s on one core here, so a 100-step episode takes about 25 s.
+step: 32 x 10 at twice the env's time step for CubeTwoFinger, 48 x 10 at four times it for
+the flips, about 0.25 s on one core here, so a 100-step episode takes about 25 s.
 """
 
 from __future__ import annotations
@@ -173,8 +173,13 @@ class TwoFingerSampling(SamplingScript):
 
     Cost per step: yaw error (rad) + 10 x horizontal drift (m) + 100 x drift beyond 2.5 cm (the
     success rule allows 3) + 30 x lift above 3 mm (the cube must stay on the table) + 2 x mean
-    distance of the two fingertips to the cube centre (keeps them at the cube)."""
+    distance of the two fingertips to the cube centre (keeps them at the cube).
 
+    32 candidates with a planning model at 4 ms steps (the env's 2 ms: 10 substeps instead of
+    20), the cost of 16 at 2 ms. On development seeds 0-39 it solved 38 of 40; its two
+    failures stopped 0.27-0.29 rad short with the cube at the drift hinge."""
+
+    SAMPLES, COARSE = 32, 2
     #: m: beyond this horizontal drift the cost is steep (success allows 3 cm). At 2 cm, most
     #: of the 14 failures on the frozen seeds stopped at it with the cube not yet turned
     DRIFT = 0.025
