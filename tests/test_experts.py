@@ -21,7 +21,7 @@ from trainers.expert import ExpertPolicy
 SOLVED = {
     "dexenvs/CubeGrasp-v2": (1_000_000, 1_000_001),
     "dexenvs/CubeTwoFinger-v1": (1_000_000,),
-    "dexenvs/CubeFlipZ-v1": (1_000_000,),
+    "dexenvs/CubeFlipZ-v1": (1_000_002,),
     "dexenvs/WheelTurn-v1": (1_000_000, 1_000_001),
     "dexenvs/PickPlace-v2": (1_000_000,),
     "dexenvs/Wipe-v2": (1_000_000,),

@@ -204,7 +204,7 @@ class ReorientSampling(SamplingScript):
     """The CubeFlips (and any CubeReorient goal): turn the cube in the upturned palm to the
     goal orientation.
 
-    Cost per step: orientation error (rad) + 3 x distance to the target position (m) + 100 x
+    Cost per step: orientation error (rad) + 10 x distance to the target position (m) + 100 x
     that distance beyond 1.8 cm (the success rule allows 2) + 100 x how far the cube's centre
     is below the palm centre less 1 cm (it is dropping); the last step of a plan counts 3
     times. Candidates perturb 4 of the 20 actuators each (random, so the search is not lost in
@@ -212,13 +212,16 @@ class ReorientSampling(SamplingScript):
     instead of 20), which buys 48 candidates for the time of 12. On FlipZ's development seeds
     0-15, 48 candidates at 8 ms solved 8 (mean final error 0.22 rad) against 5 (0.54 rad) for
     24 at 4 ms, the same cost; 48 at 4 ms (twice the cost) solved 2 of the first 8, and 60 at
-    10 ms 4 of the first 12.
+    10 ms 4 of the first 12. A position cost of 10 per m instead of 3 keeps the cube nearer
+    its target while it turns, so that fewer turns end stalled at the 1.8 cm hinge: on the
+    development seeds 0-15 of FlipX / FlipY / FlipZ it solved 7 / 10 / 9 of 16, against
+    5 / 6 / 8 at 3 per m (26 of 48 against 19; 20 per m: FlipZ 7).
 
     Registered for CubeReorient and the CubeFlip family. CubeReorient's goals are drawn over
     all rotations (2.2 rad from the start on average, against the flips' 1.57), so within the
     4 s episode it solves fewer of them (the leaderboard has the rates)."""
 
-    POSITION = 3.0  # cost per metre from the target position
+    POSITION = 10.0  # cost per metre from the target position
     SLACK = 0.018  # m: beyond this distance from the target the position cost is steep
     SAMPLES, PERTURBED, NOISE, RATE, TERMINAL, COARSE = 48, 4, 0.06, 2.0, 3.0, 4
 
