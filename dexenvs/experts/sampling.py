@@ -215,7 +215,7 @@ class ReorientSampling(SamplingScript):
     10 ms 4 of the first 12. A position cost of 10 per m instead of 3 keeps the cube nearer
     its target while it turns, so that fewer turns end stalled at the 1.8 cm hinge: on the
     development seeds 0-15 of FlipX / FlipY / FlipZ it solved 7 / 10 / 9 of 16, against
-    5 / 6 / 8 at 3 per m (26 of 48 against 19; 20 per m: FlipZ 7).
+    5 / 6 / 8 at 3 per m (26 of 48 against 19; FlipX at 6 / 14 per m: 5 / 2; FlipZ at 20: 7).
 
     Registered for CubeReorient and the CubeFlip family. CubeReorient's goals are drawn over
     all rotations (2.2 rad from the start on average, against the flips' 1.57), so within the
