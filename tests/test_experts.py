@@ -15,9 +15,8 @@ from trainers.api import CheckpointError
 from trainers.expert import ExpertPolicy
 
 #: seeds each expert solves (a regression check: the experts are deterministic; one flip covers
-#: the three and CubeReorient, which share the planner and its settings). BottleCap's
-#: expert solves none (its cap does not turn under the fingertips' soft friction), so it is only
-#: smoke-tested; the leaderboard has every expert's rate on the 100 frozen seeds.
+#: the three and CubeReorient, which share the planner and its settings); the leaderboard has
+#: every expert's rate on the 100 frozen seeds.
 SOLVED = {
     "dexenvs/CubeGrasp-v2": (1_000_000, 1_000_001),
     "dexenvs/CubeTwoFinger-v1": (1_000_000,),
@@ -26,6 +25,7 @@ SOLVED = {
     "dexenvs/PickPlace-v2": (1_000_000,),
     "dexenvs/Wipe-v2": (1_000_000,),
     "dexenvs/BottleOpen-v2": (1_000_000,),
+    "dexenvs/BottleCap-v2": (1_000_000,),
 }
 
 
@@ -160,6 +160,29 @@ def test_speed_factor_shortens_the_script():
         a_fast = _actions(env, fast, 3, n=20)
         a_slow = _actions(env, slow, 3, n=40)
         assert not np.array_equal(a_fast, a_slow[:20])
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("speed", [0.7, 1.4])
+def test_cap_twist_runs_in_real_time(speed):
+    """BottleCap's strokes run on the control clock whatever the speed factor (only the
+    approach is scaled), so slow and fast demonstrations still release the cap in time."""
+    from dexenvs.harness.safety import SafetyMonitor
+
+    env = gym.make("dexenvs/BottleCap-v2")
+    try:
+        expert, monitor = Expert(env.unwrapped, speed=speed), SafetyMonitor(env.unwrapped)
+        env.reset(seed=1_000_001)
+        expert.reset()
+        monitor.reset()
+        while True:
+            _obs, _r, term, trunc, info = env.step(expert.act())
+            monitor.check()
+            if term or trunc:
+                break
+        assert info["is_success"] and info["free"], info
+        assert monitor.violation is None, monitor.violation.describe()
     finally:
         env.close()
 

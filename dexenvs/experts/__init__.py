@@ -58,7 +58,7 @@ SCRIPTS: dict[str, tuple[str, str]] = {
     "CubeFlip": ("dexenvs.experts.sampling", "ReorientSampling"),
     "WheelTurn": ("dexenvs.experts.wheel", "WheelScript"),
     "BottleOpen": ("dexenvs.experts.bottle", "BottleScript"),
-    "BottleCap": ("dexenvs.experts.bottle", "BottleScript"),
+    "BottleCap": ("dexenvs.experts.bottle", "CapScript"),
     "PickPlace": ("dexenvs.experts.pick_place", "PickPlaceScript"),
     "Wipe": ("dexenvs.experts.wipe", "WipeScript"),
 }

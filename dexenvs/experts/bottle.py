@@ -1,13 +1,15 @@
-"""Expert for the threaded-lid tasks (BottleCap, BottleOpen): roll the lid open with one
-hanging finger, then (BottleOpen) grip it between the first and little fingers, lift it off,
-carry it beside the bottle and put it down on the table.
+"""Experts for the threaded-lid tasks.
 
-BottleOpen: 100/100 frozen seeds succeed, all safe. BottleCap: 0/100 (99/100 safe). With the
-cap's stiffer contact the roll does turn the 3 cm cap, but only about 6 rad in 250 steps (the
-fingertip creeps on the 4 g cap and keeps losing contact: the arm lags the fast small orbit
-and the cap pushes the compliant finger about), short of the 1.5 turns (3 pi) the thread
-needs; on some seeds the cap also kicks the finger past its FFJ2 speed limit mid-roll. There
-is no cap grip or lift yet: after the roll the script backs off and rises."""
+* BottleOpen (:class:`BottleScript`): roll the lid open with one hanging finger, grip it
+  between the first and little fingers, lift it off, carry it beside the bottle and put it
+  down on the table. 100/100 frozen seeds succeed, all safe.
+* BottleCap (:class:`CapScript`): pinch the 3 cm cap between the first and ring fingertips and
+  twist it in short strokes (the two tips move round it in opposite directions), let go and
+  re-pinch, until the thread lets go; then pinch it across its diameter, lift it off and carry
+  it aside. The lid's roll does not work on the cap: under MuJoCo's soft friction the
+  fingertip slides over the 4 g cap, which turns only about 6 of the 9.4 rad the thread needs
+  in the episode (see the README's BottleCap notes).
+"""
 
 from __future__ import annotations
 
@@ -51,13 +53,11 @@ class Params:
 
 PARAMS = {
     "BottleOpen": Params(omega=6.0, depth=0.006, tip_dz=-0.006, margin=0.3, place=True),
-    "BottleCap": Params(omega=9.0, depth=0.006, tip_dz=-0.005, margin=0.3, place=False,
-                        hang=1.25, t_in=48.0),
 }
 
 
 class BottleScript(Script):
-    """Both threaded-lid tasks. Phases:
+    """BottleOpen's roll, grip and put-down. Phases:
 
     1. shape: the first finger hangs down (joint targets), the hand moves so that its tip is
        beside the lid at lid height, just outside it;
@@ -79,9 +79,7 @@ class BottleScript(Script):
        lowering it; once the lid touches the table (measured), open the fingers and rise.
 
     All joint targets are rate-limited (1.6 rad/s): they bypass the IK's velocity limits.
-    BottleCap: the cap turns too slowly for the thread to let go within the episode (see
-    the module docstring), so for it the script rolls until :attr:`T_GIVE_UP`, then backs
-    off and rises.
+    If the thread has not let go by :attr:`T_GIVE_UP` the script backs off and rises.
     """
 
     orientation = True
@@ -269,3 +267,138 @@ class BottleScript(Script):
         joints = synergy(hang, GRIP_OPEN, s_move)
         joints = synergy(joints, GRIP_CLOSED, s_close - s_open)
         return Plan(self.carried(palm_t), self.quat0, joints)
+
+
+#: the cap pinch: first and ring fingers bent down (distal phalanges about vertical) either side
+#: of the cap, the others straight (well above it)
+PINCH = dict(HOME, FFJ2=0.9, FFJ1=0.3, RFJ2=0.9, RFJ1=0.3)
+
+
+class CapScript(Script):
+    """BottleCap: unscrew the cap by pinch-and-twist strokes, then lift it off. Phases:
+
+    1. shape and down (script clock): the first and ring fingers bend down either side of the
+       cap, spread apart (abduction), and the hand comes down until their tips are level with
+       the cap's middle, one each side of it across the palm (y);
+    2. twist (real time, whatever the speed factor): a cycle of :attr:`PERIOD` steps. The tips
+       squeeze the cap (abduction targets past touching), then move round it in opposite
+       directions, counter-clockwise seen from above: the first finger (+y side) flexes, so its
+       tip goes towards the wrist (-x), and the ring finger (-y side) straightens. Each
+       finger's middle joint moves with its knuckle (:attr:`K1`), so the tip pushes along the
+       cap's rim: with the knuckle alone, the tip's force points down its soft distal joints
+       and the cap hardly turns. Then the tips open, go back and squeeze again. Each stroke
+       turns the cap about 0.6 rad; the cycle repeats until the thread has let go
+       (measured: released and turned :attr:`MARGIN` past the release angle);
+    3. lift: the tips open, come back to the middle of the stroke, squeeze the cap across its
+       diameter, and the hand rises :attr:`LIFT` (the cap is off the thread after 1 cm), then
+       moves :attr:`CARRY` along +y, so that if the cap slips out of the pinch it falls beside
+       the bottle rather than back on its neck (it usually does slip out, and ends on the
+       table).
+
+    All joint targets are rate-limited (:attr:`JOINT_RATE`); the palm keeps its orientation.
+    """
+
+    orientation = True
+    palm_cost = (5.0, 2.0)  # the palm holds still: the fingers do the work
+
+    DZ = -0.003  # m: the tips this far below the cap's centre
+    HIGH = 0.03  # m: the hand first goes this far above its pinch pose
+    T_SHAPE, T_DOWN = 14.0, 8.0  # script steps: shape (from 0), down (after the shape)
+    SPREAD = 0.25  # rad of abduction, each finger away from the cap, while coming down
+    #: the stroke: knuckle flexion either side of PINCH (rad), and the middle joint's share
+    STROKE, K1 = 0.2, 1.75
+    #: the squeeze: abduction (rad) past the posture that just touches the cap, more at the
+    #: stroke's ends (following the rim); abduction away from the cap between strokes
+    SQUEEZE, CURVE, OPEN = 0.09, 0.1, 0.12
+    #: control steps of one cycle: squeeze, twist, open, go back
+    T_SQ, T_TW, T_REL, T_RET = 1.0, 8.0, 1.0, 3.0
+    PERIOD = T_SQ + T_TW + T_REL + T_RET
+    MARGIN = 0.1  # rad past the release angle before the lift
+    #: control steps after the release: open, centre the stroke, close; then lift, carry
+    G_OPEN, G_CENTRE, G_CLOSE = 1.0, 2.0, 2.0
+    LIFT, T_LIFT = 0.04, 10.0  # m, steps
+    CARRY, T_CARRY = 0.04, 10.0  # m along +y, steps
+    JOINT_RATE = 3.0  # rad/s, the most any joint target moves while twisting and lifting
+    SHAPE_RATE = 2.0  # rad/s, ... while shaping (at a speed factor > 1 the shape is faster)
+
+    def start(self) -> None:
+        task = self.task
+        self.seat = task.seat.copy()
+        self.quat0 = self.palm_quat()
+        self.palm0 = self.palm()
+        self._scratch = mujoco.MjData(self.env.model)
+        off = 0.5 * (self._offset(PINCH, "ff_tip") + self._offset(PINCH, "rf_tip"))
+        #: palm target of the pinch: the tips' midpoint at the cap's axis, DZ below its centre
+        self.palm_pinch = self.seat + np.array([0.0, 0.0, self.DZ]) - off
+        self.spread = dict(PINCH, FFJ3=self.SPREAD, RFJ3=-self.SPREAD)
+        self.others = {j: v for j, v in HOME.items() if not j.startswith(("FF", "RF"))}
+        self.q_prev = dict(HOME)
+        self.k = 0  # control steps so far
+        self.k_twist: int | None = None  # control step when the twist began
+        self.k_rel: int | None = None  # ... and when the thread had let go (by MARGIN)
+        self.u = self.s = 0.0  # the stroke (-1..1) and the squeeze (0..1) of the last step
+
+    def _offset(self, joints: dict[str, float], tip: str) -> np.ndarray:
+        """Offset of fingertip ``tip`` from the palm centre (world) with the hand joints at
+        ``joints``, by forward kinematics from the current arm posture."""
+        return BottleScript._offset(self, joints, (tip,))
+
+    def plan(self, t: float) -> Plan:
+        task, env = self.task, self.env
+        k, self.k = self.k, self.k + 1
+        t_down = self.T_SHAPE + self.T_DOWN
+        if t < t_down and self.k_twist is None:
+            s = ramp(t, 0.0, self.T_SHAPE)
+            palm = lerp(self.palm0, self.palm_pinch + np.array([0.0, 0.0, self.HIGH]), s)
+            palm[2] = lerp(palm[2], self.palm_pinch[2], ramp(t, self.T_SHAPE, t_down))
+            joints = self._limited(synergy(HOME, self.spread, s), self.SHAPE_RATE)
+            return Plan(self.carried(palm), self.quat0, joints)
+        if self.k_twist is None:
+            self.k_twist = k
+        if self.k_rel is None and task.released(env) and (
+                task.turn_angle(env) > task.release_angle + self.MARGIN):
+            self.k_rel = k
+        lift = carry = 0.0
+        if self.k_rel is None:
+            self.u, self.s = self._cycle((k - self.k_twist) % self.PERIOD)
+            u, s = self.u, self.s
+        else:
+            g = k - self.k_rel
+            closing = self.G_OPEN + self.G_CENTRE
+            u = lerp(self.u, 0.0, ramp(g, 0.0, closing))
+            s = lerp(self.s, 0.0, ramp(g, 0.0, self.G_OPEN))
+            s = lerp(s, 1.0, ramp(g, closing, closing + self.G_CLOSE))
+            g_up = closing + self.G_CLOSE + 1.0
+            lift = self.LIFT * ramp(g, g_up, g_up + self.T_LIFT)
+            carry = self.CARRY * ramp(g, g_up + self.T_LIFT, g_up + self.T_LIFT + self.T_CARRY)
+        squeeze = lerp(-self.OPEN, self.SQUEEZE + self.CURVE * u * u, s)
+        flex, mid = self.STROKE * u, self.K1 * self.STROKE * u
+        joints = dict(self.others,
+                      FFJ3=PINCH["FFJ3"] - squeeze, FFJ2=PINCH["FFJ2"] + flex,
+                      FFJ1=PINCH["FFJ1"] + mid,
+                      RFJ3=PINCH["RFJ3"] + squeeze, RFJ2=PINCH["RFJ2"] - flex,
+                      RFJ1=PINCH["RFJ1"] - mid)
+        palm = self.palm_pinch + np.array([0.0, carry, lift])
+        return Plan(self.carried(palm), self.quat0, self._limited(joints))
+
+    def _cycle(self, c: float) -> tuple[float, float]:
+        """(stroke, squeeze) at step ``c`` of a twist cycle."""
+        if c < self.T_SQ:
+            return -1.0, ramp(c, 0.0, self.T_SQ)
+        c -= self.T_SQ
+        if c < self.T_TW:
+            return lerp(-1.0, 1.0, ramp(c, 0.0, self.T_TW)).item(), 1.0
+        c -= self.T_TW
+        if c < self.T_REL:
+            return 1.0, 1.0 - ramp(c, 0.0, self.T_REL)
+        c -= self.T_REL
+        return lerp(1.0, -1.0, ramp(c, 0.0, self.T_RET)).item(), 0.0
+
+    def _limited(self, joints: dict[str, float], rate: float | None = None) -> dict[str, float]:
+        """Rate-limit the joint targets (they bypass the IK's velocity limits) to ``rate``
+        (rad/s; default :attr:`JOINT_RATE`)."""
+        step = (self.JOINT_RATE if rate is None else rate) * self.env.control_dt
+        for j, v in joints.items():
+            prev = self.q_prev.get(j, v)
+            joints[j] = self.q_prev[j] = prev + float(np.clip(v - prev, -step, step))
+        return joints
