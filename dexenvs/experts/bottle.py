@@ -271,7 +271,7 @@ class BottleScript(Script):
 
 #: the cap pinch: first and ring fingers bent down (distal phalanges about vertical) either side
 #: of the cap, the others straight (well above it)
-PINCH = dict(HOME, FFJ2=0.9, FFJ1=0.3, RFJ2=0.9, RFJ1=0.3)
+PINCH = dict(HOME, FFJ2=1.0, FFJ1=0.3, RFJ2=1.0, RFJ1=0.3)
 
 
 class CapScript(Script):
