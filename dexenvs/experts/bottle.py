@@ -33,6 +33,23 @@ GRIP_OPEN = dict(HOME, FFJ2=0.8, FFJ1=0.35, FFJ3=0.3, LFJ2=0.8, LFJ1=0.35, LFJ3=
 GRIP_CLOSED = dict(GRIP_OPEN, FFJ3=-0.04, LFJ3=0.04)
 
 
+def tip_offset(env, scratch: mujoco.MjData, joints: dict[str, float],
+               tips: tuple[str, ...]) -> np.ndarray:
+    """Mean offset of fingertips ``tips`` from the palm centre (world) with the hand joints at
+    ``joints`` (names without ``rh_``), by forward kinematics from the env's current arm
+    posture, computed in ``scratch`` (an ``MjData`` of the env's model)."""
+    m, d = env.model, scratch
+    d.qpos[:] = env.data.qpos
+    js = dict(joints)
+    for f in ("FF", "MF", "RF", "LF"):  # the coupled distal joint follows J1 (its tendon)
+        js[f"{f}J0"] = max(0.0, 1.14 * js[f"{f}J1"] - 0.14)
+    for j, v in js.items():
+        d.qpos[m.jnt_qposadr[m.joint("rh_" + j).id]] = v
+    mujoco.mj_kinematics(m, d)
+    tip = np.mean([d.site_xpos[env.keypoint_sites[k]] for k in tips], axis=0)
+    return tip - d.site_xpos[env.palm_site]
+
+
 @dataclass(frozen=True)
 class Params:
     """Per-task numbers."""
@@ -146,18 +163,7 @@ class BottleScript(Script):
                          self.seat[1] + radius * np.sin(angle), rest + self.PLACE_DZ])
 
     def _offset(self, joints: dict[str, float], tips: tuple[str, ...]) -> np.ndarray:
-        """Mean offset of ``tips`` from the palm centre (world) with the hand joints at
-        ``joints``, by forward kinematics from the current arm posture."""
-        env, m, d = self.env, self.env.model, self._scratch
-        d.qpos[:] = env.data.qpos
-        js = dict(joints)
-        for f in ("FF", "MF", "RF", "LF"):  # the coupled distal joint follows J1 (its tendon)
-            js[f"{f}J0"] = max(0.0, 1.14 * js[f"{f}J1"] - 0.14)
-        for j, v in js.items():
-            d.qpos[m.jnt_qposadr[m.joint("rh_" + j).id]] = v
-        mujoco.mj_kinematics(m, d)
-        tip = np.mean([d.site_xpos[env.keypoint_sites[k]] for k in tips], axis=0)
-        return tip - d.site_xpos[env.palm_site]
+        return tip_offset(self.env, self._scratch, joints, tips)
 
     # ------------------------------------------------------------------ phases
     def plan(self, t: float) -> Plan:
@@ -327,7 +333,7 @@ class CapScript(Script):
         self.quat0 = self.palm_quat()
         self.palm0 = self.palm()
         self._scratch = mujoco.MjData(self.env.model)
-        off = 0.5 * (self._offset(PINCH, "ff_tip") + self._offset(PINCH, "rf_tip"))
+        off = tip_offset(self.env, self._scratch, PINCH, ("ff_tip", "rf_tip"))
         #: palm target of the pinch: the tips' midpoint at the cap's axis, DZ below its centre
         self.palm_pinch = self.seat + np.array([0.0, 0.0, self.DZ]) - off
         self.spread = dict(PINCH, FFJ3=self.SPREAD, RFJ3=-self.SPREAD)
@@ -337,11 +343,6 @@ class CapScript(Script):
         self.k_twist: int | None = None  # control step when the twist began
         self.k_rel: int | None = None  # ... and when the thread had let go (by MARGIN)
         self.u = self.s = 0.0  # the stroke (-1..1) and the squeeze (0..1) of the last step
-
-    def _offset(self, joints: dict[str, float], tip: str) -> np.ndarray:
-        """Offset of fingertip ``tip`` from the palm centre (world) with the hand joints at
-        ``joints``, by forward kinematics from the current arm posture."""
-        return BottleScript._offset(self, joints, (tip,))
 
     def plan(self, t: float) -> Plan:
         task, env = self.task, self.env
