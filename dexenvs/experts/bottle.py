@@ -58,7 +58,6 @@ class Params:
     depth: float  # m, the orbit this far inside the touching radius (the press)
     tip_dz: float  # m, fingertip site height from the lid centre while rolling
     margin: float  # rad, keep rolling this far past the release angle
-    place: bool  # take the lid off and put it down (BottleOpen)
     hang: float = 1.52  # rad, the hanging finger's FFJ2 (less the dip)
     t_in: float = 40.0  # steps: the fingertip is pressed in by then (see BottleScript.T_DOWN)
     #: the flexion dip and press easing (rad, m) round the commanded angle ``flex_phase``
@@ -69,7 +68,7 @@ class Params:
 
 
 PARAMS = {
-    "BottleOpen": Params(omega=6.0, depth=0.006, tip_dz=-0.006, margin=0.3, place=True),
+    "BottleOpen": Params(omega=6.0, depth=0.006, tip_dz=-0.006, margin=0.3),
 }
 
 
@@ -96,7 +95,8 @@ class BottleScript(Script):
        lowering it; once the lid touches the table (measured), open the fingers and rise.
 
     All joint targets are rate-limited (1.6 rad/s): they bypass the IK's velocity limits.
-    If the thread has not let go by :attr:`T_GIVE_UP` the script backs off and rises.
+    If the thread has not let go by :attr:`T_GIVE_UP`, the script goes on to the regrip as if
+    it had.
     """
 
     orientation = True
@@ -176,8 +176,7 @@ class BottleScript(Script):
             self.t_rel = self.tau
         if self.t_rel is None and self.tau >= self.T_GIVE_UP:
             self.t_rel = self.tau
-        if (self.t_rel is not None and self.p.place
-                and self.tau >= self.t_rel + self.T_STOP + self.T_OUT):
+        if self.t_rel is not None and self.tau >= self.t_rel + self.T_STOP + self.T_OUT:
             if self.t_regrip is None:
                 self.t_regrip = t
             plan = self._regrip(t - self.t_regrip)
