@@ -234,6 +234,32 @@ def test_a_policy_keeps_its_table_pairs_and_refuses_a_bad_count(tmp_path):
         trainers.make("contact_gn", table_pairs=0)
 
 
+def test_a_policy_keeps_its_table_torsion_and_corners_exclude_it(tmp_path):
+    """``table_torsion``: one more output per table pair, a moment about the vertical within
+    ``mu r f_n``; the saved policy rebuilds the same network (its deployment leaves the table
+    alone), and torsion with corner pairs is refused."""
+    import trainers
+
+    trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
+                            hidden=(8,), test_rollouts=2, table_torsion=True,
+                            friction_model="coulomb")
+    policy = trainer.fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    t = trainer.template
+    assert t.table_torsion and t.torsion_radius > 0
+    assert trainer.net[-1].out_features == t.n_joints + 9 * t.n_pairs + 1
+    loaded = trainers.load_policy(policy.save(tmp_path / "p"))
+    assert loaded.table_torsion
+    env = gym.make(ENV)
+    try:
+        env.reset(seed=0)
+        loaded.bind(env.unwrapped)
+        assert np.all(np.isfinite(loaded.act(None)))
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="table_torsion"):
+        trainers.make("contact_gn", table_torsion=True, table_pairs=4, table_corners=True)
+
+
 def test_table_corners_put_the_four_table_pairs_at_the_lowest_corners(scene):
     """``table_corners``: whatever the network proposes for the table points, they are the
     bottom face's corners of the resting cube (MuJoCo's box-plane contacts), also when the

@@ -199,3 +199,71 @@ def test_coulomb_slip_allows_sliding_against_friction_at_the_cone_edge(parts):
     # nor is sliding with friction inside the cone (it would stick)
     state, contacts, qdot = _sliding(t, q0, link_pos, along=-0.3)
     assert _slip(t, state, contacts, qdot, "coulomb")[0] > 1e-3
+
+
+def _spinning(t, q0, link_pos, spin: float, torsion: float):
+    """The resting cube turning about the vertical at ``spin`` rad/s, its table pair carrying
+    its weight and proposing the moment ``torsion`` (a fraction of the bound ``mu r f_n``,
+    signed: negative opposes a positive spin). At 40 rad/s the bound's impulse over one 40 ms
+    step (about 27 rad/s for the 36 g cube) leaves it turning the same way."""
+    state, contacts, qdot = _resting(t, q0, link_pos)
+    state = dataclasses.replace(state, omega=torch.tensor([[0.0, 0.0, spin]], dtype=F64))
+    bound = DEFAULT.friction * t.torsion_radius * float(contacts.forces[0, 2, 2])
+    tau = torch.tensor([[torsion * bound]], dtype=F64)
+    return state, dataclasses.replace(contacts, torsion=tau), qdot
+
+
+def _torsion_terms(t, state, contacts, qdot, model):
+    pts = state.pos.unsqueeze(1) + contacts.obj_points
+    nxt = t.step(state, qdot, pts, contacts.forces, torque=contacts.torque())
+    terms = step_residuals(t, state, nxt, qdot, contacts, nxt.pos.detach(),
+                           nxt.quat.detach(), DEFAULT, friction_model=model)
+    return nxt, float(terms["slip"].abs().max()), float(terms["cone"].abs().max())
+
+
+def test_table_torsion_follows_coulombs_law_for_a_turning_face(parts):
+    t, q0, link_pos = parts
+    h = float(t.object_half[0])
+    assert t.torsion_radius == pytest.approx(np.sqrt(2.0) * h)  # the face's corners
+    # at rest, a moment inside its bound is consistent under either friction model
+    for model in ("stick", "coulomb"):
+        state, contacts, qdot = _spinning(t, q0, link_pos, spin=0.0, torsion=0.0)
+        nxt, slip, cone = _torsion_terms(t, state, contacts, qdot, model)
+        assert slip < 1e-9 and cone < 1e-9, (model, slip, cone)
+    # turning with the moment at its bound against the turn: Coulomb's law holds
+    state, contacts, qdot = _spinning(t, q0, link_pos, spin=40.0, torsion=-1.0)
+    nxt, slip, cone = _torsion_terms(t, state, contacts, qdot, "coulomb")
+    assert 0.0 < float(nxt.omega[0, 2]) < 40.0  # it slows the turn
+    assert slip < 1e-6 and cone < 1e-6, (slip, cone)
+    assert _torsion_terms(t, state, contacts, qdot, "stick")[1] > 1e-3  # stick: no turning
+    # ... but not a moment inside the bound (it would stick), nor one along the turn
+    for torsion in (-0.3, 1.0):
+        state, contacts, qdot = _spinning(t, q0, link_pos, spin=40.0, torsion=torsion)
+        assert _torsion_terms(t, state, contacts, qdot, "coulomb")[1] > 1e-3, torsion
+    # and a moment beyond the bound leaves the cone
+    state, contacts, qdot = _spinning(t, q0, link_pos, spin=40.0, torsion=-2.0)
+    assert _torsion_terms(t, state, contacts, qdot, "coulomb")[2] > 1e-3
+
+
+def test_a_pure_moment_turns_the_free_cube_as_euler_says(parts):
+    t, q0, link_pos = parts
+    state, contacts, qdot = _resting(t, q0, link_pos)
+    contacts = dataclasses.replace(contacts, torsion=torch.tensor([[0.002]], dtype=F64))
+    pts = state.pos.unsqueeze(1) + contacts.obj_points
+    nxt = t.step(state, qdot, pts, contacts.forces, torque=contacts.torque())
+    izz = float(t.inertia[2, 2])
+    assert float(nxt.omega[0, 2]) == pytest.approx(t.dt * 0.002 / izz, rel=1e-9)
+    assert float(nxt.omega[0, :2].abs().max()) < 1e-12
+
+
+def test_the_reach_term_is_off_by_default_and_measures_each_links_gap(parts):
+    t, q0, link_pos = parts
+    state, contacts, qdot = _resting(t, q0, link_pos)
+    assert "reach" not in _terms(t, state, contacts, qdot)
+    w = dataclasses.replace(DEFAULT, reach=10.0)
+    gap = _terms(t, state, contacts, qdot, weights=w)["reach"].reshape(len(LINKS), 3) / 10.0
+    # the cube sits 0.5 m along +x from the links' mean: each gap is under that, less the
+    # cube's half width and the links' radii, and points from the link to the cube
+    dist = gap.norm(dim=-1)
+    assert torch.all((dist > 0.4) & (dist < 0.5)), dist
+    assert torch.all(gap[:, 0] > 0.3)

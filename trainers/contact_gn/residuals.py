@@ -13,7 +13,10 @@ points, the terms are (each a tensor ``(B, ...)``, already multiplied by its wei
   for a hinged wheel), and the object box into the table (the overlap ``o`` of Eq. (1));
 * ``table``      depth by which link shapes sink below the table top;
 * ``cone``       ``relu(|f_t| - mu f_n)``: deviation from the friction cone around the inward
-  surface normal (pulling forces included: ``f_n < 0`` is outside the cone);
+  surface normal (pulling forces included: ``f_n < 0`` is outside the cone); with the table's
+  torsion (``Contacts.torsion``, a moment ``tau`` about the vertical per table pair) also
+  ``relu(|tau| / r - mu f_n)``, ``r`` the lever of a face contact
+  (``TemplateModel.torsion_radius``);
 * ``outside``    object points outside the object (for the box: relu of the face-plane
   distances), link points
   outside their link's collision shapes, table points off the table plane;
@@ -23,9 +26,13 @@ points, the terms are (each a tensor ``(B, ...)``, already multiplied by its wei
   its tangential part, ``|s_t| f_t + mu f_n s_t`` (zero when the contact sticks, or when it
   slides with the friction at the cone's edge and against the motion) and ``s_n f_n``
   (normal motion under a normal force). A static palm cannot then drag the object along by
-  friction, and a cube may slide on the table against its friction;
+  friction, and a cube may slide on the table against its friction. With the table's torsion,
+  the object's turn ``s`` about the vertical over the step adds ``|s| tau + mu f_n r s``
+  (Coulomb) or ``s r f_n`` (stick);
 * ``joint_limit`` ``relu(q - q_high) + relu(q_low - q)``;
 * ``command``    the commanded joint velocities (a small regulariser);
+* ``reach``      (only with a non-zero weight) each link's gap to the object, a task shaping
+  term;
 * ``task_pos`` / ``task_rot`` the object's position error and orientation error (the vector
   part of ``q_goal^-1 ⊗ q``, sign-fixed) to the goal pose.
 
@@ -82,6 +89,10 @@ class Weights:
     """Joint-limit violation (per radian)."""
     command: float = 0.01
     """Commanded joint velocity (per rad/s)."""
+    reach: float = 0.0
+    """Distance from each contact link to the object (per metre; off by default): a task
+    shaping term that draws the links to the object, where a short rollout would otherwise
+    see no gain in moving them there before it ends."""
     friction: float = 0.8
     """Friction coefficient of the cone (not a weight)."""
 
@@ -96,6 +107,16 @@ class Contacts:
     obj_points: torch.Tensor    #: (B, K, 3) points on the object, object frame
     partner_points: torch.Tensor  #: (B, K, 3) link frame for links; world for the table
     forces: torch.Tensor        #: (B, K, 3) world forces on the object
+    #: (B, T) moments about the world vertical on the object, one per table pair (the table's
+    #: torsional friction, ``TemplateModel.table_torsion``), or None
+    torsion: torch.Tensor | None = None
+
+    def torque(self) -> torch.Tensor | None:
+        """The torsion as one world moment (B, 3) on the object, or None."""
+        if self.torsion is None:
+            return None
+        spin = self.torsion.sum(-1, keepdim=True)
+        return torch.cat([torch.zeros_like(spin), torch.zeros_like(spin), spin], -1)
 
 
 @dataclass(frozen=True)
@@ -333,7 +354,16 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     fn = (f * normals).sum(-1)
     ft = f - fn.unsqueeze(-1) * normals
     ft_norm = ft.pow(2).sum(-1).add(1e-12).sqrt() - 1e-6  # smooth |f_t|, zero at zero
-    out["cone"] = (w.cone * c) * torch.relu(ft_norm - w.friction * fn)
+    cone = torch.relu(ft_norm - w.friction * fn)
+    tors = contacts.torsion
+    if tors is not None:
+        # torsional friction: |tau| <= mu r f_n, in force units (divided by the lever r)
+        r = template.torsion_radius
+        fn_table = fn[:, n_links:]
+        tau_norm = tors.pow(2).add(1e-16).sqrt() - 1e-8
+        cone = torch.cat([cone, torch.relu(tau_norm / r - w.friction * fn_table)], -1)
+        out["force"] = torch.cat([out["force"], (w.force * c) * tors / r], -1)
+    out["cone"] = (w.cone * c) * cone
 
     # slip: displacement of the object point relative to the partner point over the step
     rot_n = quat_to_mat(nxt.quat)
@@ -351,7 +381,26 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
         out["slip"] = (w.slip * c) * torch.cat([coulomb.flatten(1), rel_n * fn], -1)
     else:
         out["slip"] = (w.slip * c) * (rel.unsqueeze(-1) * f.unsqueeze(-2)).flatten(1)
+    if tors is not None:
+        # the object's turn about the vertical over the step against the static table: with
+        # Coulomb's law the moment must sit at its cone's edge against the turn
+        # (|s| tau + mu f_n r s, zero when the object does not turn or when tau = -mu f_n r
+        # sign(s)); sticking, no turn under a normal load at all (s r f_n)
+        s_turn = (nxt.omega[:, 2:3] * template.dt).expand_as(tors)
+        r = template.torsion_radius
+        if friction_model == "coulomb":
+            s_abs = s_turn.pow(2).add(1e-16).sqrt() - 1e-8
+            spin = s_abs * tors + (w.friction * r) * fn[:, n_links:] * s_turn
+        else:
+            spin = s_turn * r * fn[:, n_links:]
+        out["slip"] = torch.cat([out["slip"], (w.slip * c) * spin], -1)
 
+    if w.reach > 0:
+        # the gap between each link's point nearest the object and the object's nearest to it
+        anchor_obj, anchor_link = surface_anchors(template, state, link_pos, link_mat)
+        gap = (state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), anchor_obj)
+               - link_pos - rotate(link_mat, anchor_link))
+        out["reach"] = w.reach * gap.flatten(1)
     out.update(task_residuals(template, nxt, qdot, goal_pos, goal_quat, weights))
     return out
 

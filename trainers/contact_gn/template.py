@@ -354,6 +354,13 @@ class TemplateModel:
         self.table_pairs = 1
         #: the table pairs act at the box's four lowest corners instead of proposed points
         self.table_corners = False
+        #: each table pair also transmits a proposed moment about the vertical, the torsional
+        #: friction of a face contact, bounded by ``mu x torsion_radius x`` its normal force
+        self.table_torsion = False
+        #: m: the lever of that torsional friction: the distance of the resting face's corners
+        #: from its centre, where MuJoCo's box-plane contact puts its contact points
+        self.torsion_radius = (0.0 if self.object_half is None
+                               else float(np.hypot(*np.sort(shapes[0].size)[:2])))
 
     def _t(self, x) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x, dtype=float), dtype=self.dtype)
@@ -419,17 +426,23 @@ class TemplateModel:
 
     # ------------------------------------------------------------------ dynamics
     def step(self, state: State, qdot: torch.Tensor, points: torch.Tensor,
-             forces: torch.Tensor, dt: float | None = None) -> State:
+             forces: torch.Tensor, dt: float | None = None,
+             torque: torch.Tensor | None = None) -> State:
         """One template step of length ``dt`` (default ``self.dt``).
 
         ``qdot`` (B, n): commanded joint velocities; ``points`` (B, K, 3): world points on the
-        object where the forces act; ``forces`` (B, K, 3): world forces *on the object*."""
+        object where the forces act; ``forces`` (B, K, 3): world forces *on the object*;
+        ``torque`` (B, 3): a pure moment on the free object besides the forces' (the table's
+        torsional friction, world frame)."""
         dt = self.dt if dt is None else float(dt)
         q = state.q + dt * qdot
         if self.hinge:
+            if torque is not None:
+                raise ValueError("a hinged object takes no extra torque")
             return self._hinge_step(state, q, qdot, points, forces, dt)
         total = forces.sum(1) + self.mass * self.gravity
-        torque = torch.linalg.cross(points - state.pos.unsqueeze(1), forces, dim=-1).sum(1)
+        torque_f = torch.linalg.cross(points - state.pos.unsqueeze(1), forces, dim=-1).sum(1)
+        torque = torque_f if torque is None else torque_f + torque
         rot = quat_to_mat(state.quat)
         inertia = rot @ self.inertia @ rot.transpose(-1, -2)
         gyro = torch.linalg.cross(state.omega, rotate(inertia, state.omega), dim=-1)

@@ -141,6 +141,13 @@ class ContactGNConfig:
     MuJoCo's box-plane contact puts its contacts) instead of at proposed points, which the
     optimiser otherwise gathers at the face's centre, where they resist no spin. Their
     forces, and the table points' offsets, are still proposed."""
+    table_torsion: bool = False
+    """Each table pair also proposes a moment about the vertical: the torsional friction of a
+    face resting on the table, bounded by ``mu x r x`` its normal force (``r`` the distance of
+    the face's corners from its centre, where MuJoCo's box-plane contact puts its points) and,
+    with ``friction_model=coulomb``, at that bound against the object's turn when it turns. One
+    point otherwise resists no spin at all (see ``table_pairs``); this models the face's
+    resistance with one smooth bound instead of four corner pairs."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
     e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
@@ -178,6 +185,10 @@ class ContactGNConfig:
         if self.table_corners and self.table_pairs != 4:
             raise ValueError(f"table_corners needs table_pairs=4 (one per corner of the "
                              f"bottom face), got table_pairs={self.table_pairs}")
+        if self.table_torsion and self.table_corners:
+            raise ValueError("table_torsion models the face's torsional friction at one bound; "
+                             "table_corners already resists spin with four corner pairs: "
+                             "choose one")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"hidden must be positive layer sizes, got {self.hidden!r}")
         if not 0 <= self.continue_fraction < 1:
@@ -189,13 +200,14 @@ class ContactGNConfig:
 
 # ------------------------------------------------------------------------ env -> template
 def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int = 1,
-                 table_corners: bool = False):
+                 table_corners: bool = False, table_torsion: bool = False):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
     for the cube tasks, whose committed rows were measured without); ``table_pairs``: contact
     pairs between the object and the table, where there is one; ``table_corners``: those
-    four pairs act at the box's lowest corners (see :class:`ContactGNConfig`)."""
+    four pairs act at the box's lowest corners; ``table_torsion``: the table pairs also
+    propose a torsional moment (see :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -245,6 +257,7 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     t.table_corners = bool(table_corners) and table_z is not None
     if t.table_corners and (t.table_pairs != 4 or t.object_half is None):
         raise ValueError("table_corners needs table_pairs=4 and a box object")
+    t.table_torsion = bool(table_torsion) and table_z is not None
     t.dt = float(env.control_dt)
     t.act_low = env.ctrl_low[env.active_actuators].copy()
     t.act_high = env.ctrl_high[env.active_actuators].copy()
@@ -357,9 +370,17 @@ def make_network(n_in: int, n_out: int, hidden, dtype):
     return net
 
 
+def n_torsions(template) -> int:
+    """The table pairs' torsional moments the network proposes (0 without ``table_torsion``)."""
+    return template.table_pairs if template.table_torsion else 0
+
+
 def n_outputs(template, contact_model: str) -> int:
-    """Joint velocities, plus 9 numbers per contact pair when the network proposes contacts."""
-    return template.n_joints + (9 * template.n_pairs if contact_model == "proposed" else 0)
+    """Joint velocities, plus 9 numbers per contact pair (and one torsional moment per table
+    pair with ``table_torsion``) when the network proposes contacts."""
+    if contact_model != "proposed":
+        return template.n_joints
+    return template.n_joints + 9 * template.n_pairs + n_torsions(template)
 
 
 def force_unit(template) -> float:
@@ -419,7 +440,11 @@ def decode(template, out, state, output_scale, velocity_scale, anchors):
     n, k = template.n_joints, template.n_pairs
     n_links = len(template.link_names)
     qdot = limit_command(template, velocity_scale * out[:, :n], state.qdot)
-    c = output_scale * out[:, n:].reshape(-1, k, 9)
+    c = output_scale * out[:, n:n + 9 * k].reshape(-1, k, 9)
+    torsion = None
+    if n_torsions(template):  # in units of the force's unit times the lever
+        torsion = (output_scale * force_unit(template) * template.torsion_radius) * \
+            out[:, n + 9 * k:]
     obj, partner, force = c[..., 0:3], c[..., 3:6], c[..., 6:9] * force_unit(template)
     obj_anchor, link_anchor = anchors
     table_obj = obj[:, n_links:]
@@ -440,7 +465,7 @@ def decode(template, out, state, output_scale, velocity_scale, anchors):
         xy = p_world[..., :2] + partner[:, n_links:, :2]
         z = torch.full_like(xy[..., :1], template.table_z) + partner[:, n_links:, 2:3]
         partner = torch.cat([partner[:, :n_links], torch.cat([xy, z], -1)], 1)
-    return qdot, Contacts(obj, partner, force)
+    return qdot, Contacts(obj, partner, force, torsion)
 
 
 # ------------------------------------------------------------------------ the trainer
@@ -450,7 +475,7 @@ class ContactGNPolicy(BasePolicy):
     def __init__(self, *, weights: dict[str, np.ndarray], links, hidden, output_scale: float,
                  velocity_scale: float, stiffness: float, loss_curve=None,
                  contact_model: str = "proposed", table_pairs: int = 1,
-                 table_corners: bool = False, **info) -> None:
+                 table_corners: bool = False, table_torsion: bool = False, **info) -> None:
         super().__init__(**info)
         if contact_model not in ("proposed", "penalty"):
             raise CheckpointError(f"contact_model must be proposed or penalty, got "
@@ -460,6 +485,7 @@ class ContactGNPolicy(BasePolicy):
             raise CheckpointError(f"table_pairs must be >= 1, got {table_pairs!r}")
         self.table_pairs = int(table_pairs)
         self.table_corners = bool(table_corners)
+        self.table_torsion = bool(table_torsion)
         self.weights = {k: np.asarray(v) for k, v in weights.items()}
         self.links = tuple(links)
         self.hidden = tuple(int(h) for h in hidden)
@@ -476,7 +502,8 @@ class ContactGNPolicy(BasePolicy):
 
         self._env = env
         self.template = template_for(env, self.links, "float64", table_pairs=self.table_pairs,
-                                     table_corners=self.table_corners)
+                                     table_corners=self.table_corners,
+                                     table_torsion=self.table_torsion)
         n_in = n_features(self.template)
         n_out = n_outputs(self.template, self.contact_model)
         net = make_network(n_in, n_out, self.hidden, torch.float64)
@@ -571,7 +598,7 @@ class ContactGNPolicy(BasePolicy):
                 "output_scale": self.output_scale, "velocity_scale": self.velocity_scale,
                 "stiffness": self.stiffness, "loss_curve": self.loss_curve,
                 "contact_model": self.contact_model, "table_pairs": self.table_pairs,
-                "table_corners": self.table_corners}
+                "table_corners": self.table_corners, "table_torsion": self.table_torsion}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -592,6 +619,7 @@ class ContactGNPolicy(BasePolicy):
         return cls(weights=weights, loss_curve=extra.get("loss_curve"),
                    contact_model=str(extra.get("contact_model", "proposed")),
                    table_pairs=table_pairs, table_corners=bool(extra.get("table_corners", False)),
+                   table_torsion=bool(extra.get("table_torsion", False)),
                    **kw,
                    **cls._common(manifest))
 
@@ -630,7 +658,8 @@ class ContactGNTrainer(Trainer):
             env.reset(seed=self.draw_env_seed())
             self.links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
             self.template = template_for(base, self.links, cfg.dtype, cfg.collisions,
-                                         cfg.table_pairs, cfg.table_corners)
+                                         cfg.table_pairs, cfg.table_corners,
+                                         cfg.table_torsion)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -763,7 +792,7 @@ class ContactGNTrainer(Trainer):
                                         cfg.velocity_scale, anchors)
                 world = state.pos.unsqueeze(1) + torch.einsum(
                     "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
-                nxt = t.step(state, qdot, world, contacts.forces)
+                nxt = t.step(state, qdot, world, contacts.forces, torque=contacts.torque())
                 poses_next = t.body_poses(nxt.q)
                 terms.append(step_residuals(
                     t, state, nxt, qdot, contacts, gpos, gquat, self.weights, consistency,
@@ -906,7 +935,7 @@ class ContactGNTrainer(Trainer):
                  if i % every == 0 or "test_loss" in p or i == len(self._curve) - 1]
         return ContactGNPolicy(weights=weights, links=self.links, hidden=cfg.hidden,
                                contact_model=cfg.contact_model, table_pairs=cfg.table_pairs,
-                               table_corners=cfg.table_corners,
+                               table_corners=cfg.table_corners, table_torsion=cfg.table_torsion,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
