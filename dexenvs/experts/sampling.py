@@ -39,6 +39,7 @@ import numpy as np
 
 from dexenvs.core.rotations import quat_angle, quat_yaw, wrap_angle
 from dexenvs.experts.base import KEYPOINTS, Plan, Script
+from dexenvs.tasks.cube_reorient import POS_THRESHOLD, ROT_THRESHOLD
 
 
 class SamplingScript(Script):
@@ -206,9 +207,10 @@ class ReorientSampling(SamplingScript):
 
     Cost per step: orientation error (rad) + 10 x distance to the target position (m) + 100 x
     that distance beyond 1.8 cm (the success rule allows 2) + 100 x how far the cube's centre
-    is below the palm centre less 1 cm (it is dropping); the last step of a plan counts 3
-    times. Candidates perturb 4 of the 20 actuators each (random, so the search is not lost in
-    20 dimensions), and the planning model takes 8 ms steps (the env's 2 ms: 5 substeps
+    is below the palm centre less 1 cm (it is dropping) - 1 when the step meets the success
+    rule with a small margin; the last step of a plan counts 3 times. Candidates perturb 4 of
+    the 20 actuators each (random, so the search is not lost in 20 dimensions), and the
+    planning model takes 8 ms steps (the env's 2 ms: 5 substeps
     instead of 20), which buys 48 candidates for the time of 12. On FlipZ's development seeds
     0-15, 48 candidates at 8 ms solved 8 (mean final error 0.22 rad) against 5 (0.54 rad) for
     24 at 4 ms, the same cost; 48 at 4 ms (twice the cost) solved 2 of the first 8, and 60 at
@@ -216,6 +218,7 @@ class ReorientSampling(SamplingScript):
     its target while it turns, so that fewer turns end stalled at the 1.8 cm hinge: on the
     development seeds 0-15 of FlipX / FlipY / FlipZ it solved 7 / 10 / 9 of 16, against
     5 / 6 / 8 at 3 per m (26 of 48 against 19; FlipX at 6 / 14 per m: 5 / 2; FlipZ at 20: 7).
+    The success bonus of 1 then solved 7 / 11 / 10 of them (a bonus of 3: FlipX 6).
 
     Registered for CubeReorient and the CubeFlip family. CubeReorient's goals are drawn over
     all rotations (2.2 rad from the start on average, against the flips' 1.57), so within the
@@ -223,6 +226,10 @@ class ReorientSampling(SamplingScript):
 
     POSITION = 10.0  # cost per metre from the target position
     SLACK = 0.018  # m: beyond this distance from the target the position cost is steep
+    #: taken off a step's cost when it meets the success rule with a margin (orientation
+    #: error under 0.09 rad, distance under 1.9 cm; the rule's are 0.1 and 2), so that a plan
+    #: finishing the turn within the horizon wins over one only nearing it
+    SUCCESS_BONUS = 1.0
     SAMPLES, PERTURBED, NOISE, RATE, TERMINAL, COARSE = 48, 4, 0.06, 2.0, 3.0, 4
 
     def start(self) -> None:
@@ -235,4 +242,7 @@ class ReorientSampling(SamplingScript):
         rot = quat_angle(quat, task.goal_quat)
         err = float(np.linalg.norm(pos - task.target_pos))
         drop = max(0.0, self._palm_z - 0.01 - float(pos[2]))
-        return rot + self.POSITION * err + 100.0 * max(0.0, err - self.SLACK) + 100.0 * drop
+        cost = rot + self.POSITION * err + 100.0 * max(0.0, err - self.SLACK) + 100.0 * drop
+        if rot < ROT_THRESHOLD - 0.01 and err < POS_THRESHOLD - 0.001:
+            cost -= self.SUCCESS_BONUS
+        return cost
