@@ -339,3 +339,33 @@ def test_sampling_planner_keeps_contact_from_pushing_a_joint_past_its_stop():
         assert monitor.violation is None, monitor.violation.describe()
     finally:
         env.close()
+
+
+def test_reorientation_cost_rewards_meeting_the_success_rule():
+    """The flips' planner takes SUCCESS_BONUS off a state that meets the success rule with a
+    margin, and nothing off one just outside it (0.095 rad from the goal)."""
+    import mujoco
+
+    from dexenvs.core.rotations import quat_from_axis_angle, quat_mul
+    from dexenvs.experts.sampling import ReorientSampling
+
+    env = gym.make("dexenvs/CubeFlipX-v1")
+    try:
+        env.reset(seed=0)
+        expert = Expert(env.unwrapped)
+        expert.reset()
+        script, task = expert.script, env.unwrapped.task
+        assert isinstance(script, ReorientSampling) and script.SUCCESS_BONUS > 0
+        d = mujoco.MjData(env.unwrapped.model)
+        mujoco.mj_copyData(d, env.unwrapped.model, env.unwrapped.data)
+        adr = task.cube_qadr
+        d.qpos[adr:adr + 3] = task.target_pos
+        costs = []
+        for angle in (0.0, 0.095):
+            d.qpos[adr + 3:adr + 7] = quat_mul(quat_from_axis_angle([0.0, 0.0, 1.0], angle),
+                                               task.goal_quat)
+            costs.append(script.cost(d))
+        assert costs[0] == pytest.approx(-script.SUCCESS_BONUS, abs=0.01)
+        assert costs[1] == pytest.approx(0.095, abs=0.01)
+    finally:
+        env.close()
