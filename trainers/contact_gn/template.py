@@ -358,9 +358,10 @@ class TemplateModel:
         #: friction of a face contact, bounded by ``mu x torsion_radius x`` its normal force
         self.table_torsion = False
         #: m: the lever of that torsional friction: the distance of the resting face's corners
-        #: from its centre, where MuJoCo's box-plane contact puts its contact points
+        #: from its centre, where MuJoCo's box-plane contact puts its contact points (a box
+        #: rests on its largest face, spanned by its two largest half extents)
         self.torsion_radius = (0.0 if self.object_half is None
-                               else float(np.hypot(*np.sort(shapes[0].size)[:2])))
+                               else float(np.hypot(*np.sort(shapes[0].size)[-2:])))
 
     def _t(self, x) -> torch.Tensor:
         return torch.as_tensor(np.asarray(x, dtype=float), dtype=self.dtype)
