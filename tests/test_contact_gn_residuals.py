@@ -205,7 +205,7 @@ def _spinning(t, q0, link_pos, spin: float, torsion: float):
     """The resting cube turning about the vertical at ``spin`` rad/s, its table pair carrying
     its weight and proposing the moment ``torsion`` (a fraction of the bound ``mu r f_n``,
     signed: negative opposes a positive spin). At 40 rad/s the bound's impulse over one 40 ms
-    step (about 27 rad/s for the 36 g cube) leaves it turning the same way."""
+    step (about 33 rad/s for the 36 g cube) leaves it turning the same way."""
     state, contacts, qdot = _resting(t, q0, link_pos)
     state = dataclasses.replace(state, omega=torch.tensor([[0.0, 0.0, spin]], dtype=F64))
     bound = DEFAULT.friction * t.torsion_radius * float(contacts.forces[0, 2, 2])
