@@ -293,7 +293,7 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
                    goal_quat: torch.Tensor | None, weights: Weights,
                    consistency: float = 1.0, poses=None,
                    poses_next=None, collision_poses=None,
-                   friction_model: str = "stick") -> dict[str, torch.Tensor]:
+                   friction_model: str = "stick", anchors=None) -> dict[str, torch.Tensor]:
     """The weighted residual terms of one step (``state`` -> ``nxt`` under ``qdot`` and
     ``contacts``), each of shape (B, ...). The physical terms are also scaled by
     ``consistency``; the task terms are measured on ``nxt``. ``poses`` / ``poses_next``: the
@@ -301,7 +301,9 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     (:meth:`TemplateModel.link_poses`); ``collision_poses``: the collision bodies'
     (positions, rotations) at ``state.q``, which the ``overlap`` term then also covers
     (computed when the template has collision bodies and they are not given);
-    ``friction_model``: ``stick`` or ``coulomb``, what the ``slip`` term asks (module doc)."""
+    ``friction_model``: ``stick`` or ``coulomb``, what the ``slip`` term asks (module doc);
+    ``anchors``: the state's :func:`surface_anchors` when already computed (``reach`` uses
+    them)."""
     w, c = weights, consistency
     geo = _geometry(template)
     n_links = len(template.link_names)
@@ -397,7 +399,8 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
 
     if w.reach > 0:
         # the gap between each link's point nearest the object and the object's nearest to it
-        anchor_obj, anchor_link = surface_anchors(template, state, link_pos, link_mat)
+        anchor_obj, anchor_link = (surface_anchors(template, state, link_pos, link_mat)
+                                   if anchors is None else anchors)
         gap = (state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), anchor_obj)
                - link_pos - rotate(link_mat, anchor_link))
         out["reach"] = w.reach * gap.flatten(1)

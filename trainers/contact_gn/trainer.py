@@ -796,7 +796,7 @@ class ContactGNTrainer(Trainer):
                 poses_next = t.body_poses(nxt.q)
                 terms.append(step_residuals(
                     t, state, nxt, qdot, contacts, gpos, gquat, self.weights, consistency,
-                    friction_model=cfg.friction_model,
+                    friction_model=cfg.friction_model, anchors=anchors,
                     poses=(poses[0][:, :n_links], poses[1][:, :n_links]),
                     poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links]),
                     collision_poses=(poses[0][:, n_first:], poses[1][:, n_first:])))
