@@ -100,6 +100,47 @@ def test_cube_two_finger_success_rule():
     assert not _settle_check(base).success
 
 
+@pytest.mark.parametrize("gap", [0.001, 0.004])
+def test_cube_two_finger_pinch_gap_starts_the_fingers_close(gap):
+    env, base = _env("dexenvs/CubeTwoFinger-v1", task_kwargs={"pinch_gap": gap})
+    open_env, open_base = _env("dexenvs/CubeTwoFinger-v1")
+    task, open_task = base.task, open_base.task
+    for seed in (1_000_000, 1_000_001, 1_000_002, 1_000_003):
+        _, info = env.reset(seed=seed)
+        open_env.reset(seed=seed)
+        gaps = [task._pinch_distance(base, i) for i in range(2)]
+        assert all(abs(g - gap) < 0.0015 for g in gaps), gaps
+        # the same cube and goal as the open start, still resting where it was put
+        np.testing.assert_allclose(task.start, open_task.start, atol=1e-4)
+        assert task.goal_yaw == pytest.approx(open_task.goal_yaw, abs=1e-4)
+        assert info["table_contact"] and not info["is_success"]
+        # the actuators hold the closed pinch
+        np.testing.assert_allclose(base.data.ctrl[task._pinch_act],
+                                   base.data.qpos[task._pinch_qadr], atol=0.06)
+    # the open home pinch leaves the links several millimetres away
+    open_gaps = [min(mujoco.mj_geomDistance(open_base.model, open_base.data, g,
+                                            open_task.cube_geom, 0.1, None)
+                     for g in task._pinch_geoms[i]) for i in range(2)]
+    assert max(open_gaps) > gap + 0.002
+
+
+@pytest.mark.parametrize("bad", [0.0, -0.001, 0.05, float("nan"), True, "close"])
+def test_cube_two_finger_pinch_gap_rejects_bad_values(bad):
+    with pytest.raises(ValueError, match="pinch_gap"):
+        gym.make("dexenvs/CubeTwoFinger-v1", task_kwargs={"pinch_gap": bad})
+
+
+@pytest.mark.parametrize(("env_id", "kwargs", "match"), [
+    ("dexenvs/CubeTwoFinger-v1", {"pinchgap": 0.001}, "unknown keyword argument 'pinchgap'; "
+                                                      "valid: pinch_gap"),
+    ("dexenvs/CubeGrasp-v2", {"pinch_gap": 0.001}, "valid: none"),
+    ("dexenvs/CubeFlipX-v1", {"axis": "y"}, "fixed by its env id"),
+])
+def test_task_kwargs_are_checked(env_id, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        gym.make(env_id, task_kwargs=kwargs)
+
+
 def test_robot_geoms_cover_mount_and_hand():
     for mount in ("fixed", "floating"):
         base = gym.make("dexenvs/CubeReorient-v1", mount=mount).unwrapped

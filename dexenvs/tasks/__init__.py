@@ -7,6 +7,7 @@ This module stays import-light (no mujoco, no task modules) because ``import dex
 from __future__ import annotations
 
 import importlib
+import inspect
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 if TYPE_CHECKING:
@@ -53,4 +54,14 @@ def task_class(name: str) -> type[Task]:
 def make_task(name: str, **kwargs: Any) -> Task:
     """A fresh task instance by name (no state is shared between envs)."""
     cls = task_class(name)
-    return cls(**{**TASKS[name].kwargs, **kwargs})
+    fixed = TASKS[name].kwargs
+    kinds = (inspect.Parameter.POSITIONAL_OR_KEYWORD, inspect.Parameter.KEYWORD_ONLY)
+    valid = [p for p, prm in inspect.signature(cls.__init__).parameters.items()
+             if p != "self" and p not in fixed and prm.kind in kinds]
+    for key in kwargs:
+        if key in fixed:
+            raise ValueError(f"task {name!r}: {key}={fixed[key]!r} is fixed by its env id")
+        if key not in valid:
+            raise ValueError(f"task {name!r} got an unknown keyword argument {key!r}; valid: "
+                             f"{', '.join(valid) if valid else 'none'}")
+    return cls(**{**fixed, **kwargs})

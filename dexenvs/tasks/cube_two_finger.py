@@ -11,7 +11,7 @@ import numpy as np
 
 from dexenvs.core.rotations import quat_from_axis_angle, quat_to_6d, quat_yaw, wrap_angle
 from dexenvs.core.task import StepEval
-from dexenvs.scene.hand import hand_spec
+from dexenvs.scene.hand import HAND_PREFIX, hand_spec
 from dexenvs.scene.mounts import PalmPose
 from dexenvs.scene.objects import add_contact_sensor, add_cube, add_cube_goal
 from dexenvs.scene.world import TABLE_TOP
@@ -24,6 +24,8 @@ YAW_THRESHOLD = 0.1  # rad
 POS_THRESHOLD = 0.03  # m, horizontal drift allowed
 LIFT_TOLERANCE = 0.01  # m; higher than this above the start counts as "off the table"
 TURN_RANGE = (np.pi / 4, np.pi / 2)
+MAX_PINCH_GAP = 0.015  # m; the open home pinch leaves about 18-22 mm
+_PINCH_JOINTS = ("FFJ3", "FFJ2", "FFJ1", "THJ4", "THJ3", "THJ2", "THJ1", "THJ0")
 
 # Home pose: first finger and thumb open in a pinch about 9 cm wide (tip to tip), fingertips
 # about 8 cm below the palm; middle, ring and little fingers curled into the palm.
@@ -46,6 +48,13 @@ def _pinch_midpoint() -> np.ndarray:
     return rot.T @ (0.5 * (tips[0] + tips[1]) - data.site_xpos[palm])
 
 
+def _collision_geoms(model: mujoco.MjModel, body: str) -> list[int]:
+    """The geoms of ``body`` that collide with anything."""
+    b = model.body(body).id
+    return [g for g in range(model.body_geomadr[b], model.body_geomadr[b] + model.body_geomnum[b])
+            if model.geom_contype[g] or model.geom_conaffinity[g]]
+
+
 class CubeTwoFinger(CubeTask):
     """``dexenvs/CubeTwoFinger-v1``: turn a 4 cm cube resting on the table about the vertical
     axis with only the thumb and first finger.
@@ -56,6 +65,15 @@ class CubeTwoFinger(CubeTask):
     FFJ1) and the thumb (5: THJ4..THJ0) are driven, plus the mount's 6 joints with
     ``mount="floating"``. The cube lies between the fingertips (+-5 mm, random yaw). The goal is
     the start yaw turned by a random angle in [45, 90] degrees. Episode: 100 steps (4 s).
+
+    **Close start** (``task_kwargs={"pinch_gap": g}``, g in (0, 0.015] m; default ``None``): at
+    reset the first finger and thumb close along the horizontal rays from the cube's centre
+    through their home tips until each distal link is about ``g`` from the cube, on opposite
+    sides (within 1 mm on most seeds; the settle may leave the first finger up to 2.5 mm
+    further). The cube, its yaw and the goal are those of the open start with the same seed. The
+    open home pinch leaves the links 3-18 mm from the cube, depending on the yaw. This is the
+    condition under which the contact-proposal paper's differentiable-physics baseline
+    succeeds ("if the fingers start close to the object on opposite sides").
 
     **Success**: yaw error < 0.1 rad, the cube within 3 cm (horizontally) of its start, no more
     than 1 cm higher than at the start, and touching the table. **Failed** (``info["failed"]``;
@@ -93,6 +111,15 @@ class CubeTwoFinger(CubeTask):
     active_actuators = ("A_FFJ3", "A_FFJ2", "A_FFJ1", "A_THJ4", "A_THJ3", "A_THJ2", "A_THJ1",
                         "A_THJ0")
 
+    def __init__(self, pinch_gap: float | None = None) -> None:
+        if pinch_gap is not None:
+            if isinstance(pinch_gap, bool) or not isinstance(pinch_gap, int | float) \
+                    or not math.isfinite(pinch_gap) or not 0.0 < pinch_gap <= MAX_PINCH_GAP:
+                raise ValueError(f"pinch_gap must be None (the open home pinch) or a distance in "
+                                 f"(0, {MAX_PINCH_GAP}] m, got {pinch_gap!r}")
+            pinch_gap = float(pinch_gap)
+        self.pinch_gap = pinch_gap
+
     def palm_pose(self, mount: str) -> PalmPose:
         pose = PalmPose(pos=(0.0, 0.0, 0.0), normal=(0.0, 0.0, -1.0), fingers=(1.0, 0.0, 0.0))
         mid = pose.rotation() @ self._mid_in_mount_axes()
@@ -118,6 +145,28 @@ class CubeTwoFinger(CubeTask):
         self.goal_mocap = int(env.model.body_mocapid[env.model.body("cube_goal").id])
         self.pinch_sites = np.array([env.keypoint_sites["ff_tip"], env.keypoint_sites["th_tip"]])
         self.centre = np.array([0.0, 0.0, TABLE_TOP + self.half_size])
+        if self.pinch_gap is not None:
+            m = env.model
+            joints = [m.joint(HAND_PREFIX + j) for j in _PINCH_JOINTS]
+            self._pinch_qadr = np.array([int(j.qposadr[0]) for j in joints])
+            self._pinch_dofadr = np.array([int(j.dofadr[0]) for j in joints])
+            self._pinch_range = np.array([j.range for j in joints])
+            self._pinch_act = np.array([m.actuator(HAND_PREFIX + "A_" + j).id
+                                        for j in _PINCH_JOINTS])
+            self._pinch_geoms = [_collision_geoms(m, HAND_PREFIX + b)
+                                 for b in ("ffdistal", "thdistal")]
+            # FFJ0 has no actuator: the tendon T_FFJ1c keeps a0 FFJ0 - a1 FFJ1 within a band
+            # (the distal coupling), so it moves with FFJ1
+            tendon = m.tendon(HAND_PREFIX + "T_FFJ1c").id
+            adr = int(m.tendon_adr[tendon])
+            wraps = range(adr, adr + int(m.tendon_num[tendon]))
+            coef = {m.joint(int(m.wrap_objid[k])).name: float(m.wrap_prm[k]) for k in wraps}
+            j0 = m.joint(HAND_PREFIX + "FFJ0")
+            self._ff_j0 = (int(j0.qposadr[0]), int(j0.dofadr[0]))
+            self._ff_coupling = (coef[HAND_PREFIX + "FFJ0"], coef[HAND_PREFIX + "FFJ1"],
+                                 float(m.tendon_range[tendon, 0]),
+                                 float(m.tendon_range[tendon, 1]))
+            self._ff_j1 = _PINCH_JOINTS.index("FFJ1")
 
     def reset(self, env: DexEnv, rng: np.random.Generator) -> None:
         xy = rng.uniform(-0.005, 0.005, size=2)
@@ -125,6 +174,62 @@ class CubeTwoFinger(CubeTask):
         yaw = rng.uniform(-np.pi, np.pi)
         self.set_cube(env, pos, quat_from_axis_angle([0.0, 0.0, 1.0], yaw))
         self._turn = rng.uniform(*TURN_RANGE)
+        if self.pinch_gap is not None:
+            self._close_pinch(env)
+
+    def _close_pinch(self, env: DexEnv) -> None:
+        """Close the first finger and thumb until each distal link is ``pinch_gap`` from the
+        cube, on opposite sides: each fingertip moves along the horizontal ray from the cube's
+        centre through where it is at home (damped least squares on the tip sites), and the
+        ray distance is corrected by the measured link-cube gap. The position actuators are
+        set to the new joint values so that the fingers stay there."""
+        m, d = env.model, env.data
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)  # the Jacobians need the com-based dof axes
+        centre = self.cube_pos(env).copy()
+        rays = d.site_xpos[self.pinch_sites] - centre
+        rays[:, 2] = 0.0
+        rays_xy = rays[:, :2].copy()
+        rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+        gaps = np.array([self._pinch_distance(env, i) for i in range(2)])
+        radius = np.linalg.norm(rays_xy, axis=1) - gaps + self.pinch_gap
+        jac = np.zeros((3, m.nv))
+        for _ in range(4):  # outer: correct the ray distance by the measured gap
+            target = centre + rays * radius[:, None]
+            target[:, 2] = d.site_xpos[self.pinch_sites, 2]
+            for _ in range(60):  # inner: damped least squares towards the two targets
+                err = (target - d.site_xpos[self.pinch_sites]).ravel()
+                if float(np.abs(err).max()) < 2e-4:
+                    break
+                rows = []
+                a0, a1, low, high = self._ff_coupling
+                for site in self.pinch_sites:
+                    mujoco.mj_jacSite(m, d, jac, None, int(site))
+                    cols = jac[:, self._pinch_dofadr].copy()
+                    cols[:, self._ff_j1] += (-a1 / a0) * jac[:, self._ff_j0[1]]
+                    rows.append(cols)
+                J = np.vstack(rows)
+                dq = J.T @ np.linalg.solve(J @ J.T + 1e-4 * np.eye(6), err)
+                q = d.qpos[self._pinch_qadr] + np.clip(dq, -0.1, 0.1)
+                d.qpos[self._pinch_qadr] = np.clip(q, self._pinch_range[:, 0],
+                                                   self._pinch_range[:, 1])
+                j1 = d.qpos[self._pinch_qadr[self._ff_j1]]
+                band = sorted(((low - a1 * j1) / a0, (high - a1 * j1) / a0))
+                d.qpos[self._ff_j0[0]] = np.clip(-a1 / a0 * j1, *band)
+                mujoco.mj_kinematics(m, d)
+                mujoco.mj_comPos(m, d)
+            gaps = np.array([self._pinch_distance(env, i) for i in range(2)])
+            if float(np.abs(gaps - self.pinch_gap).max()) < 5e-4:
+                break
+            radius += self.pinch_gap - gaps
+        d.ctrl[self._pinch_act] = np.clip(d.qpos[self._pinch_qadr],
+                                          m.actuator_ctrlrange[self._pinch_act, 0],
+                                          m.actuator_ctrlrange[self._pinch_act, 1])
+
+    def _pinch_distance(self, env: DexEnv, finger: int) -> float:
+        """Smallest distance from the first finger's (0) or thumb's (1) distal link to the cube."""
+        return min(mujoco.mj_geomDistance(env.model, env.data, g, self.cube_geom, 0.1, None)
+                   for g in self._pinch_geoms[finger])
 
     def after_settle(self, env: DexEnv) -> None:
         self.start = self.cube_pos(env).copy()
