@@ -38,17 +38,20 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_ENVS = ("CubeTwoFinger-v1", "CubeGrasp-v2")
 DEFAULT_SOLVERS = ("gn", "adam", "gd:0.001", "penalty", "gd:0.0001")  # the committed runs
-SCORED = ("gn", "adam", "penalty")  # evaluated in MuJoCo with the harness
+SCORED = ("gn", "adam", "penalty", "penalty:adam")  # evaluated in MuJoCo with the harness
 
 
 def _spec(solver: str) -> tuple[str, dict]:
     """``"gd:0.01"`` -> (label, config overrides); ``"penalty"`` is the soft-contact baseline
-    (``contact_model=penalty``) solved with Gauss-Newton."""
-    if solver == "penalty":
-        return "penalty", {"solver": "gn", "contact_model": "penalty", "threads": 1}
+    (``contact_model=penalty``) solved with Gauss-Newton, ``"penalty:adam"`` the same solved
+    with Adam."""
+    if solver in ("penalty", "penalty:adam"):
+        return solver.replace(":", "-"), {"solver": "adam" if solver.endswith("adam") else "gn",
+                                          "contact_model": "penalty", "threads": 1}
     name, _, lr = solver.partition(":")
     if name not in ("gn", "adam", "gd"):
-        raise SystemExit(f"unknown solver {solver!r}: use gn, adam[:LR], gd[:LR] or penalty")
+        raise SystemExit(f"unknown solver {solver!r}: use gn, adam[:LR], gd[:LR], penalty or "
+                         f"penalty:adam")
     overrides = {"solver": name, "threads": 1}
     if lr:
         overrides["learning_rate"] = float(lr)
@@ -83,10 +86,13 @@ def speed_ratio(gn: list[dict], adam: list[dict]) -> dict:
 
 
 def _train(env_id: str, label: str, overrides: dict, seconds: float, out: Path,
-           evaluate: int, results: Path, extra: list[str]) -> subprocess.Popen:
+           evaluate: int, results: Path, extra: list[str],
+           env_kwargs: list[str] = (), seed: int = 0) -> subprocess.Popen:
     cmd = [sys.executable, "-m", "dexenvs.cli", "train", "--trainer", "contact_gn",
-           "--env", f"dexenvs/{env_id}", "--budget-seconds", str(seconds), "--seed", "0",
+           "--env", f"dexenvs/{env_id}", "--budget-seconds", str(seconds), "--seed", str(seed),
            "--out", str(out / label)]
+    for kv in env_kwargs:
+        cmd += ["--env-kwarg", kv]
     if evaluate:
         cmd += ["--eval", str(evaluate), "--results", str(results)]
     cmd += [f"{k}={v}" for k, v in overrides.items()] + list(extra)
@@ -108,15 +114,22 @@ def _wait_all(procs: list[subprocess.Popen]) -> None:
         raise SystemExit("training run failed: " + "; ".join(failed))
 
 
-def _newest_result(results: Path, env_id: str, since: float, label: str) -> dict | None:
+def _newest_result(results: Path, env_id: str, since: float, label: str,
+                   env_kwargs: dict | None = None) -> dict | None:
+    """The newest harness result of run ``label`` written since ``since`` whose env kwargs
+    (besides the action mode) are ``env_kwargs``."""
     folder = results / env_id / "contact_gn"
-    solver, model = ("gn", "penalty") if label == "penalty" else (label, "proposed")
+    solver, model = {"penalty": ("gn", "penalty"),
+                     "penalty:adam": ("adam", "penalty")}.get(label, (label, "proposed"))
     best = None
     for path in folder.glob("*.json") if folder.is_dir() else []:
         if path.stat().st_mtime < since:
             continue
         d = json.loads(path.read_text())
         config = d.get("trainer_config") or {}
+        kwargs = {k: v for k, v in (d.get("env_kwargs") or {}).items() if k != "action_mode"}
+        if kwargs != (env_kwargs or {}):
+            continue
         if config.get("solver") == solver and config.get("contact_model",
                                                           "proposed") == model:
             if best is None or path.stat().st_mtime > best[0]:
@@ -139,7 +152,8 @@ def plot(env_id: str, curves: dict[str, list[dict]], path: Path) -> None:
     for label, curve in curves.items():
         pts = [(p["wall_seconds"] / 60, p["test_loss"]) for p in curve
                if p.get("test_loss") is not None]
-        text = "penalty baseline (its task terms only)" if label == "penalty" else label
+        text = (f"{label} baseline (its task terms only)" if label.startswith("penalty")
+                else label)
         if any(p.get("diverged") for p in curve):
             text += " (diverged)"
         if pts:
@@ -183,8 +197,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--reuse", type=Path, default=None,
                     help="a run folder of an earlier call (one env): solvers whose policy is "
                          "already there are analysed again instead of retrained")
+    ap.add_argument("--env-kwarg", action="append", default=[], metavar="KEY=VALUE",
+                    help="env keyword argument for training and evaluation (the policy records "
+                         "it, so the agreement rollouts use it too), e.g. "
+                         "'task_kwargs={\"pinch_gap\": 0.001}' (CubeTwoFinger's close start)")
+    ap.add_argument("--seed", type=int, default=0, help="training seed of every run")
+    ap.add_argument("--tag", default="", help="suffix of the plot and summary file names")
     ap.add_argument("overrides", nargs="*", help="extra key=value config for every run")
     args = ap.parse_args(argv)
+    from dexenvs.cli import parse_kv
+
+    env_kwargs = parse_kv(args.env_kwarg, "--env-kwarg")
+    suffix = f"_{args.tag}" if args.tag else ""
     if "adam" not in [s.partition(":")[0] for s in args.solvers] or "gn" not in args.solvers:
         raise SystemExit("--solvers must include gn and adam (the ratio compares them)")
     args.plots.mkdir(parents=True, exist_ok=True)
@@ -199,21 +223,23 @@ def main(argv: list[str] | None = None) -> int:
             batch, pending = pending[:args.parallel], pending[args.parallel:]
             _wait_all([_train(env_id, label, ov, args.seconds, out,
                               args.eval if s in SCORED else 0, args.results,
-                              args.overrides) for s, label, ov in batch])
+                              args.overrides, args.env_kwarg, args.seed)
+                       for s, label, ov in batch])
         from trainers.api import load_policy
 
         curves = {label: load_policy(out / label / "policy").loss_curve
                   for _, label, _ in specs}
         ratio = speed_ratio(curves["gn"], curves["adam"])
-        plot(env_id, curves, args.plots / f"contact_gn_{env_id}.png")
-        rows = {s: _newest_result(args.results, env_id, started, s) for s in SCORED
+        plot(env_id, curves, args.plots / f"contact_gn_{env_id}{suffix}.png")
+        rows = {s: _newest_result(args.results, env_id, started, s, env_kwargs) for s in SCORED
                 if s in args.solvers}
-        summary = {"env_id": env_id, "seconds": args.seconds, "threads": 1,
+        summary = {"env_id": env_id, "seconds": args.seconds, "threads": 1, "seed": args.seed,
+                   "env_kwargs": env_kwargs,
                    "solvers": args.solvers, "overrides": args.overrides, "ratio": ratio,
                    "rows": rows, "curves": curves,
                    "updates": {label: (c[-1]["updates"] if c else 0)
                                for label, c in curves.items()}}
-        scored = {s: r for s, r in rows.items() if r and s != "penalty"}
+        scored = {s: r for s, r in rows.items() if r and not s.startswith("penalty")}
         if scored and args.agreement_seeds:
             from dexenvs.harness import EVAL_SEEDS
             from trainers.contact_gn.agreement import force_agreement
@@ -222,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
             seeds = [EVAL_SEEDS[0] + i for i in range(args.agreement_seeds)]
             summary["agreement"] = {"solver": best, **force_agreement(
                 str(out / best / "policy"), f"dexenvs/{env_id}", seeds)}
-        _write_json(args.plots / f"contact_gn_{env_id}.json", summary)
+        _write_json(args.plots / f"contact_gn_{env_id}{suffix}.json", summary)
         r = ratio["ratio"]
         r2 = ratio.get("ratio_at_gn_best")
         line = (f"{env_id} ratio={'never' if r is None else f'{r:.2f}'} "

@@ -236,6 +236,41 @@ def test_contact_gn_speed_ratio_compares_times_to_the_same_held_out_loss():
     assert r["ratio_at_gn_best"] == 90 / 200  # Adam gets to 0.9 first
 
 
+def test_contact_gn_bench_picks_the_result_of_the_run_and_env_kwargs(tmp_path):
+    import json
+    import os
+
+    from leaderboards.bench_contact_gn import _newest_result, _spec
+
+    assert _spec("penalty") == ("penalty", {"solver": "gn", "contact_model": "penalty",
+                                            "threads": 1})
+    assert _spec("penalty:adam")[0] == "penalty-adam"
+    assert _spec("penalty:adam")[1]["solver"] == "adam"
+    folder = tmp_path / "CubeTwoFinger-v1" / "contact_gn"
+    folder.mkdir(parents=True)
+    close = {"task_kwargs": {"pinch_gap": 0.001}}
+
+    def row(name, solver, model, kwargs, success, age):
+        path = folder / f"{name}.json"
+        path.write_text(json.dumps({
+            "trainer_config": {"solver": solver, "contact_model": model},
+            "env_kwargs": {"action_mode": "joint_pos", **kwargs}, "success_at_end": success,
+            "success_once": success, "safe_deploy_rate": 1.0, "episodes": [{}] * 4}))
+        os.utime(path, (1000.0 - age, 1000.0 - age))
+
+    row("open_penalty", "gn", "penalty", {}, 0.0, 1)
+    row("close_penalty", "gn", "penalty", close, 0.25, 2)
+    row("close_penalty_adam", "adam", "penalty", close, 0.5, 3)
+    row("close_gn", "gn", "proposed", close, 0.75, 4)
+    row("close_penalty_old", "gn", "penalty", close, 1.0, 500)  # before the bench started
+    assert _newest_result(tmp_path, "CubeTwoFinger-v1", 900.0, "penalty")["success_at_end"] == 0
+    got = {label: _newest_result(tmp_path, "CubeTwoFinger-v1", 900.0, label, close)
+           for label in ("penalty", "penalty:adam", "gn", "adam")}
+    assert got["penalty"]["success_at_end"] == 0.25
+    assert got["penalty:adam"]["success_at_end"] == 0.5
+    assert got["gn"]["success_at_end"] == 0.75 and got["adam"] is None
+
+
 def test_two_finger_reach_study_backs_the_documented_limitation():
     """CubeTwoFinger's docstring says the fingertips can pinch the cube only in a narrow window
     of pinch lines (less than the task's smallest turn), and that a hand 2 cm further back and
