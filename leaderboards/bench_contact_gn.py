@@ -142,7 +142,9 @@ def _newest_result(results: Path, env_id: str, since: float, label: str,
             "safe_deploy_rate": d["safe_deploy_rate"], "episodes": len(d["episodes"])}
 
 
-def plot(env_id: str, curves: dict[str, list[dict]], path: Path) -> None:
+def plot(env_id: str, curves: dict[str, list[dict]], path: Path, note: str = "") -> None:
+    """Held-out loss against wall-clock minutes per run; ``note`` (e.g. the env kwargs) goes
+    into the title."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -167,7 +169,7 @@ def plot(env_id: str, curves: dict[str, list[dict]], path: Path) -> None:
         ax.set_ylim(top=10 * max(firsts))
     ax.set_xlabel("wall-clock minutes (one CPU thread)")
     ax.set_ylabel("held-out loss (full consistency)")
-    ax.set_title(f"contact_gn on {env_id}")
+    ax.set_title(f"contact_gn on {env_id}" + (f"\n{note}" if note else ""), fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
@@ -230,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
         curves = {label: load_policy(out / label / "policy").loss_curve
                   for _, label, _ in specs}
         ratio = speed_ratio(curves["gn"], curves["adam"])
-        plot(env_id, curves, args.plots / f"contact_gn_{env_id}{suffix}.png")
+        plot(env_id, curves, args.plots / f"contact_gn_{env_id}{suffix}.png",
+             ", ".join(f"{k}={v}" for k, v in env_kwargs.items()))
         rows = {s: _newest_result(args.results, env_id, started, s, env_kwargs) for s in SCORED
                 if s in args.solvers}
         summary = {"env_id": env_id, "seconds": args.seconds, "threads": 1, "seed": args.seed,
