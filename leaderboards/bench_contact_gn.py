@@ -21,6 +21,8 @@
     python -m leaderboards.bench_contact_gn --envs CubeTwoFinger-v1 --seconds 300
     python -m leaderboards.bench_contact_gn --envs CubeFlipZ-v1 --solvers gn adam
     python -m leaderboards.bench_contact_gn --seconds 20 --solvers gn adam --eval 5  # quick look
+    python -m leaderboards.bench_contact_gn --solvers gn adam --gn-overrides batch=256 \
+        cg_iterations=30 --tag gn_b256_cg30  # GN with 256 rollouts and 30 CG iterations a step
 
 Runs go two at a time by default (``--parallel``), one per core, each on one thread.
 """
@@ -204,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
                          "it, so the agreement rollouts use it too), e.g. "
                          "'task_kwargs={\"pinch_gap\": 0.001}' (CubeTwoFinger's close start)")
     ap.add_argument("--seed", type=int, default=0, help="training seed of every run")
+    ap.add_argument("--gn-overrides", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="extra config for the Gauss-Newton run only, e.g. batch=256 "
+                         "cg_iterations=30 (each solver at its own best setting)")
     ap.add_argument("--tag", default="", help="suffix of the plot and summary file names")
     ap.add_argument("overrides", nargs="*", help="extra key=value config for every run")
     args = ap.parse_args(argv)
@@ -225,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
             batch, pending = pending[:args.parallel], pending[args.parallel:]
             _wait_all([_train(env_id, label, ov, args.seconds, out,
                               args.eval if s in SCORED else 0, args.results,
-                              args.overrides, args.env_kwarg, args.seed)
+                              args.overrides + (args.gn_overrides if s == "gn" else []),
+                              args.env_kwarg, args.seed)
                        for s, label, ov in batch])
         from trainers.api import load_policy
 
@@ -238,7 +244,8 @@ def main(argv: list[str] | None = None) -> int:
                 if s in args.solvers}
         summary = {"env_id": env_id, "seconds": args.seconds, "threads": 1, "seed": args.seed,
                    "env_kwargs": env_kwargs,
-                   "solvers": args.solvers, "overrides": args.overrides, "ratio": ratio,
+                   "solvers": args.solvers, "overrides": args.overrides,
+                   "gn_overrides": args.gn_overrides, "ratio": ratio,
                    "rows": rows, "curves": curves,
                    "updates": {label: (c[-1]["updates"] if c else 0)
                                for label, c in curves.items()}}
