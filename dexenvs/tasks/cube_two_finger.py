@@ -24,7 +24,7 @@ YAW_THRESHOLD = 0.1  # rad
 POS_THRESHOLD = 0.03  # m, horizontal drift allowed
 LIFT_TOLERANCE = 0.01  # m; higher than this above the start counts as "off the table"
 TURN_RANGE = (np.pi / 4, np.pi / 2)
-MAX_PINCH_GAP = 0.015  # m; the open home pinch leaves about 18-22 mm
+MAX_PINCH_GAP = 0.015  # m; the open home pinch leaves 3-18 mm, depending on the cube's yaw
 _PINCH_JOINTS = ("FFJ3", "FFJ2", "FFJ1", "THJ4", "THJ3", "THJ2", "THJ1", "THJ0")
 
 # Home pose: first finger and thumb open in a pinch about 9 cm wide (tip to tip), fingertips
@@ -155,17 +155,15 @@ class CubeTwoFinger(CubeTask):
                                         for j in _PINCH_JOINTS])
             self._pinch_geoms = [_collision_geoms(m, HAND_PREFIX + b)
                                  for b in ("ffdistal", "thdistal")]
-            # FFJ0 has no actuator: the tendon T_FFJ1c keeps a0 FFJ0 - a1 FFJ1 within a band
-            # (the distal coupling), so it moves with FFJ1
-            tendon = m.tendon(HAND_PREFIX + "T_FFJ1c").id
+            # FFJ0 has no actuator: the tendon T_FFJ1c keeps a0 FFJ0 + a1 FFJ1 within a narrow
+            # band (the distal coupling, a1 < 0), so FFJ0 follows FFJ1
+            tendon = m.tendon(HAND_PREFIX + "T_FFJ1c").id  # its range is +-1 mm
             adr = int(m.tendon_adr[tendon])
             wraps = range(adr, adr + int(m.tendon_num[tendon]))
             coef = {m.joint(int(m.wrap_objid[k])).name: float(m.wrap_prm[k]) for k in wraps}
             j0 = m.joint(HAND_PREFIX + "FFJ0")
             self._ff_j0 = (int(j0.qposadr[0]), int(j0.dofadr[0]))
-            self._ff_coupling = (coef[HAND_PREFIX + "FFJ0"], coef[HAND_PREFIX + "FFJ1"],
-                                 float(m.tendon_range[tendon, 0]),
-                                 float(m.tendon_range[tendon, 1]))
+            self._ff_coupling = (coef[HAND_PREFIX + "FFJ0"], coef[HAND_PREFIX + "FFJ1"])
             self._ff_j1 = _PINCH_JOINTS.index("FFJ1")
 
     def reset(self, env: DexEnv, rng: np.random.Generator) -> None:
@@ -202,7 +200,7 @@ class CubeTwoFinger(CubeTask):
                 if float(np.abs(err).max()) < 2e-4:
                     break
                 rows = []
-                a0, a1, low, high = self._ff_coupling
+                a0, a1 = self._ff_coupling
                 for site in self.pinch_sites:
                     mujoco.mj_jacSite(m, d, jac, None, int(site))
                     cols = jac[:, self._pinch_dofadr].copy()
@@ -213,9 +211,8 @@ class CubeTwoFinger(CubeTask):
                 q = d.qpos[self._pinch_qadr] + np.clip(dq, -0.1, 0.1)
                 d.qpos[self._pinch_qadr] = np.clip(q, self._pinch_range[:, 0],
                                                    self._pinch_range[:, 1])
-                j1 = d.qpos[self._pinch_qadr[self._ff_j1]]
-                band = sorted(((low - a1 * j1) / a0, (high - a1 * j1) / a0))
-                d.qpos[self._ff_j0[0]] = np.clip(-a1 / a0 * j1, *band)
+                # FFJ0 at the middle of its band: the tendon's length a0 FFJ0 + a1 FFJ1 = 0
+                d.qpos[self._ff_j0[0]] = -a1 / a0 * d.qpos[self._pinch_qadr[self._ff_j1]]
                 mujoco.mj_kinematics(m, d)
                 mujoco.mj_comPos(m, d)
             gaps = np.array([self._pinch_distance(env, i) for i in range(2)])
