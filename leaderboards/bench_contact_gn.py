@@ -144,9 +144,10 @@ def _newest_result(results: Path, env_id: str, since: float, label: str,
             "safe_deploy_rate": d["safe_deploy_rate"], "episodes": len(d["episodes"])}
 
 
-def plot(env_id: str, curves: dict[str, list[dict]], path: Path, note: str = "") -> None:
+def plot(env_id: str, curves: dict[str, list[dict]], path: Path, note: str = "",
+         gn_overrides: list[str] = ()) -> None:
     """Held-out loss against wall-clock minutes per run; ``note`` (e.g. the env kwargs) goes
-    into the title."""
+    into the title, ``gn_overrides`` into the Gauss-Newton run's legend entry."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -158,6 +159,8 @@ def plot(env_id: str, curves: dict[str, list[dict]], path: Path, note: str = "")
                if p.get("test_loss") is not None]
         text = (f"{label} baseline (its task terms only)" if label.startswith("penalty")
                 else label)
+        if label == "gn" and gn_overrides:
+            text += f" ({', '.join(gn_overrides)})"
         if any(p.get("diverged") for p in curve):
             text += " (diverged)"
         if pts:
@@ -239,7 +242,7 @@ def main(argv: list[str] | None = None) -> int:
                   for _, label, _ in specs}
         ratio = speed_ratio(curves["gn"], curves["adam"])
         plot(env_id, curves, args.plots / f"contact_gn_{env_id}{suffix}.png",
-             ", ".join(f"{k}={v}" for k, v in env_kwargs.items()))
+             ", ".join(f"{k}={v}" for k, v in env_kwargs.items()), args.gn_overrides)
         rows = {s: _newest_result(args.results, env_id, started, s, env_kwargs) for s in SCORED
                 if s in args.solvers}
         summary = {"env_id": env_id, "seconds": args.seconds, "threads": 1, "seed": args.seed,
