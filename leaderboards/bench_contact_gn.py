@@ -121,8 +121,8 @@ def _newest_result(results: Path, env_id: str, since: float, label: str,
     """The newest harness result of run ``label`` written since ``since`` whose env kwargs
     (besides the action mode) are ``env_kwargs``."""
     folder = results / env_id / "contact_gn"
-    solver, model = {"penalty": ("gn", "penalty"),
-                     "penalty:adam": ("adam", "penalty")}.get(label, (label, "proposed"))
+    config_of_run = _spec(label)[1]
+    solver, model = config_of_run["solver"], config_of_run.get("contact_model", "proposed")
     best = None
     for path in folder.glob("*.json") if folder.is_dir() else []:
         if path.stat().st_mtime < since:

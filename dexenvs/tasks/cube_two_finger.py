@@ -192,6 +192,7 @@ class CubeTwoFinger(CubeTask):
         gaps = np.array([self._pinch_distance(env, i) for i in range(2)])
         radius = np.linalg.norm(rays_xy, axis=1) - gaps + self.pinch_gap
         jac = np.zeros((3, m.nv))
+        a0, a1 = self._ff_coupling
         for _ in range(4):  # outer: correct the ray distance by the measured gap
             target = centre + rays * radius[:, None]
             target[:, 2] = d.site_xpos[self.pinch_sites, 2]
@@ -200,7 +201,6 @@ class CubeTwoFinger(CubeTask):
                 if float(np.abs(err).max()) < 2e-4:
                     break
                 rows = []
-                a0, a1 = self._ff_coupling
                 for site in self.pinch_sites:
                     mujoco.mj_jacSite(m, d, jac, None, int(site))
                     cols = jac[:, self._pinch_dofadr].copy()
