@@ -208,3 +208,26 @@ def test_the_whole_hand_must_stay_out_of_the_wheel():
         template_for(u, LINKS["WheelTurn"], "float64", collisions="some")
     with pytest.raises(ValueError, match="collisions must be auto, all or none"):
         trainers.make("contact_gn", collisions="some")
+
+
+def test_a_policy_binds_to_an_env_mid_episode(trained):
+    """The table partner comes from the model, not the current state: binding after the
+    cube has left the table gives the network the policy was trained with."""
+    import gymnasium as gym
+
+    _, policy = trained
+    env = gym.make(ENV, action_mode="joint_pos")
+    try:
+        env.reset(seed=3)
+        u = env.unwrapped
+        b = u.model.body("cube").id
+        a = u.model.jnt_qposadr[u.model.body_jntadr[b]]
+        u.data.qpos[a + 2] += 0.05  # lifted off the table
+        import mujoco
+
+        mujoco.mj_forward(u.model, u.data)
+        policy.bind(u)
+        assert policy.template.table_z is not None
+        assert env.action_space.contains(policy.act(None))
+    finally:
+        env.close()

@@ -231,14 +231,17 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
         if driver in act_joint and follower not in act_joint:
             couplings.append((follower, driver, float(-coefs[1] / coefs[0])))
     palm = m.body(m.site_bodyid[env.palm_site]).name
-    # The table is a partner when the cube rests on it at reset (not for the in-hand tasks).
+    # The table is a partner when the cube rests on it in the model's initial pose (not for
+    # the in-hand tasks); the model's, not the current state's, so that a policy bound to an
+    # env mid-episode (the cube lifted) has the network it was trained with.
     # Its plane sits 1 mm below the top: MuJoCo's soft contact lets a resting cube sink about
     # 0.7 mm, which would otherwise count as overlap in every reset state.
     # A hinged object hangs on its hinge: no table partner either.
     body = m.body(obj).id
     table_z = None
     if obj == "cube":
-        bottom = float(env.data.xpos[body, 2]) - float(m.geom_size[m.body_geomadr[body], 2])
+        z0 = float(m.qpos0[m.jnt_qposadr[m.body_jntadr[body]] + 2])
+        bottom = z0 - float(m.geom_size[m.body_geomadr[body], 2])
         table_z = TABLE_TOP - 1e-3 if abs(bottom - TABLE_TOP) < 5e-3 else None
     if collisions not in ("auto", "all", "none"):
         raise ValueError(f"collisions must be auto, all or none, got {collisions!r}")
