@@ -54,7 +54,7 @@ import time
 import warnings
 from collections.abc import Callable
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -321,6 +321,8 @@ class Demo:
     object_pose: np.ndarray  # (T + 1, n_objects, 7)
     touch: np.ndarray  # (T + 1, 5)
     rewards: np.ndarray  # (T,)
+    #: the env keyword arguments the episode was recorded with (episode metadata)
+    env_kwargs: dict = field(default_factory=dict)
 
     def __len__(self) -> int:
         return len(self.actions)
@@ -366,7 +368,8 @@ def load(env_id: str, episodes: int | None = None, split: str = "train",
             keypoints=np.asarray(inf["keypoints"]), robot_qpos=np.asarray(inf["robot_qpos"]),
             robot_qvel=np.asarray(inf["robot_qvel"]),
             object_pose=np.asarray(inf["object_pose"]), touch=np.asarray(inf["touch"]),
-            rewards=np.asarray(ep.rewards)))
+            rewards=np.asarray(ep.rewards),
+            env_kwargs=json.loads(meta.get("env_kwargs", "{}"))))
     return out
 
 

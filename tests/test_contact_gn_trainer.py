@@ -3,6 +3,8 @@ the saved policy loads and acts in the MuJoCo env through the harness."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -208,6 +210,59 @@ def test_the_whole_hand_must_stay_out_of_the_wheel():
         template_for(u, LINKS["WheelTurn"], "float64", collisions="some")
     with pytest.raises(ValueError, match="collisions must be auto, all or none"):
         trainers.make("contact_gn", collisions="some")
+
+
+def test_rollouts_start_along_the_expert_demonstrations(tmp_path, monkeypatch):
+    """``demo_fraction`` replays the demonstrations at setup: every step of each training
+    episode becomes a start state (its age the step index, the object where the dataset
+    recorded it), and that share of each batch starts there."""
+    pytest.importorskip("minari")
+    from dexenvs import demos
+
+    env = "dexenvs/CubeGrasp-v2"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    report = demos.generate(env, 3, seed=0)
+    train = demos.load(env, split="train")
+    assert report.episodes >= 2 and train and all(d.env_kwargs == {} for d in train)
+    trainer = trainers.make("contact_gn", solver="adam", pool=8, batch=8, horizon=3,
+                            hidden=(8,), test_rollouts=2, demo_fraction=0.25)
+    trainer.fit(env, trainers.Budget(seconds=3), seed=0, progress=False)
+    pool = trainer._demo_pool
+    assert len(pool["age"]) == sum(len(d) + 1 for d in train)
+    first = train[0]
+    np.testing.assert_array_equal(pool["age"][:len(first) + 1], np.arange(len(first) + 1))
+    a = trainer.template.object_qpos
+    np.testing.assert_allclose(pool["qpos"][0, a:a + 3], first.object_pose[0, 0, :3],
+                               atol=1e-12)
+    assert np.abs(pool["qpos"][len(first), a:a + 3] - pool["qpos"][0, a:a + 3]).max() > 0.01
+    (state, gpos, _), ages = trainer._batch_start()
+    assert state.q.shape[0] == gpos.shape[0] == len(ages) == 8
+    assert (ages[:6] == 0).all() and len(ages[6:]) == 2
+    # the replay is checked against the recorded poses
+    moved = first.object_pose.copy()
+    moved[5, 0, 2] += 1e-4
+    monkeypatch.setattr(demos, "load", lambda *a, **k: [dataclasses.replace(
+        first, object_pose=moved)])
+    with pytest.raises(ValueError, match="does not reproduce it.*step 5"):
+        trainers.make("contact_gn", pool=4, batch=4, hidden=(8,), test_rollouts=2,
+                      demo_fraction=0.5).fit(env, trainers.Budget(seconds=1), seed=0,
+                                             progress=False)
+    monkeypatch.undo()
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    # a dataset recorded with other env kwargs is refused, and so is a missing one
+    with pytest.raises(ValueError, match="env kwargs"):
+        trainers.make("contact_gn", pool=4, batch=4, hidden=(8,), test_rollouts=2,
+                      demo_fraction=0.5).fit(env, trainers.Budget(seconds=1), seed=0,
+                                             env_kwargs={"reward_type": "sparse"},
+                                             progress=False)
+    with pytest.raises(FileNotFoundError, match="dexenvs demos generate"):
+        trainers.make("contact_gn", pool=4, batch=4, hidden=(8,), test_rollouts=2,
+                      demo_fraction=0.5, demo_dataset="nope").fit(
+            env, trainers.Budget(seconds=1), seed=0, progress=False)
+    for bad in ({"demo_fraction": 1.0}, {"demo_fraction": -0.1},
+                {"demo_fraction": 0.5, "continue_fraction": 0.5}):
+        with pytest.raises(ValueError, match="demo_fraction"):
+            trainers.make("contact_gn", **bad)
 
 
 def test_a_policy_binds_to_an_env_mid_episode(trained):

@@ -200,3 +200,26 @@ def test_cli_generate_and_list(root, capsys):
                  "cli"]) == 2
     assert "already exists" in capsys.readouterr().err
     assert main(["demos"]) == 2
+
+
+def test_handing_a_demonstration_over_to_a_policy(report):
+    """``leaderboards.demo_handover``: the replay to the hand-over is the recorded episode, so
+    freezing the expert's last targets once the cube is lifted finishes every successful
+    demonstration; a policy that lets go (all joints to their lower targets) finishes none."""
+    from leaderboards.demo_handover import handover
+
+    ds = demos.load(ENV, split="all")
+    frozen = handover(ENV, None, [0.9], ds, freeze=True)
+    assert frozen[0.9] == [True] * len(ds)
+
+    class LetGo:
+        def reset(self, seed=None):
+            pass
+
+        def act(self, obs):
+            return -np.ones(act_dim, dtype=np.float32)
+
+    act_dim = ds[0].actions.shape[1]
+    assert handover(ENV, LetGo(), [0.9], ds) == {0.9: [False] * len(ds)}
+    with pytest.raises(ValueError, match="0 < f < 1"):
+        handover(ENV, None, [1.0], ds, freeze=True)

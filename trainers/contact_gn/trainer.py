@@ -48,6 +48,7 @@ kinematic policy never squeezes on its own.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import time
 from dataclasses import dataclass
@@ -123,6 +124,17 @@ class ContactGNConfig:
     states the policy reached, up to the env's episode length), so training covers the whole
     episode and not only its first ``horizon`` steps. Off by default: at 0.5, Adam on
     CubeGrasp diverged after 150 s (held-out loss 8 -> 3e4) from the odd states it fed back."""
+    demo_fraction: float = 0.0
+    """Fraction of each batch started from states along the env's expert demonstrations
+    (reference-state initialisation): every step of the ``train`` split of the Minari dataset
+    ``demo_dataset`` (:mod:`dexenvs.demos`; make it first with ``dexenvs demos generate --env
+    ID --episodes 50``), replayed in the env at setup from each episode's seed. Rollouts of
+    ``horizon`` steps from reset never see the middle or the end of the task (the fingers on
+    the object, the goal nearly reached); these do. Off by default; the held-out loss stays on
+    reset states. The replay is checked against the recorded object poses, and the dataset
+    must have been made with the same env kwargs."""
+    demo_dataset: str = "expert"
+    """Name of the demonstration dataset ``demo_fraction`` draws from (``dexenvs/<Env>/<name>``)."""
     task_scale: float = 1.0
     """Multiplies the task weights (``Weights.task_pos``, ``Weights.task_rot``)."""
     friction_model: str = "stick"
@@ -194,6 +206,11 @@ class ContactGNConfig:
         if not 0 <= self.continue_fraction < 1:
             raise ValueError(f"continue_fraction must be in [0, 1), got "
                              f"{self.continue_fraction!r}")
+        if not 0 <= self.demo_fraction < 1:
+            raise ValueError(f"demo_fraction must be in [0, 1), got {self.demo_fraction!r}")
+        if self.demo_fraction + self.continue_fraction >= 1:
+            raise ValueError(f"demo_fraction + continue_fraction must be < 1 (some rollouts start "
+                             f"at reset), got {self.demo_fraction} + {self.continue_fraction}")
         if not 0 < self.consistency_start <= 1 or not 0 <= self.consistency_ramp <= 1:
             raise ValueError("need 0 < consistency_start <= 1 and 0 <= consistency_ramp <= 1")
 
@@ -669,6 +686,8 @@ class ContactGNTrainer(Trainer):
                                  f"{env_id} needs contact_model='proposed'")
             self._pool = self._draw_states(env, cfg.pool)
             self._test_pool = self._draw_states(env, cfg.test_rollouts)
+            self._demo_pool = (self._demo_states(env, env_id) if cfg.demo_fraction > 0
+                               else None)
             limit = env.spec.max_episode_steps if env.spec is not None else None
             self._episode_steps = int(limit) if limit else 100
         finally:
@@ -716,6 +735,53 @@ class ContactGNTrainer(Trainer):
                 "gquat": None if gquat[0] is None else np.array(gquat),
                 "opos": np.array(opos) if opos else None,
                 "oquat": np.array(oquat) if oquat else None}
+
+    def _demo_states(self, env, env_id: str) -> dict:
+        """The states along the demonstrations of ``config.demo_dataset`` (every step of its
+        ``train`` split), in the pool format of :meth:`_draw_states`, by replaying each
+        episode's actions from its seed."""
+        from dexenvs import demos as demo_io
+
+        cfg, t, base = self.config, self.template, env.unwrapped
+        demos = demo_io.load(env_id, split="train", name=cfg.demo_dataset)
+        if not demos:
+            raise ValueError(f"the demonstration dataset {cfg.demo_dataset!r} of {env_id} has no "
+                             "training episodes")
+        want = json.loads(json.dumps(self.env_kwargs, sort_keys=True))
+        rec: dict[str, list] = {k: [] for k in ("qpos", "qvel", "gpos", "gquat", "opos",
+                                                 "oquat", "age")}
+        body = base.model.body(t.object_body).id
+        for d in demos:
+            if d.env_kwargs != want:
+                raise ValueError(f"demonstration seed {d.seed} of {cfg.demo_dataset!r} was "
+                                 f"recorded with env kwargs {d.env_kwargs}, training uses {want}: "
+                                 "make a dataset with the same kwargs (dexenvs demos generate "
+                                 "--env-kwarg ... --name ...)")
+            env.reset(seed=d.seed)
+            gp, gq = goal_of(base.task, base, t)
+            for k in range(len(d.actions) + 1):
+                off = float(np.abs(base.data.xpos[body] - d.object_pose[k, 0, :3]).max())
+                if off > 1e-6:
+                    raise ValueError(f"replaying demonstration seed {d.seed} does not reproduce "
+                                     f"it: the object is {off:.2e} m off the recorded pose at "
+                                     f"step {k} (was the dataset made with another version?)")
+                rec["age"].append(k)
+                rec["qpos"].append(base.data.qpos.copy())
+                rec["qvel"].append(base.data.qvel.copy())
+                rec["gpos"].append(gp)
+                rec["gquat"].append(gq)
+                pose = object_pose(t, base)
+                if pose is not None:
+                    rec["opos"].append(pose[0])
+                    rec["oquat"].append(pose[1])
+                if k < len(d.actions):
+                    env.step(d.actions[k])
+        return {"qpos": np.array(rec["qpos"]), "qvel": np.array(rec["qvel"]),
+                "gpos": np.array(rec["gpos"]),
+                "gquat": None if rec["gquat"][0] is None else np.array(rec["gquat"]),
+                "opos": np.array(rec["opos"]) if rec["opos"] else None,
+                "oquat": np.array(rec["oquat"]) if rec["oquat"] else None,
+                "age": np.array(rec["age"], dtype=int)}
 
     def _initial(self, pool: dict, idx):
         """Template states of the pool entries ``idx``."""
@@ -827,12 +893,23 @@ class ContactGNTrainer(Trainer):
         n_cont = int(cfg.batch * cfg.continue_fraction)
         if buf is None or len(buf["age"]) < max(n_cont, 1):
             n_cont = 0
-        idx = self.rng.integers(len(pool["qpos"]), size=cfg.batch - n_cont)
+        demo = self._demo_pool
+        n_demo = int(cfg.batch * cfg.demo_fraction) if demo is not None else 0
+        idx = self.rng.integers(len(pool["qpos"]), size=cfg.batch - n_cont - n_demo)
         state = self._initial(pool, idx)
         gpos = torch.as_tensor(pool["gpos"][idx], dtype=t.dtype)
         gquat = None if pool["gquat"] is None else torch.as_tensor(pool["gquat"][idx],
                                                                    dtype=t.dtype)
         ages = np.zeros(len(idx), dtype=int)
+        if n_demo:
+            j = self.rng.integers(len(demo["qpos"]), size=n_demo)
+            more = self._initial(demo, j)
+            state = State(*(torch.cat([getattr(state, f), getattr(more, f)])
+                            for f in ("q", "pos", "quat", "vel", "omega", "qdot")))
+            gpos = torch.cat([gpos, torch.as_tensor(demo["gpos"][j], dtype=t.dtype)])
+            if gquat is not None:
+                gquat = torch.cat([gquat, torch.as_tensor(demo["gquat"][j], dtype=t.dtype)])
+            ages = np.concatenate([ages, demo["age"][j]])
         if n_cont:
             j = torch.as_tensor(self.rng.integers(len(buf["age"]), size=n_cont))
             state = State(*(torch.cat([getattr(state, f), buf[f][j]])

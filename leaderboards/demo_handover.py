@@ -1,0 +1,116 @@
+"""Hand an expert's episode over to a policy part-way, in MuJoCo: can the policy finish (or
+hold) what the expert started?
+
+    python -m leaderboards.demo_handover --env CubeGrasp-v2 --policy runs/x/policy \\
+        [--fractions 0.25 0.5 0.75] [--dataset expert] [--split heldout] [--episodes 20]
+
+For each demonstration (:mod:`dexenvs.demos`; make them with ``dexenvs demos generate``) and
+each fraction ``f``, the env is reset to the episode's seed, the expert's recorded actions are
+replayed for the first ``f`` of the episode, and the policy acts for the rest (``reset`` and,
+if it reads the simulator, ``bind`` at the hand-over). The figure is success at the episode's
+end, beside the same hand-over to *freezing* the expert's last joint targets: where freezing
+already succeeds (the object already at its goal and held), a policy that fails has let go of
+a grasp it was given. So the study separates reaching the object from holding and moving it,
+which the harness's score from reset does not.
+
+Replay is exact (the demos module's contract), and the hand-over state is checked against the
+recorded object pose. The env is made with the dataset's env kwargs; the policy must have been
+trained on the same env id.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+
+def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False) -> dict:
+    """Success at end per fraction (``{f: [bool, ...]}``) of ``policy`` (or of freezing the
+    expert's last action when ``freeze``) taking over each demo at ``f`` of its length."""
+    import gymnasium as gym
+
+    import dexenvs  # noqa: F401
+
+    out: dict[float, list[bool]] = {float(f): [] for f in fractions}
+    kwargs = demos[0].env_kwargs if demos else {}
+    env = gym.make(env_id, action_mode="joint_pos", **kwargs)
+    try:
+        base = env.unwrapped
+        names = [base.model.body(b).name for b in range(base.model.nbody)]
+        body = next((names.index(n) for n in ("cube", "wheel", "bottle", "object")
+                     if n in names), None)
+        for d in demos:
+            if d.env_kwargs != kwargs:
+                raise ValueError(f"demonstrations with different env kwargs in one dataset: "
+                                 f"{d.env_kwargs} and {kwargs}")
+            for f, results in out.items():
+                k = int(round(f * len(d)))
+                if not 1 <= k < len(d):
+                    raise ValueError(f"fraction {f} hands over at step {k} of a {len(d)}-step "
+                                     "demonstration: need a step inside it, 0 < f < 1")
+                obs, _ = env.reset(seed=d.seed)
+                for a in d.actions[:k]:
+                    obs = env.step(a)[0]
+                if body is not None:
+                    off = float(np.abs(base.data.xpos[body] - d.object_pose[k, 0, :3]).max())
+                    if off > 1e-6:
+                        raise ValueError(f"replaying demonstration seed {d.seed} does not "
+                                         f"reproduce it ({off:.2e} m off at step {k})")
+                last = d.actions[k - 1]
+                if not freeze:
+                    bind = getattr(policy, "bind", None)
+                    policy.reset(seed=d.seed)
+                    if callable(bind):
+                        bind(base)
+                info: dict = {}
+                for _ in range(len(d) - k):
+                    a = last if freeze else policy.act(obs)
+                    obs, _, terminated, truncated, info = env.step(a)
+                    if terminated or truncated:
+                        break
+                results.append(bool(info.get("is_success", False)))
+    finally:
+        env.close()
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    from dexenvs import demos as demo_io
+    from dexenvs.cli import resolve_env_id
+    from dexenvs.harness.evaluate import bootstrap_ci
+    from trainers.api import load_policy
+
+    p = argparse.ArgumentParser(prog="python -m leaderboards.demo_handover",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", required=True, help="env id, e.g. CubeGrasp-v2")
+    p.add_argument("--policy", action="append", default=[],
+                   help="policy folder (repeatable); freezing is always reported beside them")
+    p.add_argument("--fractions", type=float, nargs="+", default=[0.25, 0.5, 0.75])
+    p.add_argument("--dataset", default="expert", help="demonstration dataset name")
+    p.add_argument("--split", default="heldout", choices=demo_io.SPLITS)
+    p.add_argument("--episodes", type=int, default=None, help="first N demonstrations")
+    args = p.parse_args(argv)
+    env_id = resolve_env_id(args.env)
+    ds = demo_io.load(env_id, episodes=args.episodes, split=args.split, name=args.dataset)
+    if not ds:
+        p.error(f"the {args.split} split of {args.dataset!r} has no demonstrations")
+    runs = [("freeze", None)] + [(path, load_policy(path)) for path in args.policy]
+    for path, pol in runs:
+        if pol is not None and pol.env_id != env_id:
+            p.error(f"{path} was trained on {pol.env_id}, not {env_id}")
+    print(f"{env_id}: {len(ds)} demonstrations ({args.dataset}, {args.split} split), success "
+          "at end after handing over at each fraction of the episode [95 % CI]")
+    for path, pol in runs:
+        res = handover(env_id, pol, args.fractions, ds, freeze=pol is None)
+        cells = []
+        for f, ok in res.items():
+            lo, hi = bootstrap_ci(ok)
+            cells.append(f"{f:.2f}: {sum(ok)}/{len(ok)} [{100 * lo:.0f}-{100 * hi:.0f} %]")
+        print(f"  {path}: " + "  ".join(cells))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
