@@ -102,13 +102,22 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"{path} was trained on {pol.env_id}, not {env_id}")
     print(f"{env_id}: {len(ds)} demonstrations ({args.dataset}, {args.split} split), success "
           "at end after handing over at each fraction of the episode [95 % CI]")
+    frozen: dict = {}
     for path, pol in runs:
         res = handover(env_id, pol, args.fractions, ds, freeze=pol is None)
+        frozen = frozen or res
         cells = []
         for f, ok in res.items():
             lo, hi = bootstrap_ci(ok)
-            cells.append(f"{f:.2f}: {sum(ok)}/{len(ok)} [{100 * lo:.0f}-{100 * hi:.0f} %]")
+            cell = f"{f:.2f}: {sum(ok)}/{len(ok)} [{100 * lo:.0f}-{100 * hi:.0f} %]"
+            if pol is not None:  # paired with freezing, demonstration by demonstration
+                gained = sum(a and not b for a, b in zip(ok, frozen[f], strict=True))
+                lost = sum(b and not a for a, b in zip(ok, frozen[f], strict=True))
+                cell += f" (+{gained}/-{lost})"
+            cells.append(cell)
         print(f"  {path}: " + "  ".join(cells))
+    print("  (+gained/-lost: demonstrations the policy finishes and freezing does not, and the "
+          "other way round)")
     return 0
 
 

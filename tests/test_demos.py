@@ -223,3 +223,11 @@ def test_handing_a_demonstration_over_to_a_policy(report):
     assert handover(ENV, LetGo(), [0.9], ds) == {0.9: [False] * len(ds)}
     with pytest.raises(ValueError, match="0 < f < 1"):
         handover(ENV, None, [1.0], ds, freeze=True)
+
+
+def test_demo_handover_command(report, capsys):
+    from leaderboards.demo_handover import main
+
+    n = len(demos.load(ENV, split="all"))
+    assert main(["--env", "CubeGrasp-v2", "--split", "all", "--fractions", "0.9"]) == 0
+    assert f"freeze: 0.90: {n}/{n} [100-100 %]" in capsys.readouterr().out
