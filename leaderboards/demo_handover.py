@@ -38,9 +38,8 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False) -> 
     env = gym.make(env_id, action_mode="joint_pos", **kwargs)
     try:
         base = env.unwrapped
-        names = [base.model.body(b).name for b in range(base.model.nbody)]
-        body = next((names.index(n) for n in ("cube", "wheel", "bottle", "object")
-                     if n in names), None)
+        # the task's object bodies, the rows of the recorded object poses
+        bodies = [base.model.body(b).id for b in base.task.object_bodies]
         for d in demos:
             if d.env_kwargs != kwargs:
                 raise ValueError(f"demonstrations with different env kwargs in one dataset: "
@@ -53,11 +52,10 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False) -> 
                 obs, _ = env.reset(seed=d.seed)
                 for a in d.actions[:k]:
                     obs = env.step(a)[0]
-                if body is not None:
-                    off = float(np.abs(base.data.xpos[body] - d.object_pose[k, 0, :3]).max())
-                    if off > 1e-6:
-                        raise ValueError(f"replaying demonstration seed {d.seed} does not "
-                                         f"reproduce it ({off:.2e} m off at step {k})")
+                off = float(np.abs(base.data.xpos[bodies] - d.object_pose[k, :, :3]).max())
+                if off > 1e-6:
+                    raise ValueError(f"replaying demonstration seed {d.seed} does not "
+                                     f"reproduce it ({off:.2e} m off at step {k})")
                 last = d.actions[k - 1]
                 if not freeze:
                     bind = getattr(policy, "bind", None)

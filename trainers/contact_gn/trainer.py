@@ -750,7 +750,8 @@ class ContactGNTrainer(Trainer):
         want = json.loads(json.dumps(self.env_kwargs, sort_keys=True))
         rec: dict[str, list] = {k: [] for k in ("qpos", "qvel", "gpos", "gquat", "opos",
                                                  "oquat", "age")}
-        body = base.model.body(t.object_body).id
+        # the task's object bodies, the rows of the recorded object poses
+        bodies = [base.model.body(b).id for b in base.task.object_bodies]
         for d in demos:
             if d.env_kwargs != want:
                 raise ValueError(f"demonstration seed {d.seed} of {cfg.demo_dataset!r} was "
@@ -760,7 +761,7 @@ class ContactGNTrainer(Trainer):
             env.reset(seed=d.seed)
             gp, gq = goal_of(base.task, base, t)
             for k in range(len(d.actions) + 1):
-                off = float(np.abs(base.data.xpos[body] - d.object_pose[k, 0, :3]).max())
+                off = float(np.abs(base.data.xpos[bodies] - d.object_pose[k, :, :3]).max())
                 if off > 1e-6:
                     raise ValueError(f"replaying demonstration seed {d.seed} does not reproduce "
                                      f"it: the object is {off:.2e} m off the recorded pose at "
