@@ -373,6 +373,28 @@ def load(env_id: str, episodes: int | None = None, split: str = "train",
     return out
 
 
+def replay(env, demo: Demo, steps: int | None = None, atol: float = 1e-6):
+    """Replay ``demo`` in ``env`` (made with the demo's env id and ``env_kwargs`` and
+    ``action_mode="joint_pos"``): reset to its seed, then its actions, the first ``steps`` of
+    them (all when None). Yields ``(k, obs)`` at each state ``k = 0 .. steps`` (after the
+    reset, then after each action), each checked first: the task's object bodies must be
+    within ``atol`` of the recorded poses, or a ``ValueError`` says where the replay left the
+    recording (a dataset made with another version, or another env)."""
+    n = len(demo) if steps is None else _check_int("steps", steps, 0, len(demo))
+    base = env.unwrapped
+    bodies = [base.model.body(b).id for b in base.task.object_bodies]
+    obs, _ = env.reset(seed=demo.seed)
+    for k in range(n + 1):
+        off = float(np.abs(base.data.xpos[bodies] - demo.object_pose[k, :, :3]).max())
+        if not off <= atol:
+            raise ValueError(f"replaying demonstration seed {demo.seed} does not reproduce it: "
+                             f"the object is {off:.2e} m off the recorded pose at step {k} (was "
+                             "the dataset made with another version, or another env?)")
+        yield k, obs
+        if k < n:
+            obs = env.step(demo.actions[k])[0]
+
+
 def harness_demos(demos: list[Demo]) -> list[dict[str, Any]]:
     """``demos`` in the harness's format (``{"seed", "qpos"}``) for the imitation error."""
     return [{"seed": d.seed, "qpos": d.robot_qpos} for d in demos]

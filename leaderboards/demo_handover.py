@@ -23,8 +23,6 @@ from __future__ import annotations
 import argparse
 import sys
 
-import numpy as np
-
 
 def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False) -> dict:
     """Success at end per fraction (``{f: [bool, ...]}``) of ``policy`` (or of freezing the
@@ -32,14 +30,13 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False) -> 
     import gymnasium as gym
 
     import dexenvs  # noqa: F401
+    from dexenvs import demos as demo_io
 
     out: dict[float, list[bool]] = {float(f): [] for f in fractions}
     kwargs = demos[0].env_kwargs if demos else {}
     env = gym.make(env_id, action_mode="joint_pos", **kwargs)
     try:
         base = env.unwrapped
-        # the task's object bodies, the rows of the recorded object poses
-        bodies = [base.model.body(b).id for b in base.task.object_bodies]
         for d in demos:
             if d.env_kwargs != kwargs:
                 raise ValueError(f"demonstrations with different env kwargs in one dataset: "
@@ -49,13 +46,7 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False) -> 
                 if not 1 <= k < len(d):
                     raise ValueError(f"fraction {f} hands over at step {k} of a {len(d)}-step "
                                      "demonstration: need a step inside it, 0 < f < 1")
-                obs, _ = env.reset(seed=d.seed)
-                for a in d.actions[:k]:
-                    obs = env.step(a)[0]
-                off = float(np.abs(base.data.xpos[bodies] - d.object_pose[k, :, :3]).max())
-                if off > 1e-6:
-                    raise ValueError(f"replaying demonstration seed {d.seed} does not "
-                                     f"reproduce it ({off:.2e} m off at step {k})")
+                *_, (_, obs) = demo_io.replay(env, d, k)  # the state at the hand-over
                 last = d.actions[k - 1]
                 if not freeze:
                     bind = getattr(policy, "bind", None)

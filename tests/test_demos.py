@@ -231,3 +231,24 @@ def test_demo_handover_command(report, capsys):
     n = len(demos.load(ENV, split="all"))
     assert main(["--env", "CubeGrasp-v2", "--split", "all", "--fractions", "0.9"]) == 0
     assert f"freeze: 0.90: {n}/{n} [100-100 %]" in capsys.readouterr().out
+
+
+def test_replay_yields_the_recorded_states_and_checks_them(report):
+    import dataclasses
+
+    demo = demos.load(ENV, split="all")[0]
+    env = gym.make(ENV, action_mode="joint_pos")
+    try:
+        seen = [(k, obs.copy()) for k, obs in demos.replay(env, demo)]
+        assert [k for k, _ in seen] == list(range(len(demo) + 1))
+        for k, obs in seen:
+            np.testing.assert_array_equal(obs, demo.observations[k])
+        assert [k for k, _ in demos.replay(env, demo, steps=3)] == [0, 1, 2, 3]
+        moved = demo.object_pose.copy()
+        moved[5, 0, 0] += 1e-4
+        with pytest.raises(ValueError, match="does not reproduce it.*step 5"):
+            list(demos.replay(env, dataclasses.replace(demo, object_pose=moved)))
+        with pytest.raises(ValueError, match="steps"):
+            list(demos.replay(env, demo, steps=len(demo) + 1))
+    finally:
+        env.close()

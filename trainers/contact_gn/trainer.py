@@ -750,22 +750,15 @@ class ContactGNTrainer(Trainer):
         want = json.loads(json.dumps(self.env_kwargs, sort_keys=True))
         rec: dict[str, list] = {k: [] for k in ("qpos", "qvel", "gpos", "gquat", "opos",
                                                  "oquat", "age")}
-        # the task's object bodies, the rows of the recorded object poses
-        bodies = [base.model.body(b).id for b in base.task.object_bodies]
         for d in demos:
             if d.env_kwargs != want:
                 raise ValueError(f"demonstration seed {d.seed} of {cfg.demo_dataset!r} was "
                                  f"recorded with env kwargs {d.env_kwargs}, training uses {want}: "
                                  "make a dataset with the same kwargs (dexenvs demos generate "
                                  "--env-kwarg ... --name ...)")
-            env.reset(seed=d.seed)
-            gp, gq = goal_of(base.task, base, t)
-            for k in range(len(d.actions) + 1):
-                off = float(np.abs(base.data.xpos[bodies] - d.object_pose[k, :, :3]).max())
-                if off > 1e-6:
-                    raise ValueError(f"replaying demonstration seed {d.seed} does not reproduce "
-                                     f"it: the object is {off:.2e} m off the recorded pose at "
-                                     f"step {k} (was the dataset made with another version?)")
+            for k, _ in demo_io.replay(env, d):
+                if k == 0:
+                    gp, gq = goal_of(base.task, base, t)
                 rec["age"].append(k)
                 rec["qpos"].append(base.data.qpos.copy())
                 rec["qvel"].append(base.data.qvel.copy())
@@ -775,8 +768,6 @@ class ContactGNTrainer(Trainer):
                 if pose is not None:
                     rec["opos"].append(pose[0])
                     rec["oquat"].append(pose[1])
-                if k < len(d.actions):
-                    env.step(d.actions[k])
         return {"qpos": np.array(rec["qpos"]), "qvel": np.array(rec["qvel"]),
                 "gpos": np.array(rec["gpos"]),
                 "gquat": None if rec["gquat"][0] is None else np.array(rec["gquat"]),
