@@ -715,65 +715,66 @@ class ContactGNTrainer(Trainer):
         self._diverged: int | None = None
         self._continued: dict | None = None  # end states of earlier rollouts
 
+    def _snapshot(self, base, rec: dict, goal=None) -> None:
+        """Append the env's current state to the lists of ``rec``: qpos, qvel, the goal
+        (``goal``, else the task's now) and, for a hinged object, its pose."""
+        gp, gq = goal_of(base.task, base, self.template) if goal is None else goal
+        rec["qpos"].append(base.data.qpos.copy())
+        rec["qvel"].append(base.data.qvel.copy())
+        rec["gpos"].append(gp)
+        rec["gquat"].append(gq)
+        pose = object_pose(self.template, base)
+        if pose is not None:
+            rec["opos"].append(pose[0])
+            rec["oquat"].append(pose[1])
+
+    @staticmethod
+    def _records() -> dict[str, list]:
+        return {k: [] for k in ("qpos", "qvel", "gpos", "gquat", "opos", "oquat")}
+
+    @staticmethod
+    def _pool_arrays(rec: dict) -> dict:
+        """The pool format (:meth:`_initial`) of the lists of :meth:`_snapshot`."""
+        return {"qpos": np.array(rec["qpos"]), "qvel": np.array(rec["qvel"]),
+                "gpos": np.array(rec["gpos"]),
+                "gquat": None if rec["gquat"][0] is None else np.array(rec["gquat"]),
+                "opos": np.array(rec["opos"]) if rec["opos"] else None,
+                "oquat": np.array(rec["oquat"]) if rec["oquat"] else None}
+
     def _draw_states(self, env, n: int) -> dict:
         """``n`` reset states (qpos, qvel, goal) of the env from fresh training seeds."""
-        base = env.unwrapped
-        qpos, qvel, gpos, gquat, opos, oquat = [], [], [], [], [], []
-        t = self.template
+        rec = self._records()
         for _ in range(n):
             env.reset(seed=self.draw_env_seed())
-            qpos.append(base.data.qpos.copy())
-            qvel.append(base.data.qvel.copy())
-            gp, gq = goal_of(base.task, base, t)
-            gpos.append(gp)
-            gquat.append(gq)
-            pose = object_pose(t, base)
-            if pose is not None:
-                opos.append(pose[0])
-                oquat.append(pose[1])
-        return {"qpos": np.array(qpos), "qvel": np.array(qvel), "gpos": np.array(gpos),
-                "gquat": None if gquat[0] is None else np.array(gquat),
-                "opos": np.array(opos) if opos else None,
-                "oquat": np.array(oquat) if oquat else None}
+            self._snapshot(env.unwrapped, rec)
+        return self._pool_arrays(rec)
 
     def _demo_states(self, env, env_id: str) -> dict:
         """The states along the demonstrations of ``config.demo_dataset`` (every step of its
-        ``train`` split), in the pool format of :meth:`_draw_states`, by replaying each
-        episode's actions from its seed."""
+        ``train`` split), in the pool format of :meth:`_draw_states` plus each state's step
+        (``age``), by replaying each episode's actions from its seed."""
         from dexenvs import demos as demo_io
 
-        cfg, t, base = self.config, self.template, env.unwrapped
+        cfg, base = self.config, env.unwrapped
         demos = demo_io.load(env_id, split="train", name=cfg.demo_dataset)
         if not demos:
             raise ValueError(f"the demonstration dataset {cfg.demo_dataset!r} of {env_id} has no "
                              "training episodes")
         want = json.loads(json.dumps(self.env_kwargs, sort_keys=True))
-        rec: dict[str, list] = {k: [] for k in ("qpos", "qvel", "gpos", "gquat", "opos",
-                                                 "oquat", "age")}
+        rec, ages = self._records(), []
         for d in demos:
             if d.env_kwargs != want:
                 raise ValueError(f"demonstration seed {d.seed} of {cfg.demo_dataset!r} was "
                                  f"recorded with env kwargs {d.env_kwargs}, training uses {want}: "
                                  "make a dataset with the same kwargs (dexenvs demos generate "
                                  "--env-kwarg ... --name ...)")
+            goal = None
             for k, _ in demo_io.replay(env, d):
-                if k == 0:
-                    gp, gq = goal_of(base.task, base, t)
-                rec["age"].append(k)
-                rec["qpos"].append(base.data.qpos.copy())
-                rec["qvel"].append(base.data.qvel.copy())
-                rec["gpos"].append(gp)
-                rec["gquat"].append(gq)
-                pose = object_pose(t, base)
-                if pose is not None:
-                    rec["opos"].append(pose[0])
-                    rec["oquat"].append(pose[1])
-        return {"qpos": np.array(rec["qpos"]), "qvel": np.array(rec["qvel"]),
-                "gpos": np.array(rec["gpos"]),
-                "gquat": None if rec["gquat"][0] is None else np.array(rec["gquat"]),
-                "opos": np.array(rec["opos"]) if rec["opos"] else None,
-                "oquat": np.array(rec["oquat"]) if rec["oquat"] else None,
-                "age": np.array(rec["age"], dtype=int)}
+                if goal is None:  # the episode's goal, drawn at its reset
+                    goal = goal_of(base.task, base, self.template)
+                self._snapshot(base, rec, goal)
+                ages.append(k)
+        return {**self._pool_arrays(rec), "age": np.array(ages, dtype=int)}
 
     def _initial(self, pool: dict, idx):
         """Template states of the pool entries ``idx``."""
@@ -875,7 +876,8 @@ class ContactGNTrainer(Trainer):
 
     def _batch_start(self):
         """``((State, goal_pos, goal_quat), ages)`` of one batch: reset states from the pool
-        and, for ``continue_fraction`` of it, end states of earlier rollouts."""
+        and, for ``demo_fraction`` of it, states along the demonstrations and, for
+        ``continue_fraction``, end states of earlier rollouts."""
         import torch
 
         from trainers.contact_gn.template import State
@@ -893,23 +895,25 @@ class ContactGNTrainer(Trainer):
         gquat = None if pool["gquat"] is None else torch.as_tensor(pool["gquat"][idx],
                                                                    dtype=t.dtype)
         ages = np.zeros(len(idx), dtype=int)
+        fields = ("q", "pos", "quat", "vel", "omega", "qdot")
+
+        def join(more, more_gpos, more_gquat, more_ages):
+            nonlocal state, gpos, gquat, ages
+            state = State(*(torch.cat([getattr(state, f), getattr(more, f)]) for f in fields))
+            gpos = torch.cat([gpos, more_gpos])
+            if gquat is not None:
+                gquat = torch.cat([gquat, more_gquat])
+            ages = np.concatenate([ages, more_ages])
+
         if n_demo:
             j = self.rng.integers(len(demo["qpos"]), size=n_demo)
-            more = self._initial(demo, j)
-            state = State(*(torch.cat([getattr(state, f), getattr(more, f)])
-                            for f in ("q", "pos", "quat", "vel", "omega", "qdot")))
-            gpos = torch.cat([gpos, torch.as_tensor(demo["gpos"][j], dtype=t.dtype)])
-            if gquat is not None:
-                gquat = torch.cat([gquat, torch.as_tensor(demo["gquat"][j], dtype=t.dtype)])
-            ages = np.concatenate([ages, demo["age"][j]])
+            join(self._initial(demo, j), torch.as_tensor(demo["gpos"][j], dtype=t.dtype),
+                 None if gquat is None else torch.as_tensor(demo["gquat"][j], dtype=t.dtype),
+                 demo["age"][j])
         if n_cont:
             j = torch.as_tensor(self.rng.integers(len(buf["age"]), size=n_cont))
-            state = State(*(torch.cat([getattr(state, f), buf[f][j]])
-                            for f in ("q", "pos", "quat", "vel", "omega", "qdot")))
-            gpos = torch.cat([gpos, buf["gpos"][j]])
-            if gquat is not None:
-                gquat = torch.cat([gquat, buf["gquat"][j]])
-            ages = np.concatenate([ages, buf["age"][j.numpy()]])
+            join(State(*(buf[f][j] for f in fields)), buf["gpos"][j],
+                 None if gquat is None else buf["gquat"][j], buf["age"][j.numpy()])
         return (state, gpos, gquat), ages
 
     def _remember(self, end, start, ages) -> None:
