@@ -241,14 +241,13 @@ def test_rollouts_start_along_the_expert_demonstrations(tmp_path, monkeypatch):
     # the replay is checked against the recorded poses
     moved = first.object_pose.copy()
     moved[5, 0, 2] += 1e-4
-    monkeypatch.setattr(demos, "load", lambda *a, **k: [dataclasses.replace(
-        first, object_pose=moved)])
-    with pytest.raises(ValueError, match="does not reproduce it.*step 5"):
-        trainers.make("contact_gn", pool=4, batch=4, hidden=(8,), test_rollouts=2,
-                      demo_fraction=0.5).fit(env, trainers.Budget(seconds=1), seed=0,
-                                             progress=False)
-    monkeypatch.undo()
-    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    with monkeypatch.context() as patch:
+        patch.setattr(demos, "load", lambda *a, **k: [dataclasses.replace(
+            first, object_pose=moved)])
+        with pytest.raises(ValueError, match="does not reproduce it.*step 5"):
+            trainers.make("contact_gn", pool=4, batch=4, hidden=(8,), test_rollouts=2,
+                          demo_fraction=0.5).fit(env, trainers.Budget(seconds=1), seed=0,
+                                                 progress=False)
     # a dataset recorded with other env kwargs is refused, and so is a missing one
     with pytest.raises(ValueError, match="env kwargs"):
         trainers.make("contact_gn", pool=4, batch=4, hidden=(8,), test_rollouts=2,
@@ -269,6 +268,7 @@ def test_a_policy_binds_to_an_env_mid_episode(trained):
     """The table partner comes from the model, not the current state: binding after the
     cube has left the table gives the network the policy was trained with."""
     import gymnasium as gym
+    import mujoco
 
     _, policy = trained
     env = gym.make(ENV, action_mode="joint_pos")
@@ -278,8 +278,6 @@ def test_a_policy_binds_to_an_env_mid_episode(trained):
         b = u.model.body("cube").id
         a = u.model.jnt_qposadr[u.model.body_jntadr[b]]
         u.data.qpos[a + 2] += 0.05  # lifted off the table
-        import mujoco
-
         mujoco.mj_forward(u.model, u.data)
         policy.bind(u)
         assert policy.template.table_z is not None
