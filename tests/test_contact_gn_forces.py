@@ -1,0 +1,195 @@
+"""``contact_gn``'s force parametrisations: forces inside the friction cone by construction
+(``force_model="cone"``) and forces that fade with their partner's gap to the object
+(``contact_range``)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import dexenvs  # noqa: E402,F401
+import trainers  # noqa: E402
+from trainers.contact_gn.residuals import Weights, step_residuals  # noqa: E402
+from trainers.contact_gn.template import quat_to_mat, rotate  # noqa: E402
+from trainers.contact_gn.trainer import (  # noqa: E402
+    CONE_EPS,
+    LINKS,
+    TABLE_SINK,
+    cone_forces,
+    contact_gaps,
+    decode,
+    encode,
+    feature_gaps,
+    make_network,
+    n_features,
+    n_outputs,
+    resting_bias,
+    template_for,
+)
+
+ENV = "dexenvs/CubeGrasp-v2"
+F64 = torch.float64
+
+
+@pytest.fixture(scope="module")
+def scene():
+    env = gym.make(ENV)
+    env.reset(seed=3)
+    u = env.unwrapped
+    t = template_for(u, LINKS["CubeGrasp"], "float64")
+    state = t.initial_state(u.data.qpos[None], u.data.qvel[None])
+    yield env, t, state
+    env.close()
+
+
+def _net(t, force_model):
+    net = make_network(n_features(t), n_outputs(t, "proposed"), (16,), F64)
+    resting_bias(net, t, 0.1, force_model)
+    return net
+
+
+def test_cone_forces_push_inside_the_cone_for_any_output():
+    """Whatever the network outputs (large ones included), the force's normal part is >= 0
+    and its tangential part below ``mu`` times it; the map has a gradient everywhere."""
+    g = torch.Generator().manual_seed(0)
+    raw = (10.0 * torch.randn(64, 5, 3, generator=g, dtype=F64)).requires_grad_()
+    normals = torch.randn(64, 5, 3, generator=g, dtype=F64)
+    normals = normals / normals.norm(dim=-1, keepdim=True)
+    f = cone_forces(raw, normals, 0.8)
+    with torch.no_grad():
+        fn = (f * normals).sum(-1)
+        ft = (f - fn.unsqueeze(-1) * normals).norm(dim=-1)
+    assert float(fn.min()) >= 0.0
+    assert bool((ft <= 0.8 * fn + 1e-12).all())
+    assert float((ft / fn.clamp_min(1e-300)).max()) > 0.7  # the cone's edge is reachable
+    f.sum().backward()
+    assert bool(raw.grad.isfinite().all()) and float(raw.grad.abs().min()) > 0
+    # a zero output is no force; a zero tangential output a pure push along the normal,
+    # growing with the output's size (slope 1 away from zero: no flat tail)
+    n = torch.tensor([[[0.0, 0.6, 0.8]]], dtype=F64)
+    assert float(cone_forces(torch.zeros(1, 1, 3, dtype=F64), n, 0.8).abs().max()) == 0.0
+    for size in (0.5, -0.5, 2.0):
+        push = cone_forces(torch.tensor([[[0.0, 0.0, size]]], dtype=F64), n, 0.8)
+        assert torch.allclose(push, (abs(size) - CONE_EPS) * n, atol=1e-4)
+
+
+def test_free_forces_may_pull_and_cone_forces_may_not(scene):
+    """The same network output, decoded both ways: the free forces leave the cone (the
+    ``cone`` residual is positive), the cone forces never do (it is zero)."""
+    env, t, state = scene
+    net = _net(t, "free")
+    with torch.no_grad():
+        net[-1].bias.add_(torch.linspace(-3.0, 3.0, net[-1].bias.numel(), dtype=F64))
+    x, anchors = encode(t, state, state.pos, state.quat)
+    out = net(x)
+    cone = {}
+    for model in ("free", "cone"):
+        qdot, c = decode(t, out, state, 0.1, 2.0, anchors, force_model=model)
+        pts = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1),
+                                              c.obj_points)
+        nxt = t.step(state, qdot, pts, c.forces)
+        cone[model] = float(step_residuals(t, state, nxt, qdot, c, state.pos, state.quat,
+                                           Weights())["cone"].abs().max())
+    assert cone["free"] > 0.1
+    assert cone["cone"] == 0.0
+    with pytest.raises(ValueError, match="free or cone"):
+        decode(t, out, state, 0.1, 2.0, anchors, force_model="box")
+
+
+def test_the_cone_resting_bias_carries_the_cube_on_the_table(scene):
+    """With cone forces the untrained network's table pair carries the cube's weight straight
+    up, and the fingers start without force."""
+    env, t, state = scene
+    net = _net(t, "cone")
+    with torch.no_grad():
+        net[-1].weight.zero_()
+    x, anchors = encode(t, state, state.pos, state.quat)
+    _, c = decode(t, net(x), state, 0.1, 2.0, anchors, force_model="cone")
+    weight = -t.mass * float(t.gravity[2])
+    table = c.forces[0, -1]
+    assert torch.allclose(table, torch.tensor([0.0, 0.0, weight], dtype=F64), atol=1e-12)
+    assert float(c.forces[0, :-1].abs().max()) == 0.0
+
+
+def test_forces_fade_with_the_gap_to_the_object(scene):
+    """``contact_range``: each force is scaled by exp(-gap / range), the links' gaps being the
+    network input's; a cube resting on the table keeps its support (gap 0)."""
+    env, t, state = scene
+    net = _net(t, "cone")
+    x, anchors = encode(t, state, state.pos, state.quat)
+    gaps = feature_gaps(t, x)
+    d = contact_gaps(t, state, gaps)
+    assert d.shape == (1, t.n_pairs)
+    assert float(d[0, -1]) == 0.0  # the resting cube sinks into the table top
+    assert bool((d[0, :-1] > 0.05).all())  # the open hand is centimetres away
+    out = net(x)
+    _, near = decode(t, out, state, 0.1, 2.0, anchors, force_model="cone")
+    _, faded = decode(t, out, state, 0.1, 2.0, anchors, force_model="cone",
+                      contact_range=0.02, gaps=gaps)
+    ratio = faded.forces.norm(dim=-1) / near.forces.norm(dim=-1)
+    assert torch.allclose(ratio, torch.exp(-d / 0.02), rtol=1e-9)
+    # lifted 1 cm off the table, the support fades as well
+    lifted = dataclasses.replace(state, pos=state.pos + torch.tensor([[0.0, 0.0, 0.01]],
+                                                                     dtype=F64))
+    d_up = contact_gaps(t, lifted, gaps)
+    assert abs(float(d_up[0, -1]) - (0.01 - float(d[0, -1]))) < TABLE_SINK
+    with pytest.raises(ValueError, match="gaps"):
+        decode(t, out, state, 0.1, 2.0, anchors, contact_range=0.02)
+
+
+def test_feature_gaps_are_the_encoded_link_gaps(scene):
+    """:func:`feature_gaps` reads back the gaps :func:`encode` computed."""
+    from trainers.contact_gn.residuals import surface_anchors
+
+    env, t, state = scene
+    x, anchors = encode(t, state, state.pos, state.quat)
+    n_links = len(t.link_names)
+    pos, mat = t.body_poses(state.q)
+    obj, link = surface_anchors(t, state, pos[:, :n_links], mat[:, :n_links])
+    rot = quat_to_mat(state.quat)
+    want = (state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), obj)
+            - pos[:, :n_links] - rotate(mat[:, :n_links], link))
+    assert torch.allclose(feature_gaps(t, x), want, atol=1e-12)
+
+
+def test_a_cone_policy_with_a_contact_range_trains_saves_and_acts(tmp_path):
+    """The options reach the saved policy, which rebuilds the same forces in the env; bad values
+    are refused with the valid ones named."""
+    from trainers.api import CheckpointError
+    from trainers.contact_gn.trainer import ContactGNPolicy
+
+    trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
+                            hidden=(8,), test_rollouts=2, force_model="cone",
+                            contact_range=0.01, weights={"friction": 0.5})
+    policy = trainer.fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    loaded = trainers.load_policy(policy.save(tmp_path / "p"))
+    assert (loaded.force_model, loaded.contact_range, loaded.friction) == ("cone", 0.01, 0.5)
+    env = gym.make(ENV)
+    try:
+        env.reset(seed=0)
+        loaded.bind(env.unwrapped)
+        assert np.all(np.isfinite(loaded.act(None)))
+        forces = loaded.last_forces
+        policy.bind(env.unwrapped)
+        policy.reset()
+        env.reset(seed=0)
+        policy.act(None)
+        np.testing.assert_allclose(forces, policy.last_forces, atol=1e-12)
+        assert np.abs(forces[:-1]).max() < 1e-3  # faded: the open hand is far from the cube
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="force_model must be free or cone"):
+        trainers.make("contact_gn", force_model="soft")
+    with pytest.raises(ValueError, match="contact_range must be"):
+        trainers.make("contact_gn", contact_range=-0.01)
+    with pytest.raises(ValueError, match="proposes none"):
+        trainers.make("contact_gn", contact_model="penalty", force_model="cone")
+    with pytest.raises(CheckpointError, match="force_model"):
+        ContactGNPolicy(weights={}, links=["a"], hidden=[8], output_scale=0.1,
+                        velocity_scale=1.0, stiffness=1.0, force_model="soft", env_id=ENV,
+                        action_mode="joint_pos")
