@@ -1,10 +1,7 @@
-"""``contact_gn``'s force parametrisations: forces inside the friction cone by construction
-(``force_model="cone"``) and forces that fade with their partner's gap to the object
-(``contact_range``)."""
+"""``contact_gn``'s force parametrisation ``force_model="cone"``: proposed forces inside the
+friction cone by construction."""
 
 from __future__ import annotations
-
-import dataclasses
 
 import gymnasium as gym
 import numpy as np
@@ -18,13 +15,11 @@ from trainers.contact_gn.residuals import Weights, step_residuals  # noqa: E402
 from trainers.contact_gn.template import quat_to_mat, rotate  # noqa: E402
 from trainers.contact_gn.trainer import (  # noqa: E402
     CONE_EPS,
+    CONE_START,
     LINKS,
-    TABLE_SINK,
     cone_forces,
-    contact_gaps,
     decode,
     encode,
-    feature_gaps,
     make_network,
     n_features,
     n_outputs,
@@ -103,7 +98,8 @@ def test_free_forces_may_pull_and_cone_forces_may_not(scene):
 
 def test_the_cone_resting_bias_carries_the_cube_on_the_table(scene):
     """With cone forces the untrained network's table pair carries the cube's weight straight
-    up, and the fingers start without force."""
+    up, and every link pair starts with a small push (``CONE_START``, off the flat zero of
+    the normal force's map)."""
     env, t, state = scene
     net = _net(t, "cone")
     with torch.no_grad():
@@ -113,62 +109,23 @@ def test_the_cone_resting_bias_carries_the_cube_on_the_table(scene):
     weight = -t.mass * float(t.gravity[2])
     table = c.forces[0, -1]
     assert torch.allclose(table, torch.tensor([0.0, 0.0, weight], dtype=F64), atol=1e-12)
-    assert float(c.forces[0, :-1].abs().max()) == 0.0
+    push = weight * (np.hypot(CONE_START, CONE_EPS) - CONE_EPS)
+    assert torch.allclose(c.forces[0, :-1].norm(dim=-1),
+                          torch.full((len(t.link_names),), push, dtype=F64), rtol=1e-9)
 
 
-def test_forces_fade_with_the_gap_to_the_object(scene):
-    """``contact_range``: each force is scaled by exp(-gap / range), the links' gaps being the
-    network input's; a cube resting on the table keeps its support (gap 0)."""
-    env, t, state = scene
-    net = _net(t, "cone")
-    x, anchors = encode(t, state, state.pos, state.quat)
-    gaps = feature_gaps(t, x)
-    d = contact_gaps(t, state, gaps)
-    assert d.shape == (1, t.n_pairs)
-    assert float(d[0, -1]) == 0.0  # the resting cube sinks into the table top
-    assert bool((d[0, :-1] > 0.05).all())  # the open hand is centimetres away
-    out = net(x)
-    _, near = decode(t, out, state, 0.1, 2.0, anchors, force_model="cone")
-    _, faded = decode(t, out, state, 0.1, 2.0, anchors, force_model="cone",
-                      contact_range=0.02, gaps=gaps)
-    ratio = faded.forces.norm(dim=-1) / near.forces.norm(dim=-1)
-    assert torch.allclose(ratio, torch.exp(-d / 0.02), rtol=1e-9)
-    # lifted 1 cm off the table, the support fades as well
-    lifted = dataclasses.replace(state, pos=state.pos + torch.tensor([[0.0, 0.0, 0.01]],
-                                                                     dtype=F64))
-    d_up = contact_gaps(t, lifted, gaps)
-    assert abs(float(d_up[0, -1]) - (0.01 - float(d[0, -1]))) < TABLE_SINK
-    with pytest.raises(ValueError, match="gaps"):
-        decode(t, out, state, 0.1, 2.0, anchors, contact_range=0.02)
-
-
-def test_feature_gaps_are_the_encoded_link_gaps(scene):
-    """:func:`feature_gaps` reads back the gaps :func:`encode` computed."""
-    from trainers.contact_gn.residuals import surface_anchors
-
-    env, t, state = scene
-    x, anchors = encode(t, state, state.pos, state.quat)
-    n_links = len(t.link_names)
-    pos, mat = t.body_poses(state.q)
-    obj, link = surface_anchors(t, state, pos[:, :n_links], mat[:, :n_links])
-    rot = quat_to_mat(state.quat)
-    want = (state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), obj)
-            - pos[:, :n_links] - rotate(mat[:, :n_links], link))
-    assert torch.allclose(feature_gaps(t, x), want, atol=1e-12)
-
-
-def test_a_cone_policy_with_a_contact_range_trains_saves_and_acts(tmp_path):
-    """The options reach the saved policy, which rebuilds the same forces in the env; bad values
-    are refused with the valid ones named."""
+def test_a_cone_policy_trains_saves_and_acts(tmp_path):
+    """The option and the cone's friction reach the saved policy, which rebuilds the same
+    forces in the env; bad values are refused with the valid ones named."""
     from trainers.api import CheckpointError
     from trainers.contact_gn.trainer import ContactGNPolicy
 
     trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
                             hidden=(8,), test_rollouts=2, force_model="cone",
-                            contact_range=0.01, weights={"friction": 0.5})
+                            weights={"friction": 0.5})
     policy = trainer.fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
     loaded = trainers.load_policy(policy.save(tmp_path / "p"))
-    assert (loaded.force_model, loaded.contact_range, loaded.friction) == ("cone", 0.01, 0.5)
+    assert (loaded.force_model, loaded.friction) == ("cone", 0.5)
     env = gym.make(ENV)
     try:
         env.reset(seed=0)
@@ -180,13 +137,13 @@ def test_a_cone_policy_with_a_contact_range_trains_saves_and_acts(tmp_path):
         env.reset(seed=0)
         policy.act(None)
         np.testing.assert_allclose(forces, policy.last_forces, atol=1e-12)
-        assert np.abs(forces[:-1]).max() < 1e-3  # faded: the open hand is far from the cube
+        normals = np.array([0.0, 0.0, 1.0])  # the table pair pushes up, inside its cone
+        fn = forces[-1] @ normals
+        assert fn > 0 and np.linalg.norm(forces[-1] - fn * normals) <= 0.5 * fn
     finally:
         env.close()
     with pytest.raises(ValueError, match="force_model must be free or cone"):
         trainers.make("contact_gn", force_model="soft")
-    with pytest.raises(ValueError, match="contact_range must be"):
-        trainers.make("contact_gn", contact_range=-0.01)
     with pytest.raises(ValueError, match="proposes none"):
         trainers.make("contact_gn", contact_model="penalty", force_model="cone")
     with pytest.raises(CheckpointError, match="force_model"):

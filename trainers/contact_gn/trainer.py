@@ -168,13 +168,6 @@ class ContactGNConfig:
     :func:`cone_forces`; a pair can then neither pull nor carry a load by friction alone, the
     failure measured on CubeGrasp, where the free forces held the cube up with nearly vertical
     finger forces)."""
-    contact_range: float = 0.0
-    """Metres; with a value above 0 every proposed force fades as ``exp(-d / contact_range)``
-    with the gap ``d`` between its partner and the object (a link's nearest point to the
-    object's; for the table, the object's lowest corner above it), so a link can push only
-    where it nearly touches, which the ``gap_force`` residual asks but does not enforce (with a
-    large cone weight CubeGrasp's table pair propped the lifted cube from 8 cm below). 0 (the
-    default) leaves the forces as proposed."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
     e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
@@ -205,14 +198,9 @@ class ContactGNConfig:
                 raise ValueError(f"weight {name!r} must be a finite number >= 0, got {value!r}")
         if self.force_model not in ("free", "cone"):
             raise ValueError(f"force_model must be free or cone, got {self.force_model!r}")
-        if not (isinstance(self.contact_range, int | float) and math.isfinite(self.contact_range)
-                and self.contact_range >= 0):
-            raise ValueError(f"contact_range must be a finite number of metres >= 0, got "
-                             f"{self.contact_range!r}")
-        if self.contact_model == "penalty" and (self.force_model != "free"
-                                                or self.contact_range > 0):
-            raise ValueError("force_model and contact_range shape proposed forces; "
-                             "contact_model='penalty' proposes none")
+        if self.contact_model == "penalty" and self.force_model != "free":
+            raise ValueError("force_model shapes proposed forces; contact_model='penalty' "
+                             "proposes none")
         if self.dtype not in ("float64", "float32"):
             raise ValueError(f"dtype must be float64 or float32, got {self.dtype!r}")
         for name in ("batch", "horizon", "pool", "threads", "cg_iterations", "test_rollouts",
@@ -284,7 +272,7 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     if obj == "cube":
         z0 = float(m.qpos0[m.jnt_qposadr[m.body_jntadr[body]] + 2])
         bottom = z0 - float(m.geom_size[m.body_geomadr[body], 2])
-        table_z = TABLE_TOP - TABLE_SINK if abs(bottom - TABLE_TOP) < 5e-3 else None
+        table_z = TABLE_TOP - 1e-3 if abs(bottom - TABLE_TOP) < 5e-3 else None
     if collisions not in ("auto", "all", "none"):
         raise ValueError(f"collisions must be auto, all or none, got {collisions!r}")
     if collisions == "all" or (collisions == "auto" and obj != "cube"):
@@ -362,13 +350,6 @@ def object_pose(template, env) -> tuple[np.ndarray, np.ndarray] | None:
     return env.data.xpos[body].copy(), env.data.xquat[body].copy()
 
 
-TABLE_SINK = 1e-3
-"""Metres the template's table plane lies below the env's table top (:func:`template_for`)."""
-
-GAP_FEATURE_SCALE = 10.0
-"""The links' gaps enter the network input in decimetres."""
-
-
 def n_features(template) -> int:
     return 2 * template.n_joints + 3 + 6 + 6 + 6 + 3 + 3 * len(template.link_names)
 
@@ -403,7 +384,7 @@ def encode(template, state, goal_pos, goal_quat, poses=None):
         gsix = torch.zeros_like(six)
     goff = (goal_pos - state.pos) if goal_pos is not None else torch.zeros_like(state.pos)
     x = torch.cat([state.q, state.qdot, state.pos - palm, six, state.vel, state.omega * 0.1,
-                   gsix, goff, GAP_FEATURE_SCALE * gaps.flatten(1)], -1)
+                   gsix, goff, 10.0 * gaps.flatten(1)], -1)
     return x, anchors
 
 
@@ -452,8 +433,15 @@ CONE_EPS = 1e-2
 """``force_model="cone"``: the normal force is the smooth absolute value ``sqrt(raw^2 + eps^2)
 - eps`` of its output (in the scaled force unit): zero at zero, so an untrained pair starts
 without force, and of slope near 1 once ``|raw| >> eps``, so a pair whose force the optimiser
-drove to zero can come back (a softplus flattens out there; with one shifted to start at 5 % of
-the weight, CubeGrasp's six open links pushed the cube into the table at the start)."""
+drove to zero can come back (a softplus flattens out there). Its slope vanishes within
+``eps`` of zero, so the pairs start away from it (:data:`CONE_START`)."""
+
+
+CONE_START = 0.1
+"""``force_model="cone"``: the normal output every pair but the support starts at (a push of
+about 0.09 object weights): at zero its smooth absolute value is flat, and a pair started there
+never pushed (CubeGrasp trained on the expert's lifted states: the fingers stayed at zero force
+and the cube fell)."""
 
 
 def _smooth_abs_inverse(y: float) -> float:
@@ -483,42 +471,21 @@ def cone_forces(raw, normals, friction: float):
     return fn.unsqueeze(-1) * (normals + t)
 
 
-def contact_gaps(template, state, gaps):
-    """(B, K) the gap of each pair's partner to the object: the norm of each link's gap
-    ``gaps`` (B, L, 3) from :func:`encode`, and for the table pairs the height of the object's
-    lowest corner above the env's table top (0 when it sinks in, as a resting cube does by
-    about 0.7 mm; the template's plane lies ``TABLE_SINK`` lower)."""
-    import torch
-
-    from trainers.contact_gn.residuals import _geometry
-    from trainers.contact_gn.template import quat_to_mat, rotate
-
-    d = gaps.pow(2).sum(-1).add(1e-12).sqrt()
-    if template.table_z is None:
-        return d
-    corners = _geometry(template).corners
-    low = (state.pos[:, 2:3] + rotate(quat_to_mat(state.quat).unsqueeze(1), corners)[..., 2]
-           ).min(-1, keepdim=True).values
-    above = torch.relu(low - template.table_z - TABLE_SINK)
-    return torch.cat([d, above.expand(-1, template.table_pairs)], -1)
-
-
-def feature_gaps(template, x):
-    """The links' gaps (B, L, 3) to the object that :func:`encode` put at the end of ``x``."""
-    n_links = len(template.link_names)
-    return x[:, x.shape[1] - 3 * n_links:].reshape(x.shape[0], n_links, 3) / GAP_FEATURE_SCALE
-
-
 def resting_bias(net, template, output_scale: float, force_model: str = "free") -> None:
     """Start the network at static equilibrium: the object's support (the table pairs, or the
     palm pair for an in-hand task) proposes forces carrying the object's weight, one table pair
     at the bottom face's centre (several: evenly spread on a ring of half the face's
     half-width, sharing the weight), so the first rollouts do not drop the object (a fall of
     metres over a rollout dwarfs every other residual and the optimiser spends its first steps
-    undoing it). The other pairs start at zero force."""
+    undoing it). The other pairs start at zero force; with ``force_model="cone"`` at a normal
+    output of ``CONE_START`` instead (:data:`CONE_EPS` says why)."""
     import torch
 
     n, k = template.n_joints, len(template.link_names)
+    if force_model == "cone":
+        with torch.no_grad():
+            for i in range(template.n_pairs):
+                net[-1].bias[n + 9 * i + 8] = CONE_START
     if template.hinge:  # the hinge carries the object
         return
     weight = -template.mass * float(template.gravity[2])
@@ -540,19 +507,16 @@ def resting_bias(net, template, output_scale: float, force_model: str = "free") 
                     bias[base + 1] = 0.5 * half[1] * np.sin(a) / output_scale
                 bias[base + 2] = -float(half[2]) / output_scale
             share_raw = share / (output_scale * force_unit(template))
-            if force_model == "cone":  # the normal force's number, pushing up (module doc)
+            if force_model == "cone":  # the normal force's number, pushing up (cone_forces)
                 share_raw = _smooth_abs_inverse(share_raw)
             bias[base + 8] = share_raw
 
 
 def decode(template, out, state, output_scale, velocity_scale, anchors, *,
-           force_model: str = "free", friction: float = 0.8, contact_range: float = 0.0,
-           gaps=None):
+           force_model: str = "free", friction: float = 0.8):
     """Network output -> (joint velocities, Contacts). Link pairs' points are offsets from the
-    nearest points of link and object (``anchors``, from :func:`encode`). ``force_model``,
-    ``friction`` and ``contact_range``: as :class:`ContactGNConfig` has them (``friction`` is
-    the cone's ``mu``); with ``contact_range > 0`` ``gaps`` must be the links' gaps to the
-    object (:func:`feature_gaps` of the input)."""
+    nearest points of link and object (``anchors``, from :func:`encode`). ``force_model``: as
+    :class:`ContactGNConfig` has it; ``friction``: the cone's ``mu`` (``Weights.friction``)."""
     import torch
 
     from trainers.contact_gn.residuals import Contacts
@@ -597,11 +561,6 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
         force = (output_scale * force_unit(template)) * cone_forces(raw, normals, friction)
     elif force_model != "free":
         raise ValueError(f"force_model must be free or cone, got {force_model!r}")
-    if contact_range > 0:
-        if gaps is None:
-            raise ValueError("contact_range > 0 needs the links' gaps (feature_gaps)")
-        fade = torch.exp(-contact_gaps(template, state, gaps) / contact_range)
-        force = force * fade.unsqueeze(-1)
     return qdot, Contacts(obj, partner, force, torsion)
 
 
@@ -613,18 +572,13 @@ class ContactGNPolicy(BasePolicy):
                  velocity_scale: float, stiffness: float, loss_curve=None,
                  contact_model: str = "proposed", table_pairs: int = 1,
                  table_corners: bool = False, table_torsion: bool = False,
-                 force_model: str = "free", friction: float = 0.8, contact_range: float = 0.0,
-                 **info) -> None:
+                 force_model: str = "free", friction: float = 0.8, **info) -> None:
         super().__init__(**info)
         if force_model not in ("free", "cone"):
             raise CheckpointError(f"force_model must be free or cone, got {force_model!r}")
-        if not (math.isfinite(friction) and friction > 0):
+        if not (isinstance(friction, int | float) and math.isfinite(friction) and friction > 0):
             raise CheckpointError(f"friction must be a finite number > 0, got {friction!r}")
-        if not (math.isfinite(contact_range) and contact_range >= 0):
-            raise CheckpointError(f"contact_range must be a finite number >= 0, got "
-                                  f"{contact_range!r}")
         self.force_model, self.friction = force_model, float(friction)
-        self.contact_range = float(contact_range)
         if contact_model not in ("proposed", "penalty"):
             raise CheckpointError(f"contact_model must be proposed or penalty, got "
                                   f"{contact_model!r}")
@@ -696,9 +650,7 @@ class ContactGNPolicy(BasePolicy):
             else:
                 qdot, contacts = decode(
                     t, out, state, self.output_scale, self.velocity_scale, anchors,
-                    force_model=self.force_model, friction=self.friction,
-                    contact_range=self.contact_range,
-                    gaps=feature_gaps(t, x) if self.contact_range > 0 else None)
+                    force_model=self.force_model, friction=self.friction)
         self._command = qdot
         self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low, t.act_high)
         if contacts is not None:
@@ -750,8 +702,7 @@ class ContactGNPolicy(BasePolicy):
                 "stiffness": self.stiffness, "loss_curve": self.loss_curve,
                 "contact_model": self.contact_model, "table_pairs": self.table_pairs,
                 "table_corners": self.table_corners, "table_torsion": self.table_torsion,
-                "force_model": self.force_model, "friction": self.friction,
-                "contact_range": self.contact_range}
+                "force_model": self.force_model, "friction": self.friction}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -768,16 +719,15 @@ class ContactGNPolicy(BasePolicy):
         try:
             table_pairs = int(extra.get("table_pairs", 1))
             friction = float(extra.get("friction", 0.8))
-            contact_range = float(extra.get("contact_range", 0.0))
         except (TypeError, ValueError):
             raise CheckpointError("contact_gn manifest: table_pairs must be an integer, "
-                                  "friction and contact_range numbers") from None
+                                  "friction a number") from None
         return cls(weights=weights, loss_curve=extra.get("loss_curve"),
                    contact_model=str(extra.get("contact_model", "proposed")),
                    table_pairs=table_pairs, table_corners=bool(extra.get("table_corners", False)),
                    table_torsion=bool(extra.get("table_torsion", False)),
                    force_model=str(extra.get("force_model", "free")), friction=friction,
-                   contact_range=contact_range, **kw,
+                   **kw,
                    **cls._common(manifest))
 
 
@@ -988,7 +938,8 @@ class ContactGNTrainer(Trainer):
                     state, poses = nxt, poses_next
                     continue
                 qdot, contacts = decode(t, out, state, cfg.output_scale,
-                                        cfg.velocity_scale, anchors, **self._force_kw(x))
+                                        cfg.velocity_scale, anchors, force_model=cfg.force_model,
+                                        friction=self.weights.friction)
                 world = state.pos.unsqueeze(1) + torch.einsum(
                     "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
                 nxt = t.step(state, qdot, world, contacts.forces, torque=contacts.torque())
@@ -1007,13 +958,6 @@ class ContactGNTrainer(Trainer):
             return stack(terms) / math.sqrt(n_rollouts * cfg.horizon)
 
         return residual
-
-    def _force_kw(self, x) -> dict:
-        """:func:`decode`'s force options for the input ``x``."""
-        cfg = self.config
-        return {"force_model": cfg.force_model, "friction": self.weights.friction,
-                "contact_range": cfg.contact_range,
-                "gaps": feature_gaps(self.template, x) if cfg.contact_range > 0 else None}
 
     def _done(self) -> bool:
         return self._diverged is not None
@@ -1157,6 +1101,6 @@ class ContactGNTrainer(Trainer):
                                contact_model=cfg.contact_model, table_pairs=cfg.table_pairs,
                                table_corners=cfg.table_corners, table_torsion=cfg.table_torsion,
                                force_model=cfg.force_model, friction=self.weights.friction,
-                               contact_range=cfg.contact_range, output_scale=cfg.output_scale,
+                               output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
