@@ -81,7 +81,7 @@ def test_free_forces_may_pull_and_cone_forces_may_not(scene):
     with torch.no_grad():
         net[-1].bias.add_(torch.linspace(-3.0, 3.0, net[-1].bias.numel(), dtype=F64))
     x, anchors = encode(t, state, state.pos, state.quat)
-    out = net(x)
+    out = net(x).detach()
     cone = {}
     for model in ("free", "cone"):
         qdot, c = decode(t, out, state, 0.1, 2.0, anchors, force_model=model)

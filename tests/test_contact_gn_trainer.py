@@ -262,6 +262,21 @@ def test_rollouts_start_along_the_expert_demonstrations(tmp_path, monkeypatch):
                 {"demo_fraction": 0.5, "continue_fraction": 0.5}):
         with pytest.raises(ValueError, match="demo_fraction"):
             trainers.make("contact_gn", **bad)
+    # demo_min_step keeps the states from that step on, and refuses to keep none
+    late = trainers.make("contact_gn", solver="adam", pool=4, batch=4, horizon=2, hidden=(8,),
+                         test_rollouts=2, demo_fraction=0.5, demo_min_step=90)
+    late.fit(env, trainers.Budget(seconds=1), seed=0, progress=False)
+    ages = late._demo_pool["age"]
+    assert ages.min() == 90 and len(ages) == sum(len(d) + 1 - 90 for d in train)
+    np.testing.assert_array_equal(late._demo_pool["qpos"], pool["qpos"][pool["age"] >= 90])
+    with pytest.raises(ValueError, match="demo_min_step=500 leaves no state"):
+        trainers.make("contact_gn", pool=4, batch=4, hidden=(8,), test_rollouts=2,
+                      demo_fraction=0.5, demo_min_step=500).fit(
+            env, trainers.Budget(seconds=1), seed=0, progress=False)
+    with pytest.raises(ValueError, match="demo_min_step must be >= 0"):
+        trainers.make("contact_gn", demo_min_step=-1)
+    with pytest.raises(TypeError, match="demo_min_step' must be int"):
+        trainers.make("contact_gn", demo_min_step=1.5)
 
 
 def test_a_policy_binds_to_an_env_mid_episode(trained):

@@ -133,6 +133,10 @@ class ContactGNConfig:
     the object, the goal nearly reached); these do. Off by default; the held-out loss stays on
     reset states. The replay is checked against the recorded object poses, and the dataset
     must have been made with the same env kwargs."""
+    demo_min_step: int = 0
+    """With ``demo_fraction``: draw the demonstration states from this step of each episode on
+    (e.g. 70 of CubeGrasp's 100: only the lifted cube), to train holding or finishing a
+    manipulation apart from reaching it."""
     demo_dataset: str = "expert"
     """Name of the demonstration dataset ``demo_fraction`` draws from (``dexenvs/<Env>/<name>``)."""
     task_scale: float = 1.0
@@ -166,8 +170,10 @@ class ContactGNConfig:
     ``cone`` (inside the cone by construction: a normal force ``f_n >= 0`` along the inward
     normal at the proposed object point and a tangential part of length below ``mu f_n``,
     :func:`cone_forces`; a pair can then neither pull nor carry a load by friction alone, the
-    failure measured on CubeGrasp, where the free forces held the cube up with nearly vertical
-    finger forces)."""
+    loophole measured on CubeGrasp, where the free forces held the cube up with nearly vertical
+    finger forces). Measured there, it does not help: trained on the lifted cube alone the
+    fingers' forces stay near zero and the table pair props the cube from a distance (README,
+    contact_gn section)."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
     e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
@@ -221,6 +227,8 @@ class ContactGNConfig:
                              f"{self.continue_fraction!r}")
         if not 0 <= self.demo_fraction < 1:
             raise ValueError(f"demo_fraction must be in [0, 1), got {self.demo_fraction!r}")
+        if self.demo_min_step < 0:
+            raise ValueError(f"demo_min_step must be >= 0, got {self.demo_min_step!r}")
         if self.demo_fraction + self.continue_fraction >= 1:
             raise ValueError(f"demo_fraction + continue_fraction must be < 1 (some rollouts start "
                              f"at reset), got {self.demo_fraction} + {self.continue_fraction}")
@@ -859,8 +867,13 @@ class ContactGNTrainer(Trainer):
             for k, _ in demo_io.replay(env, d):
                 if goal is None:  # the episode's goal, drawn at its reset
                     goal = goal_of(base.task, base, self.template)
-                self._snapshot(base, rec, goal)
-                ages.append(k)
+                if k >= cfg.demo_min_step:
+                    self._snapshot(base, rec, goal)
+                    ages.append(k)
+        if not ages:
+            raise ValueError(f"demo_min_step={cfg.demo_min_step} leaves no state: the training "
+                             f"episodes of {cfg.demo_dataset!r} have at most "
+                             f"{max(len(d) for d in demos)} steps")
         return {**self._pool_arrays(rec), "age": np.array(ages, dtype=int)}
 
     def _initial(self, pool: dict, idx):
