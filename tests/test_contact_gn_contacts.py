@@ -21,17 +21,6 @@ ENV = "dexenvs/CubeTwoFinger-v1"
 F64 = torch.float64
 
 
-@pytest.fixture(scope="module")
-def scene():
-    env = gym.make(ENV)
-    env.reset(seed=3)
-    u = env.unwrapped
-    t = template_for(u, LINKS["CubeTwoFinger"], "float64")
-    state = t.initial_state(u.data.qpos[None], u.data.qvel[None])
-    yield env, t, state
-    env.close()
-
-
 def test_anchors_lie_on_the_link_and_on_the_box(scene):
     _, t, state = scene
     pos, mat = t.link_poses(state.q)

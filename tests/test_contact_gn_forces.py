@@ -16,7 +16,6 @@ from trainers.contact_gn.template import quat_to_mat, rotate  # noqa: E402
 from trainers.contact_gn.trainer import (  # noqa: E402
     CONE_EPS,
     CONE_START,
-    LINKS,
     cone_forces,
     decode,
     encode,
@@ -24,22 +23,10 @@ from trainers.contact_gn.trainer import (  # noqa: E402
     n_features,
     n_outputs,
     resting_bias,
-    template_for,
 )
 
 ENV = "dexenvs/CubeGrasp-v2"
 F64 = torch.float64
-
-
-@pytest.fixture(scope="module")
-def scene():
-    env = gym.make(ENV)
-    env.reset(seed=3)
-    u = env.unwrapped
-    t = template_for(u, LINKS["CubeGrasp"], "float64")
-    state = t.initial_state(u.data.qpos[None], u.data.qvel[None])
-    yield env, t, state
-    env.close()
 
 
 def _net(t, force_model):
