@@ -1,5 +1,6 @@
-"""``contact_gn``'s force parametrisation ``force_model="cone"``: proposed forces inside the
-friction cone by construction."""
+"""``contact_gn``'s force parametrisations ``force_model="cone"`` (proposed forces inside the
+friction cone by construction) and ``"push"`` (pushes only, friction kept in the cone by the
+residual)."""
 
 from __future__ import annotations
 
@@ -60,6 +61,46 @@ def test_cone_forces_push_inside_the_cone_for_any_output():
         assert torch.allclose(push, (abs(size) - CONE_EPS) * n, atol=1e-4)
 
 
+def test_push_forces_never_pull_and_their_friction_is_linear():
+    """``saturate=False``: the normal part is the same push as the cone's, the tangential part
+    is the two tangential outputs themselves, however large (no bound at ``mu f_n``)."""
+    g = torch.Generator().manual_seed(1)
+    raw = 10.0 * torch.randn(64, 5, 3, generator=g, dtype=F64)
+    normals = torch.randn(64, 5, 3, generator=g, dtype=F64)
+    normals = normals / normals.norm(dim=-1, keepdim=True)
+    f = cone_forces(raw, normals, 0.8, saturate=False)
+    fn = (f * normals).sum(-1)
+    ft = f - fn.unsqueeze(-1) * normals
+    torch.testing.assert_close(fn, (cone_forces(raw, normals, 0.8) * normals).sum(-1))
+    assert float(fn.min()) >= 0.0
+    torch.testing.assert_close(ft.norm(dim=-1), raw[..., :2].norm(dim=-1))
+    assert bool((ft.norm(dim=-1) > 0.8 * fn).any())  # it can leave the cone: the residual's job
+
+
+def test_push_friction_outside_the_cone_is_penalised(scene):
+    """With ``push`` forces the ``cone`` residual is zero for a pure push and positive once a
+    pair's friction exceeds ``mu`` times its push (where ``cone`` forces would saturate)."""
+    env, t, state = scene
+    net = _net(t, "push")
+    with torch.no_grad():
+        net[-1].weight.zero_()
+    x, anchors = encode(t, state, state.pos, state.quat)
+    n = t.n_joints
+
+    def cone_term(tangential):
+        out = net(x).detach().clone()
+        out[:, n + 6:n + 8] = tangential  # the first link pair's two tangential numbers
+        qdot, c = decode(t, out, state, 0.1, 2.0, anchors, force_model="push")
+        pts = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1),
+                                              c.obj_points)
+        nxt = t.step(state, qdot, pts, c.forces)
+        return float(step_residuals(t, state, nxt, qdot, c, state.pos, state.quat,
+                                    Weights())["cone"].abs().max())
+
+    assert cone_term(0.0) == 0.0
+    assert cone_term(5.0) > 0.1
+
+
 def test_free_forces_may_pull_and_cone_forces_may_not(scene):
     """The same network output, decoded both ways: the free forces leave the cone (the
     ``cone`` residual is positive), the cone forces never do (it is zero)."""
@@ -79,7 +120,7 @@ def test_free_forces_may_pull_and_cone_forces_may_not(scene):
                                            Weights())["cone"].abs().max())
     assert cone["free"] > 0.1
     assert cone["cone"] == 0.0
-    with pytest.raises(ValueError, match="free or cone"):
+    with pytest.raises(ValueError, match="one of free, cone, push"):
         decode(t, out, state, 0.1, 2.0, anchors, force_model="box")
 
 
@@ -129,7 +170,7 @@ def test_a_cone_policy_trains_saves_and_acts(tmp_path):
         assert fn > 0 and np.linalg.norm(forces[-1] - fn * normals) <= 0.5 * fn
     finally:
         env.close()
-    with pytest.raises(ValueError, match="force_model must be free or cone"):
+    with pytest.raises(ValueError, match="force_model must be one of free, cone, push"):
         trainers.make("contact_gn", force_model="soft")
     with pytest.raises(ValueError, match="proposes none"):
         trainers.make("contact_gn", contact_model="penalty", force_model="cone")

@@ -299,3 +299,38 @@ def test_a_policy_binds_to_an_env_mid_episode(trained):
         assert env.action_space.contains(policy.act(None))
     finally:
         env.close()
+
+
+def test_a_budget_in_updates_makes_runs_repeatable(caplog):
+    kw = dict(solver="adam", pool=8, batch=4, horizon=3, hidden=(8,), test_rollouts=2,
+              consistency_start=0.01, consistency_ramp=0.5, updates=6, test_every_updates=2)
+
+    def run(seed, seconds=60.0):
+        trainer = trainers.make("contact_gn", **kw)
+        policy = trainer.fit(ENV, trainers.Budget(seconds=seconds), seed=seed, progress=False)
+        return trainer, policy
+
+    a, pa = run(0)
+    b, pb = run(0)
+    _, pc = run(1)
+    assert [p["updates"] for p in a._curve] == list(range(1, 7))  # exactly the steps asked
+    for key, w in pa.weights.items():
+        np.testing.assert_array_equal(w, pb.weights[key])  # bit for bit, whatever the clock
+    assert any(not np.array_equal(w, pc.weights[key]) for key, w in pa.weights.items())
+    # the consistency ramp follows the step count: 0.01 ** (1 - k / 3), then 1
+    want = [0.01 ** (1 - k / 3) for k in range(3)] + [1.0] * 3
+    assert [p["consistency"] for p in a._curve] == pytest.approx(want, rel=1e-12)
+    assert [p["consistency"] for p in b._curve] == [p["consistency"] for p in a._curve]
+    # held-out points at step 1 and every second step, the same in both runs
+    tested = [p["updates"] for p in a._curve if "test_loss" in p]
+    assert tested == [1, 2, 4, 6]
+    assert ([p["test_loss"] for p in a._curve if "test_loss" in p]
+            == [p["test_loss"] for p in b._curve if "test_loss" in p])
+    # a time budget that runs out first stops the run short, and says so
+    with caplog.at_level("WARNING", logger="trainers"):
+        short = trainers.make("contact_gn", **{**kw, "updates": 10**6})
+        short.fit(ENV, trainers.Budget(seconds=1), seed=0, progress=False)
+    assert short._updates < 10**6
+    assert "updates asked for" in caplog.text
+    with pytest.raises(ValueError, match="updates must be >= 0"):
+        trainers.make("contact_gn", updates=-1)

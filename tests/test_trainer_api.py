@@ -629,7 +629,7 @@ def test_progress_log_lines_when_not_a_tty(clock, caplog):
     lines = [r.getMessage() for r in caplog.records if r.name == "trainers"]
     progress = [m for m in lines if "steps/s" in m]
     assert len(progress) == 4  # after 1, 4, 7 and 10 s
-    assert progress[0] == "count-test: 1/10 steps, 1.0 s, 1 steps/s, loss 1"
+    assert progress[0] == "count-test: 1/10 steps, 1.0 s, 1 updates, 1 steps/s, loss 1"
     assert lines[-1] == "count-test: done, 10 env steps in 10.0 s"
 
 

@@ -789,7 +789,7 @@ class _Progress:
         steps, secs = info["env_steps"], info["wall_seconds"]
         parts = [f"{steps}" + (f"/{self.budget.steps}" if self.budget.steps else "") + " steps",
                  f"{secs:.1f}" + (f"/{self.budget.seconds:g}" if self.budget.seconds else "")
-                 + " s"]
+                 + " s", f"{info['updates']} updates"]
         if secs > 0 and steps:
             parts.append(f"{steps / secs:.0f} steps/s")
         parts += [f"{k} {v:.4g}" for k, v in info["metrics"].items()

@@ -25,9 +25,11 @@ A batch of randomised rollouts from the env's own reset distribution (training s
 (:mod:`trainers.contact_gn.residuals`) are stacked into one vector and minimised with
 matrix-free Levenberg-Marquardt (``solver="gn"``), Adam or gradient descent. The consistency
 weight ramps from ``consistency_start`` to 1 over the first ``consistency_ramp`` of the budget
-(continuation). Every ``test_every`` seconds the loss of held-out rollouts at full consistency
-is logged (the curve ``leaderboards/bench_contact_gn.py`` compares solvers on). No MuJoCo call
-is made in the loop.
+(continuation): of the wall-clock budget by default, of a fixed number of steps with
+``updates=N``, which makes a run repeatable. Every ``test_every`` seconds (or
+``test_every_updates`` steps) the loss of held-out rollouts at full consistency is logged (the
+curve ``leaderboards/bench_contact_gn.py`` compares solvers on). No MuJoCo call is made in the
+loop.
 
 The object is the task's free cube, or WheelTurn's wheel on its hinge: the template then turns
 it about the hinge axis only, its pose comes from the simulator (its stand is a mocap body), the
@@ -57,7 +59,7 @@ from typing import ClassVar
 import numpy as np
 
 from dexenvs.harness.safety import ARM_ACCELERATION_LIMIT, HAND_ACCELERATION_LIMIT
-from trainers.api import BasePolicy, CheckpointError, Trainer, register
+from trainers.api import BasePolicy, CheckpointError, Trainer, logger, register
 
 COMMAND_MARGIN = 0.7
 """Fraction of the harness's joint speed and acceleration limits the commands may use."""
@@ -105,7 +107,8 @@ class ContactGNConfig:
     consistency_start: float = 0.01
     """Initial weight of the physical-consistency terms (continuation)."""
     consistency_ramp: float = 0.5
-    """Fraction of the time budget over which the consistency weight ramps to 1."""
+    """Fraction of the budget (of ``updates`` when set, else of the time budget) over which the
+    consistency weight ramps to 1."""
     pool: int = 256
     """Reset states drawn from the env (training seeds) to sample rollouts from."""
     dtype: str = "float64"
@@ -173,7 +176,10 @@ class ContactGNConfig:
     loophole measured on CubeGrasp, where the free forces held the cube up with nearly vertical
     finger forces). Measured there, it does not help: trained on the lifted cube alone the
     fingers' forces stay near zero and the table pair props the cube from a distance (README,
-    contact_gn section)."""
+    contact_gn section). ``push``: the normal force as in ``cone`` (a pair cannot pull), the
+    tangential part free in the tangent plane, with the ``cone`` residual keeping it inside the
+    cone (a pair can carry a load by friction before its push has grown to hold it, which the
+    saturating map of ``cone`` cannot)."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
     e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
@@ -181,6 +187,16 @@ class ContactGNConfig:
     """Held-out rollouts (their own reset states) whose loss at full consistency is logged."""
     test_every: float = 10.0
     """Seconds between held-out loss evaluations (also one at the end)."""
+    updates: int = 0
+    """If > 0, train exactly this many optimisation steps, and ramp the consistency weight
+    over ``consistency_ramp`` of them instead of the wall-clock budget, so that a run is
+    repeatable (the same seed and config give the same parameters on any machine and under any
+    load; with the default 0 both follow the clock, and runs of one command differ). The time
+    budget still caps the run: if it runs out first, training stops short and the curve's last
+    point says how many steps were taken."""
+    test_every_updates: int = 0
+    """If > 0, evaluate the held-out loss every this many steps instead of every
+    ``test_every`` seconds (also once at the end), so the curve's points are repeatable too."""
 
     def __post_init__(self) -> None:
         if self.solver not in ("gn", "adam", "gd"):
@@ -202,8 +218,9 @@ class ContactGNConfig:
                                  f"{', '.join(sorted(known))}")
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"weight {name!r} must be a finite number >= 0, got {value!r}")
-        if self.force_model not in ("free", "cone"):
-            raise ValueError(f"force_model must be free or cone, got {self.force_model!r}")
+        if self.force_model not in FORCE_MODELS:
+            raise ValueError(f"force_model must be one of {', '.join(FORCE_MODELS)}, got "
+                             f"{self.force_model!r}")
         if self.contact_model == "penalty" and self.force_model != "free":
             raise ValueError("force_model shapes proposed forces; contact_model='penalty' "
                              "proposes none")
@@ -213,6 +230,12 @@ class ContactGNConfig:
                      "table_pairs"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)!r}")
+        for name in ("updates", "test_every_updates"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 (0: follow the clock), got "
+                                 f"{getattr(self, name)!r}")
+        if self.test_every <= 0:
+            raise ValueError(f"test_every must be > 0 seconds, got {self.test_every!r}")
         if self.table_corners and self.table_pairs != 4:
             raise ValueError(f"table_corners needs table_pairs=4 (one per corner of the "
                              f"bottom face), got table_pairs={self.table_pairs}")
@@ -437,32 +460,39 @@ def force_unit(template) -> float:
     return 10.0 * template.mass * float(template.gravity.norm())
 
 
+FORCE_MODELS = ("free", "cone", "push")
+"""The parametrisations of a pair's proposed force (``ContactGNConfig.force_model``)."""
+
 CONE_EPS = 1e-2
-"""``force_model="cone"``: the normal force is the smooth absolute value ``sqrt(raw^2 + eps^2)
-- eps`` of its output (in the scaled force unit): zero at zero, so an untrained pair starts
-without force, and of slope near 1 once ``|raw| >> eps``, so a pair whose force the optimiser
-drove to zero can come back (a softplus flattens out there). Its slope vanishes within
+"""``force_model="cone"`` or ``"push"``: the normal force is the smooth absolute value ``sqrt(raw^2
++ eps^2) - eps`` of its output (in the scaled force unit): zero at zero, so an untrained pair
+starts without force, and of slope near 1 once ``|raw| >> eps``, so a pair whose force the
+optimiser drove to zero can come back (a softplus flattens out there). Its slope vanishes within
 ``eps`` of zero, so the pairs start away from it (:data:`CONE_START`)."""
 
 
 CONE_START = 0.1
-"""``force_model="cone"``: the normal output every pair but the support starts at (a push of
-about 0.09 object weights): at zero its smooth absolute value is flat, and a pair started there
-never pushed (CubeGrasp trained on the expert's lifted states: the fingers stayed at zero force
-and the cube fell)."""
+"""``force_model="cone"`` or ``"push"``: the normal output every pair but the support starts at (a
+push of about 0.09 object weights): at zero its smooth absolute value is flat, and a pair started
+there never pushed (CubeGrasp trained on the expert's lifted states: the fingers stayed at zero
+force and the cube fell)."""
 
 
 def _smooth_abs_inverse(y: float) -> float:
     return float(np.sqrt((y + CONE_EPS) ** 2 - CONE_EPS ** 2))
 
 
-def cone_forces(raw, normals, friction: float):
+def cone_forces(raw, normals, friction: float, saturate: bool = True):
     """Forces inside the friction cone from the network's three numbers per pair: ``raw``
     (B, K, 3) = (two tangential, one normal), ``normals`` (B, K, 3) unit inward normals
     (pushing into the object). Returns (B, K, 3) ``f_n n + t`` with ``f_n = sqrt(raw_2^2 +
     CONE_EPS^2) - CONE_EPS >= 0`` and ``t`` in the tangent plane, ``|t| = mu f_n |u| / sqrt(1 +
     |u|^2) < mu f_n`` for ``u`` = the two tangential numbers: every output is a push inside the
-    cone, and the map is smooth, so the optimiser moves through the cone's interior."""
+    cone, and the map is smooth, so the optimiser moves through the cone's interior.
+
+    ``saturate=False`` (``force_model="push"``): ``t = u`` instead, linear and unbounded (so a
+    pair can carry a load by friction before its normal force has grown to hold it; the
+    ``cone`` residual then keeps ``|t| <= mu f_n``), the push ``f_n >= 0`` still hard."""
     import torch
 
     fn = raw[..., 2].pow(2).add(CONE_EPS ** 2).sqrt() - CONE_EPS
@@ -474,6 +504,8 @@ def cone_forces(raw, normals, friction: float):
     e1 = e1 / e1.norm(dim=-1, keepdim=True)
     e2 = torch.linalg.cross(normals, e1)
     u = raw[..., :2]
+    if not saturate:
+        return fn.unsqueeze(-1) * normals + u[..., :1] * e1 + u[..., 1:] * e2
     shrink = friction / (1.0 + u.pow(2).sum(-1, keepdim=True)).sqrt()
     t = shrink * (u[..., :1] * e1 + u[..., 1:] * e2)
     return fn.unsqueeze(-1) * (normals + t)
@@ -485,12 +517,12 @@ def resting_bias(net, template, output_scale: float, force_model: str = "free") 
     at the bottom face's centre (several: evenly spread on a ring of half the face's
     half-width, sharing the weight), so the first rollouts do not drop the object (a fall of
     metres over a rollout dwarfs every other residual and the optimiser spends its first steps
-    undoing it). The other pairs start at zero force; with ``force_model="cone"`` at a normal
-    output of ``CONE_START`` instead (:data:`CONE_EPS` says why)."""
+    undoing it). The other pairs start at zero force; with ``force_model="cone"`` (or
+    ``"push"``) at a normal output of ``CONE_START`` instead (:data:`CONE_EPS` says why)."""
     import torch
 
     n, k = template.n_joints, len(template.link_names)
-    if force_model == "cone":
+    if force_model in ("cone", "push"):
         with torch.no_grad():
             for i in range(template.n_pairs):
                 net[-1].bias[n + 9 * i + 8] = CONE_START
@@ -515,7 +547,7 @@ def resting_bias(net, template, output_scale: float, force_model: str = "free") 
                     bias[base + 1] = 0.5 * half[1] * np.sin(a) / output_scale
                 bias[base + 2] = -float(half[2]) / output_scale
             share_raw = share / (output_scale * force_unit(template))
-            if force_model == "cone":  # the normal force's number, pushing up (cone_forces)
+            if force_model in ("cone", "push"):  # the normal's number, pushing up (cone_forces)
                 share_raw = _smooth_abs_inverse(share_raw)
             bias[base + 8] = share_raw
 
@@ -558,7 +590,7 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
         xy = p_world[..., :2] + partner[:, n_links:, :2]
         z = torch.full_like(xy[..., :1], template.table_z) + partner[:, n_links:, 2:3]
         partner = torch.cat([partner[:, :n_links], torch.cat([xy, z], -1)], 1)
-    if force_model == "cone":
+    if force_model in ("cone", "push"):
         rot = quat_to_mat(state.quat)
         normals = -rotate(rot.unsqueeze(1), template.object_shape.normal(obj[:, :n_links]))
         if template.table_z is not None:
@@ -566,9 +598,11 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
             up[..., 2] = 1.0
             normals = torch.cat([normals, up], 1)
         raw = out[:, n:n + 9 * k].reshape(-1, k, 9)[..., 6:9]
-        force = (output_scale * force_unit(template)) * cone_forces(raw, normals, friction)
-    elif force_model != "free":
-        raise ValueError(f"force_model must be free or cone, got {force_model!r}")
+        force = (output_scale * force_unit(template)) * cone_forces(
+            raw, normals, friction, saturate=force_model == "cone")
+    elif force_model not in FORCE_MODELS:
+        raise ValueError(f"force_model must be one of {', '.join(FORCE_MODELS)}, got "
+                         f"{force_model!r}")
     return qdot, Contacts(obj, partner, force, torsion)
 
 
@@ -582,8 +616,9 @@ class ContactGNPolicy(BasePolicy):
                  table_corners: bool = False, table_torsion: bool = False,
                  force_model: str = "free", friction: float = 0.8, **info) -> None:
         super().__init__(**info)
-        if force_model not in ("free", "cone"):
-            raise CheckpointError(f"force_model must be free or cone, got {force_model!r}")
+        if force_model not in FORCE_MODELS:
+            raise CheckpointError(f"force_model must be one of {', '.join(FORCE_MODELS)}, got "
+                                  f"{force_model!r}")
         if not (isinstance(friction, int | float) and math.isfinite(friction) and friction > 0):
             raise CheckpointError(f"friction must be a finite number > 0, got {friction!r}")
         self.force_model, self.friction = force_model, float(friction)
@@ -755,7 +790,13 @@ class ContactGNTrainer(Trainer):
             raise ValueError("contact_gn trains on its template model and takes no env steps: "
                              "give it a time budget (Budget(seconds=...), --budget-seconds)")
         self._budget_seconds = float(budget.seconds)
-        return super().fit(env_id, budget, seed, callback, out, resume, **kw)
+        policy = super().fit(env_id, budget, seed, callback, out, resume, **kw)
+        want = self.config.updates
+        if want and self._updates < want and self._diverged is None:
+            logger.warning("contact_gn: the %.0f s budget ran out after %d of the %d updates "
+                           "asked for; the run is not the repeatable one (give more seconds)",
+                           budget.seconds, self._updates, want)
+        return policy
 
     def _setup(self, env_id: str, seed: int) -> None:
         import torch
@@ -900,8 +941,14 @@ class ContactGNTrainer(Trainer):
         return loss if math.isfinite(loss) else None
 
     def consistency(self) -> float:
+        """The consistency weight of the next step: a geometric ramp from
+        ``consistency_start`` to 1 over ``consistency_ramp`` of the budget (of ``updates``
+        when set, else of the wall-clock seconds)."""
         cfg = self.config
-        frac = (time.perf_counter() - self._t0) / self._budget_seconds
+        if cfg.updates:
+            frac = self._updates / cfg.updates
+        else:
+            frac = (time.perf_counter() - self._t0) / self._budget_seconds
         if cfg.consistency_ramp <= 0 or frac >= cfg.consistency_ramp:
             return 1.0
         # geometric ramp from consistency_start to 1
@@ -973,7 +1020,8 @@ class ContactGNTrainer(Trainer):
         return residual
 
     def _done(self) -> bool:
-        return self._diverged is not None
+        return self._diverged is not None or (
+            self.config.updates > 0 and self._updates >= self.config.updates)
 
     def _batch_start(self):
         """``((State, goal_pos, goal_quat), ages)`` of one batch: reset states from the pool
@@ -1086,7 +1134,11 @@ class ContactGNTrainer(Trainer):
         self._remember(end.get("state"), start, ages + cfg.horizon)
         self._updates += 1
         now = time.perf_counter() - self._t0
-        if now - self._last_test >= cfg.test_every:
+        if cfg.test_every_updates:
+            due = self._updates % cfg.test_every_updates == 0 or self._updates == 1
+        else:
+            due = now - self._last_test >= cfg.test_every
+        if due:
             terms: dict = {}
             extra["test_loss"] = self.test_loss(terms)
             if extra["test_loss"] is not None:
