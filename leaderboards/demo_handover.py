@@ -13,6 +13,11 @@ already succeeds (the object already at its goal and held), a policy that fails 
 a grasp it was given. So the study separates reaching the object from holding and moving it,
 which the harness's score from reset does not.
 
+Freezing already holds a grasp it is handed, so a policy that barely moves scores as well as
+freezing without holding anything itself. Beside each policy the script therefore prints its
+*drift*: the mean absolute difference between its actions and the frozen ones (normalised
+action units, averaged over the steps after the hand-over; the median over demonstrations).
+
 Replay is exact (the demos module's contract), and the hand-over state is checked against the
 recorded object pose. The env is made with the dataset's env kwargs; the policy must have been
 trained on the same env id.
@@ -24,10 +29,14 @@ import argparse
 import sys
 
 
-def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False) -> dict:
+def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
+             drift: dict | None = None) -> dict:
     """Success at end per fraction (``{f: [bool, ...]}``) of ``policy`` (or of freezing the
-    expert's last action when ``freeze``) taking over each demo at ``f`` of its length."""
+    expert's last action when ``freeze``) taking over each demo at ``f`` of its length.
+    ``drift`` (a dict) receives ``{f: [float, ...]}``: per demo, the mean over the steps after
+    the hand-over of ``mean |action - frozen action|``."""
     import gymnasium as gym
+    import numpy as np
 
     import dexenvs  # noqa: F401
     from dexenvs import demos as demo_io
@@ -54,18 +63,24 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False) -> 
                     if callable(bind):
                         bind(base)
                 info: dict = {}
+                moved = []
                 for _ in range(len(d) - k):
                     a = last if freeze else policy.act(obs)
+                    moved.append(float(np.abs(np.asarray(a, dtype=float) - last).mean()))
                     obs, _, terminated, truncated, info = env.step(a)
                     if terminated or truncated:
                         break
                 results.append(bool(info.get("is_success", False)))
+                if drift is not None:
+                    drift.setdefault(f, []).append(float(np.mean(moved)) if moved else 0.0)
     finally:
         env.close()
     return out
 
 
 def main(argv: list[str] | None = None) -> int:
+    import numpy as np
+
     from dexenvs import demos as demo_io
     from dexenvs.cli import resolve_env_id
     from dexenvs.harness.evaluate import bootstrap_ci
@@ -93,7 +108,8 @@ def main(argv: list[str] | None = None) -> int:
           "at end after handing over at each fraction of the episode [95 % CI]")
     frozen: dict = {}
     for path, pol in runs:
-        res = handover(env_id, pol, args.fractions, ds, freeze=pol is None)
+        moved: dict = {}
+        res = handover(env_id, pol, args.fractions, ds, freeze=pol is None, drift=moved)
         frozen = frozen or res
         cells = []
         for f, ok in res.items():
@@ -102,11 +118,12 @@ def main(argv: list[str] | None = None) -> int:
             if pol is not None:  # paired with freezing, demonstration by demonstration
                 gained = sum(a and not b for a, b in zip(ok, frozen[f], strict=True))
                 lost = sum(b and not a for a, b in zip(ok, frozen[f], strict=True))
-                cell += f" (+{gained}/-{lost})"
+                cell += f" (+{gained}/-{lost}, drift {np.median(moved[f]):.3f})"
             cells.append(cell)
         print(f"  {path}: " + "  ".join(cells))
     print("  (+gained/-lost: demonstrations the policy finishes and freezing does not, and the "
-          "other way round)")
+          "other way round; drift: median over demonstrations of the mean |action - frozen "
+          "action| after the hand-over, in normalised action units)")
     return 0
 
 

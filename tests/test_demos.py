@@ -209,8 +209,10 @@ def test_handing_a_demonstration_over_to_a_policy(report):
     from leaderboards.demo_handover import handover
 
     ds = demos.load(ENV, split="all")
-    frozen = handover(ENV, None, [0.9], ds, freeze=True)
+    still: dict = {}
+    frozen = handover(ENV, None, [0.9], ds, freeze=True, drift=still)
     assert frozen[0.9] == [True] * len(ds)
+    assert still == {0.9: [0.0] * len(ds)}  # freezing does not move
 
     class LetGo:
         def reset(self, seed=None):
@@ -220,7 +222,13 @@ def test_handing_a_demonstration_over_to_a_policy(report):
             return -np.ones(act_dim, dtype=np.float32)
 
     act_dim = ds[0].actions.shape[1]
-    assert handover(ENV, LetGo(), [0.9], ds) == {0.9: [False] * len(ds)}
+    moved: dict = {}
+    assert handover(ENV, LetGo(), [0.9], ds, drift=moved) == {0.9: [False] * len(ds)}
+    # every step's action is -1 everywhere: the drift is the mean distance of -1 from the
+    # frozen targets
+    for d, m in zip(ds, moved[0.9], strict=True):
+        k = int(round(0.9 * len(d)))
+        assert m == pytest.approx(float(np.abs(-1.0 - d.actions[k - 1]).mean()), rel=1e-6)
     with pytest.raises(ValueError, match="0 < f < 1"):
         handover(ENV, None, [1.0], ds, freeze=True)
 
