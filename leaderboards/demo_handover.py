@@ -18,6 +18,13 @@ freezing without holding anything itself. Beside each policy the script therefor
 *drift*: the mean absolute difference between its actions and the frozen ones (normalised
 action units, averaged over the steps after the hand-over; the median over demonstrations).
 
+``--imagine`` also compares, for a policy that can roll itself out in its own model (the
+contact-proposal policies' ``imagine``), where it expects the object to go with where MuJoCo
+takes it: from the same hand-over state, the object's height change to the episode's end in
+the policy's template and in MuJoCo, and the distance between the two end positions (medians
+over demonstrations). A policy whose template holds what MuJoCo drops, or the other way
+round, has learned something about its template and not about the task.
+
 Replay is exact (the demos module's contract), and the hand-over state is checked against the
 recorded object pose. The env is made with the dataset's env kwargs; the policy must have been
 trained on the same env id.
@@ -30,11 +37,14 @@ import sys
 
 
 def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
-             drift: dict | None = None) -> dict:
+             drift: dict | None = None, imagined: dict | None = None) -> dict:
     """Success at end per fraction (``{f: [bool, ...]}``) of ``policy`` (or of freezing the
     expert's last action when ``freeze``) taking over each demo at ``f`` of its length.
     ``drift`` (a dict) receives ``{f: [float, ...]}``: per demo, the mean over the steps after
-    the hand-over of ``mean |action - frozen action|``."""
+    the hand-over of ``mean |action - frozen action|``. ``imagined`` (a dict; the policy must
+    have ``imagine(steps)``) receives ``{f: [(template_end, mujoco_end, start), ...]}``: per
+    demo, the object's centre of mass at the episode's end as the policy's own model predicts
+    it and as MuJoCo has it, and where it was at the hand-over (world, metres)."""
     import gymnasium as gym
     import numpy as np
 
@@ -62,6 +72,10 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
                     policy.reset(seed=d.seed)
                     if callable(bind):
                         bind(base)
+                if imagined is not None:
+                    body = base.model.body(base.task.object_bodies[0]).id
+                    start = base.data.xipos[body].copy()
+                    expect = policy.imagine(len(d) - k)["pos"][-1]
                 info: dict = {}
                 moved = []
                 for _ in range(len(d) - k):
@@ -73,6 +87,9 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
                 results.append(bool(info.get("is_success", False)))
                 if drift is not None:
                     drift.setdefault(f, []).append(float(np.mean(moved)) if moved else 0.0)
+                if imagined is not None:
+                    imagined.setdefault(f, []).append(
+                        (expect, base.data.xipos[body].copy(), start))
     finally:
         env.close()
     return out
@@ -95,6 +112,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--dataset", default="expert", help="demonstration dataset name")
     p.add_argument("--split", default="heldout", choices=demo_io.SPLITS)
     p.add_argument("--episodes", type=int, default=None, help="first N demonstrations")
+    p.add_argument("--imagine", action="store_true",
+                   help="also compare each policy's own prediction of the object's motion "
+                        "(its imagine()) with MuJoCo's")
     args = p.parse_args(argv)
     env_id = resolve_env_id(args.env)
     ds = demo_io.load(env_id, episodes=args.episodes, split=args.split, name=args.dataset)
@@ -104,12 +124,17 @@ def main(argv: list[str] | None = None) -> int:
     for path, pol in runs:
         if pol is not None and pol.env_id != env_id:
             p.error(f"{path} was trained on {pol.env_id}, not {env_id}")
+        if args.imagine and pol is not None and not callable(getattr(pol, "imagine", None)):
+            p.error(f"--imagine: {path} is a {type(pol).__name__}, which has no model of its "
+                    "own to roll out (imagine())")
     print(f"{env_id}: {len(ds)} demonstrations ({args.dataset}, {args.split} split), success "
           "at end after handing over at each fraction of the episode [95 % CI]")
     frozen: dict = {}
     for path, pol in runs:
         moved: dict = {}
-        res = handover(env_id, pol, args.fractions, ds, freeze=pol is None, drift=moved)
+        seen: dict | None = {} if args.imagine and pol is not None else None
+        res = handover(env_id, pol, args.fractions, ds, freeze=pol is None, drift=moved,
+                       imagined=seen)
         frozen = frozen or res
         cells = []
         for f, ok in res.items():
@@ -121,6 +146,14 @@ def main(argv: list[str] | None = None) -> int:
                 cell += f" (+{gained}/-{lost}, drift {np.median(moved[f]):.3f})"
             cells.append(cell)
         print(f"  {path}: " + "  ".join(cells))
+        for f, rows in (seen or {}).items():
+            ends = np.array(rows)  # (demos, 3 = template end, mujoco end, start, 3)
+            dz_t = 100 * np.median(ends[:, 0, 2] - ends[:, 2, 2])
+            dz_m = 100 * np.median(ends[:, 1, 2] - ends[:, 2, 2])
+            gap = 100 * np.median(np.linalg.norm(ends[:, 0] - ends[:, 1], axis=-1))
+            print(f"    {f:.2f}: object height change to the end, median: template "
+                  f"{dz_t:+.1f} cm, MuJoCo {dz_m:+.1f} cm; template-MuJoCo end distance "
+                  f"{gap:.1f} cm")
     print("  (+gained/-lost: demonstrations the policy finishes and freezing does not, and the "
           "other way round; drift: median over demonstrations of the mean |action - frozen "
           "action| after the hand-over, in normalised action units)")

@@ -334,3 +334,49 @@ def test_a_budget_in_updates_makes_runs_repeatable(caplog):
     assert "updates asked for" in caplog.text
     with pytest.raises(ValueError, match="updates must be >= 0"):
         trainers.make("contact_gn", updates=-1)
+
+
+def test_imagine_rolls_the_policy_out_in_its_template(trained, tmp_path):
+    """``imagine`` starts where MuJoCo is (the object's centre of mass), predicts ``steps``
+    template steps with the policy's own forces, and leaves the policy's state alone: the
+    next ``act`` is the same as without it."""
+    import gymnasium as gym
+
+    _, policy = trained
+    with pytest.raises(RuntimeError, match="bind"):
+        trainers.load_policy(policy.save(tmp_path / "p")).imagine(3)
+    env = gym.make(ENV)
+    try:
+        env.reset(seed=4)
+        base = env.unwrapped
+        policy.bind(base)
+        policy.reset()
+        for _ in range(3):
+            env.step(policy.act(None))
+        # the cube's free joint (its body origin is its centre of mass); xipos would lag the
+        # last integration step
+        adr = base.model.jnt_qposadr[base.model.body_jntadr[base.model.body("cube").id]]
+        com = base.data.qpos[adr:adr + 3].copy()
+        seen = policy.imagine(5)
+        assert seen["pos"].shape == (6, 3) and seen["quat"].shape == (6, 4)
+        assert seen["forces"].shape == (5, len(policy.template.link_names) + 1, 3)
+        np.testing.assert_allclose(seen["pos"][0], com, atol=1e-9)
+        assert np.all(np.isfinite(seen["pos"])) and np.any(seen["pos"][-1] != seen["pos"][0])
+        np.testing.assert_allclose(np.linalg.norm(seen["quat"], axis=-1), 1.0, atol=1e-9)
+        again = policy.imagine(5)  # deterministic, and nothing it did stuck
+        np.testing.assert_array_equal(seen["pos"], again["pos"])
+        a = policy.act(None)
+        with pytest.raises(ValueError, match="steps must be an int >= 1"):
+            policy.imagine(0)
+    finally:
+        env.close()
+    env = gym.make(ENV)  # the same three steps, then act without imagining in between
+    try:
+        env.reset(seed=4)
+        policy.bind(env.unwrapped)
+        policy.reset()
+        for _ in range(3):
+            env.step(policy.act(None))
+        np.testing.assert_array_equal(policy.act(None), a)
+    finally:
+        env.close()

@@ -221,9 +221,19 @@ def test_handing_a_demonstration_over_to_a_policy(report):
         def act(self, obs):
             return -np.ones(act_dim, dtype=np.float32)
 
+        def imagine(self, steps):  # expects the cube to stay 1 m up, wherever it is
+            return {"pos": np.tile([0.0, 0.0, 1.0], (steps + 1, 1))}
+
     act_dim = ds[0].actions.shape[1]
     moved: dict = {}
-    assert handover(ENV, LetGo(), [0.9], ds, drift=moved) == {0.9: [False] * len(ds)}
+    seen: dict = {}
+    assert handover(ENV, LetGo(), [0.9], ds, drift=moved, imagined=seen) == {
+        0.9: [False] * len(ds)}
+    for d, (expect, end, start) in zip(ds, seen[0.9], strict=True):
+        np.testing.assert_array_equal(expect, [0.0, 0.0, 1.0])  # the policy's own prediction
+        k = int(round(0.9 * len(d)))
+        np.testing.assert_allclose(start, d.object_pose[k, 0, :3], atol=1e-5)  # the hand-over
+        assert end[2] < start[2] - 0.02  # let go, the cube falls
     # every step's action is -1 everywhere: the drift is the mean distance of -1 from the
     # frozen targets
     for d, m in zip(ds, moved[0.9], strict=True):

@@ -706,6 +706,50 @@ class ContactGNPolicy(BasePolicy):
         target = np.clip(self._targets + self._offset, t.act_low, t.act_high)
         return (2.0 * (target - t.act_low) / (t.act_high - t.act_low) - 1.0).astype(np.float32)
 
+    def imagine(self, steps: int) -> dict[str, np.ndarray]:
+        """What the policy expects: its network rolled forward ``steps`` steps in its template
+        model from the bound env's current state (the joint command it last gave carried
+        over), with no MuJoCo call and without changing the policy's own state. Returns
+        ``pos`` (steps + 1, 3) and ``quat`` (steps + 1, 4), the object's pose at each template
+        step, and ``forces`` (steps, K, 3), the proposed force of each pair. Comparing it with
+        what MuJoCo does from the same state measures the template's mismatch."""
+        import torch
+
+        from trainers.contact_gn.template import quat_to_mat
+
+        if self._env is None:
+            raise RuntimeError("ContactGNPolicy.imagine reads the simulator state: call "
+                               "policy.bind(env.unwrapped) first")
+        if self.contact_model != "proposed":
+            raise ValueError("imagine rolls out proposed contacts; a contact_model='penalty' "
+                             "policy proposes none")
+        if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
+            raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+        env, t = self._env, self.template
+        d = env.data
+        pose = object_pose(t, env)
+        state = t.initial_state(d.qpos[None], d.qvel[None],
+                                None if pose is None else (pose[0][None], pose[1][None]))
+        command = (torch.zeros(1, t.n_joints, dtype=t.dtype) if self._targets is None
+                   else self._command)
+        state = dataclasses.replace(state, qdot=command)
+        goal_pos, goal_quat = goal_of(env.task, env, t)
+        gp = None if goal_pos is None else torch.as_tensor(goal_pos[None])
+        gq = None if goal_quat is None else torch.as_tensor(goal_quat[None])
+        pos, quat, forces = [state.pos[0].numpy().copy()], [state.quat[0].numpy().copy()], []
+        with torch.no_grad():
+            for _ in range(int(steps)):
+                x, anchors = encode(t, state, gp, gq)
+                qdot, c = decode(t, self.net(x), state, self.output_scale, self.velocity_scale,
+                                 anchors, force_model=self.force_model, friction=self.friction)
+                world = state.pos.unsqueeze(1) + torch.einsum(
+                    "bij,bkj->bki", quat_to_mat(state.quat), c.obj_points)
+                state = t.step(state, qdot, world, c.forces, torque=c.torque())
+                pos.append(state.pos[0].numpy().copy())
+                quat.append(state.quat[0].numpy().copy())
+                forces.append(c.forces[0].numpy().copy())
+        return {"pos": np.array(pos), "quat": np.array(quat), "forces": np.array(forces)}
+
     def _force_offsets(self, state, contacts) -> np.ndarray:
         """Joint offsets pushing each link by ``f / stiffness`` (its reaction on the link is
         ``-f``, so the link moves along ``f`` into the object), through MuJoCo's Jacobian of
