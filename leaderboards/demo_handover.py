@@ -51,6 +51,9 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
     import dexenvs  # noqa: F401
     from dexenvs import demos as demo_io
 
+    if imagined is not None and (freeze or not callable(getattr(policy, "imagine", None))):
+        raise ValueError("imagined needs a policy with imagine(steps) (a contact-proposal "
+                         "policy), not freezing")
     out: dict[float, list[bool]] = {float(f): [] for f in fractions}
     kwargs = demos[0].env_kwargs if demos else {}
     env = gym.make(env_id, action_mode="joint_pos", **kwargs)

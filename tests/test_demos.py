@@ -241,6 +241,8 @@ def test_handing_a_demonstration_over_to_a_policy(report):
         assert m == pytest.approx(float(np.abs(-1.0 - d.actions[k - 1]).mean()), rel=1e-6)
     with pytest.raises(ValueError, match="0 < f < 1"):
         handover(ENV, None, [1.0], ds, freeze=True)
+    with pytest.raises(ValueError, match="imagine"):
+        handover(ENV, None, [0.9], ds, freeze=True, imagined={})
 
 
 def test_demo_handover_command(report, capsys):

@@ -665,6 +665,21 @@ class ContactGNPolicy(BasePolicy):
     def reset(self, seed: int | None = None) -> None:
         self._targets = None
 
+    def _observe(self, command):
+        """``(State, goal_pos, goal_quat)``: the template state of the bound env now (one
+        rollout), with ``command`` as the last joint velocity command."""
+        import torch
+
+        env, t = self._env, self.template
+        d = env.data
+        pose = object_pose(t, env)
+        state = t.initial_state(d.qpos[None], d.qvel[None],
+                                None if pose is None else (pose[0][None], pose[1][None]))
+        goal_pos, goal_quat = goal_of(env.task, env, t)
+        gp = None if goal_pos is None else torch.as_tensor(goal_pos[None])
+        gq = None if goal_quat is None else torch.as_tensor(goal_quat[None])
+        return dataclasses.replace(state, qdot=command), gp, gq
+
     def act(self, obs) -> np.ndarray:
         import torch
 
@@ -672,18 +687,11 @@ class ContactGNPolicy(BasePolicy):
             raise RuntimeError("ContactGNPolicy reads the simulator state: call "
                                "policy.bind(env.unwrapped) first (the harness does)")
         env, t = self._env, self.template
-        d = env.data
-        pose = object_pose(t, env)
-        state = t.initial_state(d.qpos[None], d.qvel[None],
-                                None if pose is None else (pose[0][None], pose[1][None]))
         if self._targets is None:  # a new episode: the robot starts at rest
-            self._targets = d.ctrl[env.active_actuators].copy()
+            self._targets = env.data.ctrl[env.active_actuators].copy()
             self._command = torch.zeros(1, t.n_joints, dtype=t.dtype)
             self._offset = np.zeros(t.n_joints)
-        state = dataclasses.replace(state, qdot=self._command)
-        goal_pos, goal_quat = goal_of(env.task, env, t)
-        gp = None if goal_pos is None else torch.as_tensor(goal_pos[None])
-        gq = None if goal_quat is None else torch.as_tensor(goal_quat[None])
+        state, gp, gq = self._observe(self._command)
         with torch.no_grad():
             x, anchors = encode(t, state, gp, gq)
             out = self.net(x)
@@ -725,17 +733,9 @@ class ContactGNPolicy(BasePolicy):
                              "policy proposes none")
         if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
             raise ValueError(f"steps must be an int >= 1, got {steps!r}")
-        env, t = self._env, self.template
-        d = env.data
-        pose = object_pose(t, env)
-        state = t.initial_state(d.qpos[None], d.qvel[None],
-                                None if pose is None else (pose[0][None], pose[1][None]))
-        command = (torch.zeros(1, t.n_joints, dtype=t.dtype) if self._targets is None
-                   else self._command)
-        state = dataclasses.replace(state, qdot=command)
-        goal_pos, goal_quat = goal_of(env.task, env, t)
-        gp = None if goal_pos is None else torch.as_tensor(goal_pos[None])
-        gq = None if goal_quat is None else torch.as_tensor(goal_quat[None])
+        t = self.template
+        state, gp, gq = self._observe(torch.zeros(1, t.n_joints, dtype=t.dtype)
+                                      if self._targets is None else self._command)
         pos, quat, forces = [state.pos[0].numpy().copy()], [state.quat[0].numpy().copy()], []
         with torch.no_grad():
             for _ in range(int(steps)):
