@@ -21,9 +21,11 @@ action units, averaged over the steps after the hand-over; the median over demon
 ``--imagine`` also compares, for a policy that can roll itself out in its own model (the
 contact-proposal policies' ``imagine``), where it expects the object to go with where MuJoCo
 takes it: from the same hand-over state, the object's height change to the episode's end in
-the policy's template and in MuJoCo, and the distance between the two end positions (medians
-over demonstrations). A policy whose template holds what MuJoCo drops, or the other way
-round, has learned something about its template and not about the task.
+the policy's template and in MuJoCo, the farthest it got from where it was handed over on the
+way, and the distance between the two end positions (medians over demonstrations; an end
+height near the start's can hide a cube thrown about on the way). A policy whose template
+holds what MuJoCo drops, or the other way round, has learned something about its template and
+not about the task.
 
 Replay is exact (the demos module's contract), and the hand-over state is checked against the
 recorded object pose. The env is made with the dataset's env kwargs; the policy must have been
@@ -42,9 +44,10 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
     expert's last action when ``freeze``) taking over each demo at ``f`` of its length.
     ``drift`` (a dict) receives ``{f: [float, ...]}``: per demo, the mean over the steps after
     the hand-over of ``mean |action - frozen action|``. ``imagined`` (a dict; the policy must
-    have ``imagine(steps)``) receives ``{f: [(template_end, mujoco_end, start), ...]}``: per
-    demo, the object's centre of mass at the episode's end as the policy's own model predicts
-    it and as MuJoCo has it, and where it was at the hand-over (world, metres)."""
+    have ``imagine(steps)``) receives ``{f: [(template_path, mujoco_path), ...]}``: per demo,
+    the object's centre of mass from the hand-over to the episode's end (arrays (n + 1, 3),
+    world, metres; row 0 the hand-over state) as the policy's own model predicts it and as
+    MuJoCo has it."""
     import gymnasium as gym
     import numpy as np
 
@@ -77,22 +80,23 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
                         bind(base)
                 if imagined is not None:
                     body = base.model.body(base.task.object_bodies[0]).id
-                    start = base.data.xipos[body].copy()
-                    expect = policy.imagine(len(d) - k)["pos"][-1]
+                    path = [base.data.xipos[body].copy()]
+                    expect = policy.imagine(len(d) - k)["pos"]
                 info: dict = {}
                 moved = []
                 for _ in range(len(d) - k):
                     a = last if freeze else policy.act(obs)
                     moved.append(float(np.abs(np.asarray(a, dtype=float) - last).mean()))
                     obs, _, terminated, truncated, info = env.step(a)
+                    if imagined is not None:
+                        path.append(base.data.xipos[body].copy())
                     if terminated or truncated:
                         break
                 results.append(bool(info.get("is_success", False)))
                 if drift is not None:
                     drift.setdefault(f, []).append(float(np.mean(moved)) if moved else 0.0)
                 if imagined is not None:
-                    imagined.setdefault(f, []).append(
-                        (expect, base.data.xipos[body].copy(), start))
+                    imagined.setdefault(f, []).append((expect, np.array(path)))
     finally:
         env.close()
     return out
@@ -150,13 +154,17 @@ def main(argv: list[str] | None = None) -> int:
             cells.append(cell)
         print(f"  {path}: " + "  ".join(cells))
         for f, rows in (seen or {}).items():
-            ends = np.array(rows)  # (demos, 3 = template end, mujoco end, start, 3)
-            dz_t = 100 * np.median(ends[:, 0, 2] - ends[:, 2, 2])
-            dz_m = 100 * np.median(ends[:, 1, 2] - ends[:, 2, 2])
-            gap = 100 * np.median(np.linalg.norm(ends[:, 0] - ends[:, 1], axis=-1))
-            print(f"    {f:.2f}: object height change to the end, median: template "
-                  f"{dz_t:+.1f} cm, MuJoCo {dz_m:+.1f} cm; template-MuJoCo end distance "
-                  f"{gap:.1f} cm")
+            def cm(values):
+                return 100 * float(np.median(values))
+
+            dz = [cm([p[-1, 2] - p[0, 2] for p in paths]) for paths in zip(*rows, strict=True)]
+            far = [cm([np.linalg.norm(p - p[0], axis=-1).max() for p in paths])
+                   for paths in zip(*rows, strict=True)]
+            gap = cm([np.linalg.norm(a[-1] - b[-1]) for a, b in rows])
+            print(f"    {f:.2f}: object, medians: height change to the end: template "
+                  f"{dz[0]:+.1f} cm, MuJoCo {dz[1]:+.1f} cm; farthest from the hand-over: "
+                  f"template {far[0]:.1f} cm, MuJoCo {far[1]:.1f} cm; end distance "
+                  f"template-MuJoCo {gap:.1f} cm")
     print("  (+gained/-lost: demonstrations the policy finishes and freezing does not, and the "
           "other way round; drift: median over demonstrations of the mean |action - frozen "
           "action| after the hand-over, in normalised action units)")

@@ -229,11 +229,12 @@ def test_handing_a_demonstration_over_to_a_policy(report):
     seen: dict = {}
     assert handover(ENV, LetGo(), [0.9], ds, drift=moved, imagined=seen) == {
         0.9: [False] * len(ds)}
-    for d, (expect, end, start) in zip(ds, seen[0.9], strict=True):
-        np.testing.assert_array_equal(expect, [0.0, 0.0, 1.0])  # the policy's own prediction
+    for d, (expect, path) in zip(ds, seen[0.9], strict=True):
         k = int(round(0.9 * len(d)))
-        np.testing.assert_allclose(start, d.object_pose[k, 0, :3], atol=1e-5)  # the hand-over
-        assert end[2] < start[2] - 0.02  # let go, the cube falls
+        assert expect.shape == (len(d) - k + 1, 3) and path.shape == expect.shape
+        np.testing.assert_array_equal(expect, np.tile([0.0, 0.0, 1.0], (len(d) - k + 1, 1)))
+        np.testing.assert_allclose(path[0], d.object_pose[k, 0, :3], atol=1e-5)  # hand-over
+        assert path[-1, 2] < path[0, 2] - 0.02  # let go, the cube falls
     # every step's action is -1 everywhere: the drift is the mean distance of -1 from the
     # frozen targets
     for d, m in zip(ds, moved[0.9], strict=True):
