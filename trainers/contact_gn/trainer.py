@@ -196,7 +196,9 @@ class ContactGNConfig:
     point says how many steps were taken."""
     test_every_updates: int = 0
     """If > 0, evaluate the held-out loss every this many steps instead of every
-    ``test_every`` seconds (also once at the end), so the curve's points are repeatable too."""
+    ``test_every`` seconds (also once at the end), so the curve's points are repeatable too
+    (save one more wherever a periodic checkpoint lands, every 600 s by default: the
+    checkpoint's policy carries the held-out loss of its step)."""
 
     def __post_init__(self) -> None:
         if self.solver not in ("gn", "adam", "gd"):
