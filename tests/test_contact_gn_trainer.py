@@ -336,6 +336,23 @@ def test_a_budget_in_updates_makes_runs_repeatable(caplog):
         trainers.make("contact_gn", updates=-1)
 
 
+def test_lr_decay_keeps_the_rate_through_the_ramp_then_lowers_it():
+    """``lr_decay``: Adam steps at ``learning_rate`` while the consistency weight ramps, then
+    along a cosine down to a hundredth of it at the last step; it needs a step budget."""
+    trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
+                            hidden=(8,), test_rollouts=2, updates=8, consistency_ramp=0.5,
+                            learning_rate=1e-3, lr_decay=True)
+    seen = []
+    trainer.fit(ENV, trainers.Budget(seconds=60), seed=0, progress=False,
+                callback=lambda info: seen.append(trainer.opt.param_groups[0]["lr"]))
+    assert seen[:5] == [1e-3] * 5  # the full rate through the ramp (4 of the 8 steps) and one more
+    assert all(b < a for a, b in zip(seen[4:-1], seen[5:], strict=True))  # then down
+    assert seen[-1] == pytest.approx(1e-5)
+    for bad in ({"updates": 0}, {"solver": "gn", "updates": 8}):
+        with pytest.raises(ValueError, match="lr_decay .* needs updates=N and solver adam"):
+            trainers.make("contact_gn", lr_decay=True, **bad)
+
+
 def test_imagine_rolls_the_policy_out_in_its_template(trained, tmp_path):
     """``imagine`` starts where MuJoCo is (the object's centre of mass), predicts ``steps``
     template steps with the policy's own forces, and leaves the policy's state alone: the

@@ -90,6 +90,10 @@ class ContactGNConfig:
     proposals; see trainers.contact_gn.penalty)."""
     learning_rate: float = 1e-3
     """Step size of adam / gd."""
+    lr_decay: bool = False
+    """adam / gd with ``updates``: keep ``learning_rate`` while the consistency weight ramps,
+    then lower it along a cosine to a hundredth of it at the last step (Adam at a constant
+    1e-3 often blew up late on CubeGrasp; a constant 3e-4 did not, but learnt less)."""
     damping: float = 0.1
     """Initial Levenberg-Marquardt damping (gn)."""
     cg_iterations: int = 10
@@ -236,6 +240,10 @@ class ContactGNConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0: follow the clock), got "
                                  f"{getattr(self, name)!r}")
+        if self.lr_decay and (self.updates == 0 or self.solver == "gn"):
+            raise ValueError("lr_decay lowers the adam / gd step size over a known number of "
+                             f"steps: it needs updates=N and solver adam or gd (got updates="
+                             f"{self.updates}, solver={self.solver!r})")
         if self.test_every <= 0:
             raise ValueError(f"test_every must be > 0 seconds, got {self.test_every!r}")
         if self.table_corners and self.table_pairs != 4:
@@ -1000,6 +1008,15 @@ class ContactGNTrainer(Trainer):
         # geometric ramp from consistency_start to 1
         return float(cfg.consistency_start ** (1.0 - frac / cfg.consistency_ramp))
 
+    def learning_rate_now(self) -> float:
+        """The adam / gd step size of the next step (:attr:`ContactGNConfig.lr_decay`)."""
+        cfg = self.config
+        if not cfg.lr_decay:
+            return cfg.learning_rate
+        start = cfg.consistency_ramp * cfg.updates
+        frac = min(max((self._updates - start) / max(cfg.updates - 1 - start, 1.0), 0.0), 1.0)
+        return cfg.learning_rate * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * frac)))
+
     def residual_fn(self, idx: np.ndarray, consistency: float, pool: dict | None = None,
                     terms_out: list | None = None, start=None, end_out: dict | None = None):
         """A closure computing the stacked residual of the rollouts starting at ``idx`` of the
@@ -1156,6 +1173,9 @@ class ContactGNTrainer(Trainer):
             self.metrics = {"loss": loss, "damping": info.damping}
         else:
             saved = [p.detach().clone() for p in self.params]
+            if cfg.lr_decay:
+                for group in self.opt.param_groups:
+                    group["lr"] = self.learning_rate_now()
             self.opt.zero_grad()
             r = residual()
             lossv = 0.5 * (r * r).sum()
