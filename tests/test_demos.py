@@ -273,3 +273,42 @@ def test_replay_yields_the_recorded_states_and_checks_them(report):
             list(demos.replay(env, demo, steps=len(demo) + 1))
     finally:
         env.close()
+
+
+def test_template_hold_states_and_run(report, tmp_path, capsys):
+    import json
+
+    from leaderboards.template_hold import demo_states, main, run
+    from trainers.contact_gn.trainer import LINKS
+
+    ds = demos.load(ENV, split="all")
+    states = demo_states(ENV, ds, 85, LINKS["CubeGrasp"])
+    n, k = len(ds), len(LINKS["CubeGrasp"]) + 1
+    assert states["qpos"].shape[0] == n and states["forces"].shape == (n, k, 3)
+    # the states are the recorded ones at step 85 (the recording holds xpos, which lags qpos
+    # by the last physics substep), and the cube is held: no table contact
+    for d, qpos in zip(ds, states["qpos"], strict=True):
+        np.testing.assert_allclose(qpos[states["template"].object_qpos:][:3],
+                                   d.object_pose[85, 0, :3], atol=1e-4)
+        assert np.abs(qpos[states["template"].object_qpos:][:3]
+                      - d.object_pose[84, 0, :3]).max() > 1e-4
+    assert not states["touching"][:, -1].any() and states["touching"][:, :-1].any()
+    res = run(states, solver="gn", iterations=2, cg_iterations=5, horizon=3)
+    for start in ("network", "expert"):  # Levenberg-Marquardt keeps no step that fails
+        assert res[start]["after"]["loss"] <= res[start]["before"]["loss"]
+    # the expert's balanced contacts hold the cube over 3 steps; the network start's does not
+    # carry it the same way (its support is the table, 8 cm below)
+    assert abs(res["expert"]["before"]["height_change"]) < 2e-3
+    assert res["expert"]["before"]["vertical_force"][-1] == 0.0
+    assert res["network"]["before"]["vertical_force"][-1] > 0.5
+    with pytest.raises(ValueError, match="step"):
+        demo_states(ENV, ds, 10_000, LINKS["CubeGrasp"])
+    with pytest.raises(ValueError, match="starts"):
+        run(states, starts=("random",))
+    out = tmp_path / "hold.json"
+    assert main(["--env", "CubeGrasp-v2", "--split", "all", "--iterations", "1", "--horizon",
+                 "2", "--starts", "expert", "--json", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert f"{n} states at step 85" in text and "expert optimised" in text
+    saved = json.loads(out.read_text())
+    assert saved["states"] == n and set(saved["results"]) == {"expert"}

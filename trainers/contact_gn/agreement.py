@@ -12,6 +12,8 @@ mean cosine between them on the steps where both are above it.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import mujoco
 import numpy as np
 
@@ -20,12 +22,21 @@ def mujoco_pair_forces(model: mujoco.MjModel, data: mujoco.MjData, object_geom,
                        partner_bodies: list[list[int]]) -> np.ndarray:
     """(K, 3) world forces on the object, ``object_geom`` (one geom id, or several for an
     object made of many geoms such as the wheel), from the geoms of each group of bodies."""
-    geoms = {int(object_geom)} if np.ndim(object_geom) == 0 else {int(g) for g in object_geom}
-    owner = {}
-    for k, bodies in enumerate(partner_bodies):
-        for b in bodies:
-            owner[b] = k
-    out = np.zeros((len(partner_bodies), 3))
+    return mujoco_pair_contacts(model, data, object_geom, partner_bodies)[0]
+
+
+def mujoco_pair_contacts(model: mujoco.MjModel, data: mujoco.MjData, object_geoms,
+                         partner_bodies: Sequence[Sequence[int]]
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """MuJoCo's contacts between the object (its geom ids) and each group of partner bodies:
+    ``(forces (K, 3), points (K, 3), touching (K,))``: the summed world force on the object,
+    the contacts' world positions averaged with their normal forces as weights, and whether
+    the group touches the object with a positive normal force at all (where not, the force
+    is 0 and the point NaN)."""
+    geoms = {int(g) for g in np.atleast_1d(object_geoms)}
+    owner = {int(b): k for k, bodies in enumerate(partner_bodies) for b in bodies}
+    k = len(partner_bodies)
+    forces, points, normal = np.zeros((k, 3)), np.zeros((k, 3)), np.zeros(k)
     f6 = np.zeros(6)
     for i in range(data.ncon):
         c = data.contact[i]
@@ -35,12 +46,16 @@ def mujoco_pair_forces(model: mujoco.MjModel, data: mujoco.MjData, object_geom,
             other, sign = c.geom1, 1.0
         else:
             continue
-        k = owner.get(int(model.geom_bodyid[other]))
-        if k is None:
+        pair = owner.get(int(model.geom_bodyid[other]))
+        if pair is None:
             continue
         mujoco.mj_contactForce(model, data, i, f6)
-        out[k] += sign * (c.frame.reshape(3, 3).T @ f6[:3])
-    return out
+        forces[pair] += sign * (c.frame.reshape(3, 3).T @ f6[:3])
+        points[pair] += f6[0] * c.pos
+        normal[pair] += f6[0]
+    touching = normal > 1e-9
+    points = np.where(touching[:, None], points / np.maximum(normal, 1e-9)[:, None], np.nan)
+    return forces, points, touching
 
 
 def force_agreement(policy, env_id: str, seeds, threshold: float = 0.05,

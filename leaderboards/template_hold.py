@@ -1,0 +1,241 @@
+"""Does the contact-proposal residual prefer holding the object? Open-loop trajectory
+optimisation on the template from the states along expert demonstrations.
+
+    python -m leaderboards.template_hold --env CubeGrasp-v2 --step 85 --demos 16 \\
+        [--solver adam --iterations 300 --learning-rate 0.01 | --solver gn --iterations 30] \\
+        [--starts network expert] [--horizon 20] [--no-table] [--task-scale 1] \\
+        [--weights '{"slip": 10}'] [--json OUT.json]
+
+Each demonstration (:mod:`dexenvs.demos`) is replayed to step ``--step`` (85 of CubeGrasp's
+100: the cube lifted and held). From the batch of those states the contact-proposal residual
+(:mod:`trainers.contact_gn.residuals`, the trainer's weights and options) is minimised over
+free per-step outputs, with no network (:class:`trainers.contact_gn.openloop.OpenLoop`), from
+each of two starts:
+
+* ``network``: what an untrained policy network of the trainer proposes in those states (the
+  support carrying the object's weight, every other pair without force), held over the
+  horizon: where training starts.
+* ``expert``: the contacts MuJoCo made in the same state, forces moved to static equilibrium,
+  held over the horizon with the hand still (``OpenLoop.expert_outputs``): a hold.
+
+For each start the script prints the loss before and after, its largest terms, and the
+object's median height change over the horizon and farthest excursion. If the optimised
+network start ends below the expert start's loss with the object falling, the residual
+itself ranks a fall below a hold from these states, whatever the network or its optimiser.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+
+
+def demo_states(env_id: str, demos, step: int, links, *, dtype: str = "float64") -> dict:
+    """Replay each demonstration to ``step`` (counted as :func:`dexenvs.demos.replay` does)
+    and gather the states: ``template``, ``qpos`` (B, nq), ``qvel`` (B, nv), ``goal_pos``
+    (B, 3), ``goal_quat`` (B, 4) or None, and MuJoCo's contacts per pair (the links, then the
+    table): ``forces`` (B, K, 3), ``points`` (B, K, 3) and ``touching`` (B, K). Demonstrations
+    shorter than ``step`` are skipped; none left is an error."""
+    import gymnasium as gym
+    import numpy as np
+
+    import dexenvs  # noqa: F401
+    from dexenvs import demos as demo_io
+    from trainers.contact_gn.agreement import mujoco_pair_contacts
+    from trainers.contact_gn.trainer import goal_of, template_for
+
+    if step < 0:
+        raise ValueError(f"step must be >= 0, got {step!r}")
+    rows: dict[str, list] = {k: [] for k in ("qpos", "qvel", "gpos", "gquat", "forces",
+                                            "points", "touching")}
+    if not demos:
+        raise ValueError("no demonstrations given")
+    kwargs = demos[0].env_kwargs
+    template = None
+    env = gym.make(env_id, action_mode="joint_pos", **kwargs)
+    u = env.unwrapped
+    try:
+        for d in demos:
+            if d.env_kwargs != kwargs:
+                raise ValueError(f"demonstrations with different env kwargs: {d.env_kwargs} "
+                                 f"and {kwargs}")
+            goal = None
+            for k, _ in demo_io.replay(env, d):
+                if template is None:
+                    template = template_for(u, links, dtype)
+                    groups = [[int(u.model.body(name).id)] for name in links]
+                    if template.table_z is not None:
+                        groups.append([int(u.model.geom("table_top").bodyid[0])])
+                if goal is None:
+                    goal = goal_of(u.task, u, template)
+                if k == step:
+                    f, p, on = mujoco_pair_contacts(u.model, u.data, template.object_geoms,
+                                                    groups)
+                    for key, value in (("qpos", u.data.qpos.copy()), ("qvel", u.data.qvel.copy()),
+                                       ("gpos", goal[0]), ("gquat", goal[1]), ("forces", f),
+                                       ("points", p), ("touching", on)):
+                        rows[key].append(value)
+                    break
+    finally:
+        env.close()
+    if not rows["qpos"]:
+        raise ValueError(f"no demonstration reaches step {step}")
+    return {"template": template, "qpos": np.array(rows["qpos"]), "qvel": np.array(rows["qvel"]),
+            "goal_pos": np.array(rows["gpos"]),
+            "goal_quat": None if rows["gquat"][0] is None else np.array(rows["gquat"]),
+            "forces": np.array(rows["forces"]), "points": np.array(rows["points"]),
+            "touching": np.array(rows["touching"])}
+
+
+def summary(result) -> dict:
+    """Plain numbers of an :class:`~trainers.contact_gn.openloop.Rollout`: loss, terms, and
+    the medians over rollouts of the object's height change over the horizon and its
+    farthest excursion (m), and of each pair's mean vertical force (N)."""
+    import numpy as np
+
+    path = result.path
+    return {"loss": result.loss, "terms": dict(result.terms),
+            "height_change": float(np.median(path[:, -1, 2] - path[:, 0, 2])),
+            "farthest": float(np.median(np.linalg.norm(path - path[:, :1], axis=-1).max(1))),
+            "vertical_force": [float(v) for v in np.median(result.forces[..., 2].mean(1), 0)]}
+
+
+def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
+        iterations: int = 300, learning_rate: float = 1e-2, cg_iterations: int = 30,
+        horizon: int = 20, table: bool = True, config=None, seed: int = 0,
+        progress=None) -> dict:
+    """Optimise the open-loop outputs from each start; returns ``{start: {"before": summary,
+    "after": summary, "seconds": s}}``. ``config``: a
+    :class:`~trainers.contact_gn.trainer.ContactGNConfig` (weights, ``task_scale``, output
+    scales, force and friction models; default the trainer's defaults); ``seed`` draws the
+    untrained network of the ``network`` start."""
+    import time
+
+    import numpy as np
+    import torch
+
+    from trainers.contact_gn.openloop import OpenLoop, equilibrium_forces
+    from trainers.contact_gn.residuals import Weights
+    from trainers.contact_gn.trainer import (
+        ContactGNConfig,
+        encode,
+        make_network,
+        n_features,
+        n_outputs,
+        resting_bias,
+    )
+
+    cfg = ContactGNConfig() if config is None else config
+    unknown = set(starts) - {"network", "expert"}
+    if unknown or not starts:
+        raise ValueError(f"starts must be among network, expert; got {list(starts)}")
+    t = states["template"]
+    start = t.initial_state(states["qpos"], states["qvel"])
+    gpos = torch.as_tensor(states["goal_pos"], dtype=t.dtype)
+    gquat = None if states["goal_quat"] is None else torch.as_tensor(states["goal_quat"],
+                                                                      dtype=t.dtype)
+    w = dataclasses.replace(Weights(), **{k: float(v) for k, v in cfg.weights.items()})
+    w = dataclasses.replace(w, task_pos=w.task_pos * cfg.task_scale,
+                            task_rot=w.task_rot * cfg.task_scale)
+    problem = OpenLoop(t, w, start, gpos, gquat, horizon=horizon,
+                       output_scale=cfg.output_scale, velocity_scale=cfg.velocity_scale,
+                       force_model=cfg.force_model, friction_model=cfg.friction_model,
+                       table=table)
+    out = {}
+    for name in starts:
+        if name == "network":
+            torch.manual_seed(seed)
+            net = make_network(n_features(t), n_outputs(t, "proposed"), cfg.hidden, t.dtype)
+            resting_bias(net, t, cfg.output_scale, cfg.force_model)
+            with torch.no_grad():
+                first = net(encode(t, start, gpos, gquat)[0])
+        else:
+            weight = t.mass * t.gravity.numpy()
+            touching = states["touching"].copy()
+            if not table:
+                touching[:, len(t.link_names):] = False
+            forces = np.stack([equilibrium_forces(f, p, on, c, weight) for f, p, on, c in zip(
+                states["forces"], states["points"], touching, start.pos.numpy(), strict=True)])
+            first = problem.expert_outputs(forces, states["points"], touching)
+        raw = problem.repeat(first)
+        before = summary(problem.evaluate(raw))
+        t0 = time.perf_counter()
+        raw = problem.optimise(raw, solver, iterations, learning_rate=learning_rate,
+                               damping=cfg.damping, cg_iterations=cg_iterations,
+                               callback=None if progress is None else
+                               (lambda it, x, name=name: progress(name, it)))
+        out[name] = {"before": before, "after": summary(problem.evaluate(raw)),
+                     "seconds": time.perf_counter() - t0}
+    return out
+
+
+def _line(s: dict) -> str:
+    top = sorted(s["terms"].items(), key=lambda kv: -kv[1])[:4]
+    return (f"loss {s['loss']:.3g} ({', '.join(f'{k} {v:.2g}' for k, v in top)}); object "
+            f"height {100 * s['height_change']:+.1f} cm, farthest {100 * s['farthest']:.1f} cm")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from dexenvs import demos as demo_io
+    from dexenvs.cli import resolve_env_id
+    from dexenvs.io import write_json
+    from trainers.contact_gn.trainer import DEFAULT_LINKS, LINKS, ContactGNConfig, _task_name
+
+    p = argparse.ArgumentParser(prog="python -m leaderboards.template_hold",
+                                description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", required=True, help="env id, e.g. CubeGrasp-v2")
+    p.add_argument("--step", type=int, default=85, help="demonstration step to start from")
+    p.add_argument("--demos", type=int, default=16, help="first N demonstrations of the split")
+    p.add_argument("--dataset", default="expert", help="demonstration dataset name")
+    p.add_argument("--split", default="train", choices=demo_io.SPLITS)
+    p.add_argument("--starts", nargs="+", default=["network", "expert"],
+                   choices=["network", "expert"])
+    p.add_argument("--solver", default="adam", choices=["adam", "gn"])
+    p.add_argument("--iterations", type=int, default=300)
+    p.add_argument("--learning-rate", type=float, default=1e-2, help="adam's step size")
+    p.add_argument("--cg-iterations", type=int, default=30, help="gn's CG iterations")
+    p.add_argument("--horizon", type=int, default=20)
+    p.add_argument("--no-table", action="store_true", help="the table pair proposes no force")
+    p.add_argument("--task-scale", type=float, default=1.0)
+    p.add_argument("--weights", default="{}", help="residual weights as JSON")
+    p.add_argument("--friction-model", default="stick", choices=["stick", "coulomb"])
+    p.add_argument("--seed", type=int, default=0, help="draws the untrained network")
+    p.add_argument("--json", default=None, help="also write the results here")
+    args = p.parse_args(argv)
+    if args.demos < 1 or args.iterations < 0 or args.horizon < 1:
+        p.error("need --demos >= 1, --iterations >= 0 and --horizon >= 1")
+    try:
+        weights = json.loads(args.weights)
+        cfg = ContactGNConfig(weights=weights, task_scale=args.task_scale,
+                              friction_model=args.friction_model)
+    except (json.JSONDecodeError, ValueError, TypeError) as e:
+        p.error(f"--weights / --task-scale: {e}")
+    env_id = resolve_env_id(args.env)
+    ds = demo_io.load(env_id, episodes=args.demos, split=args.split, name=args.dataset)
+    if not ds:
+        p.error(f"the {args.split} split of {args.dataset!r} has no demonstrations")
+    links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
+    states = demo_states(env_id, ds, args.step, links)
+    n = len(states["qpos"])
+    print(f"{env_id}: {n} states at step {args.step} ({args.dataset}, {args.split} split); "
+          f"{args.solver}, {args.iterations} iterations, horizon {args.horizon}"
+          f"{', no table force' if args.no_table else ''}")
+    res = run(states, starts=args.starts, solver=args.solver, iterations=args.iterations,
+              learning_rate=args.learning_rate, cg_iterations=args.cg_iterations,
+              horizon=args.horizon, table=not args.no_table, config=cfg, seed=args.seed)
+    for name, r in res.items():
+        print(f"  {name} start:  {_line(r['before'])}")
+        print(f"  {name} optimised ({r['seconds']:.0f} s):  {_line(r['after'])}")
+        forces = ", ".join(f"{v:+.2f}" for v in r["after"]["vertical_force"])
+        print(f"    mean vertical force per pair (N; {', '.join(links)}"
+              f"{', table' if states['template'].table_z is not None else ''}): {forces}")
+    if args.json:
+        write_json(args.json, {"env_id": env_id, "step": args.step, "states": n,
+                               "args": vars(args), "results": res})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

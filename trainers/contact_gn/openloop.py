@@ -1,0 +1,230 @@
+"""Open-loop trajectory optimisation on the template: the contact-proposal residual with free
+per-step outputs in place of the policy network.
+
+The trainer asks a network to find, from many states at once, outputs whose rollouts make the
+residual small. When no trained policy holds an object, two questions are mixed: does the
+residual *prefer* holding it (is a hold its minimum from these states), and can a network and
+its optimiser *find* that minimum? This module answers the first one alone. From a batch of
+template states it optimises one output vector per rollout and step (the very numbers
+:func:`~trainers.contact_gn.trainer.decode` turns into joint velocities and contacts), so
+there is no network, no generalisation across states and no continuation: only the residual,
+the template's dynamics and a solver.
+
+It also builds the *expert's start*: the contacts MuJoCo made in the same state (the
+force-weighted mean point and the summed force of each pair's contacts) put into the
+outputs' form, with the forces moved the least distance to static equilibrium (a single
+physics substep's contact forces do not balance the object's weight; their average over a
+control step does). Rolled out unchanged (the hand still, the forces constant), this is a
+hold the residual can score beside whatever the optimiser finds.
+
+``leaderboards/template_hold.py`` runs both starts from the states along expert
+demonstrations.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from trainers.contact_gn.residuals import Weights, stack, step_residuals, term_losses
+from trainers.contact_gn.template import State, TemplateModel, quat_to_mat, rotate
+
+
+def equilibrium_forces(forces: np.ndarray, points: np.ndarray, active: np.ndarray,
+                       centre: np.ndarray, external: np.ndarray) -> np.ndarray:
+    """The forces (K, 3) nearest to ``forces`` (least squares over the ``active`` pairs; the
+    others set to 0) under which the object is in static equilibrium: the forces plus
+    ``external`` (the object's weight, a force at ``centre``, its centre of mass) sum to
+    zero, and so do their moments about ``centre``. With fewer than two active pairs no
+    moment balance may exist; the result is then the least-squares compromise."""
+    forces = np.asarray(forces, dtype=float)
+    active = np.asarray(active, dtype=bool)
+    out = np.zeros_like(forces)
+    use = np.flatnonzero(active)
+    if not len(use):
+        return out
+    blocks = []
+    for i in use:
+        r = np.asarray(points[i], dtype=float) - centre
+        cross = np.array([[0.0, -r[2], r[1]], [r[2], 0.0, -r[0]], [-r[1], r[0], 0.0]])
+        blocks.append(np.vstack([np.eye(3), cross]))
+    a = np.hstack(blocks)  # (6, 3n): net force and net moment of the stacked forces
+    f0 = forces[use].reshape(-1)
+    target = np.concatenate([-np.asarray(external, dtype=float), np.zeros(3)])
+    # least-norm change: f = f0 + A^T y, A A^T y = target - A f0 (pinv for rank < 6)
+    f = f0 + a.T @ (np.linalg.pinv(a @ a.T) @ (target - a @ f0))
+    out[use] = f.reshape(-1, 3)
+    return out
+
+
+@dataclass
+class Rollout:
+    """What :meth:`OpenLoop.evaluate` returns."""
+
+    loss: float                 #: 0.5 |r|^2 of the stacked residual (normalised as in training)
+    terms: dict[str, float]     #: the same, per residual term
+    path: np.ndarray            #: (B, H + 1, 3) the object's centre of mass at each step
+    forces: np.ndarray          #: (B, H, K, 3) the proposed world forces on the object
+
+
+class OpenLoop:
+    """The residual of rollouts from ``start`` (a batch of template states) driven by free
+    outputs ``raw`` of shape (B, horizon, n_outputs): the network's output layout
+    (:func:`~trainers.contact_gn.trainer.n_outputs`), decoded exactly as in training, at
+    full consistency. ``table=False`` zeroes the table pairs' forces (their points are still
+    proposed), to ask what the links alone would do."""
+
+    def __init__(self, template: TemplateModel, weights: Weights, start: State,
+                 goal_pos: torch.Tensor | None, goal_quat: torch.Tensor | None, *,
+                 horizon: int, output_scale: float, velocity_scale: float,
+                 force_model: str = "free", friction_model: str = "stick",
+                 table: bool = True) -> None:
+        from trainers.contact_gn.trainer import n_outputs
+
+        if horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon!r}")
+        self.template, self.weights, self.start = template, weights, start
+        self.goal_pos, self.goal_quat = goal_pos, goal_quat
+        self.horizon = int(horizon)
+        self.output_scale, self.velocity_scale = float(output_scale), float(velocity_scale)
+        self.force_model, self.friction_model = force_model, friction_model
+        self.n_out = n_outputs(template, "proposed")
+        self.batch = int(start.q.shape[0])
+        mask = torch.ones(self.n_out, dtype=template.dtype)
+        n, k = template.n_joints, template.n_pairs
+        if not table:
+            if template.table_z is None:
+                raise ValueError("table=False: this template has no table pair")
+            for i in range(len(template.link_names), k):
+                mask[n + 9 * i + 6:n + 9 * i + 9] = 0.0
+        self._mask = mask
+
+    def _check(self, raw: torch.Tensor) -> None:
+        want = (self.batch, self.horizon, self.n_out)
+        if tuple(raw.shape) != want:
+            raise ValueError(f"raw outputs must have shape (batch, horizon, outputs) = {want}, "
+                             f"got {tuple(raw.shape)}")
+
+    def _rollout(self, raw: torch.Tensor):
+        from trainers.contact_gn.trainer import decode, encode
+
+        t, n_links = self.template, len(self.template.link_names)
+        raw = raw * self._mask
+        state, terms, path, forces = self.start, [], [self.start.pos], []
+        poses = t.body_poses(state.q)
+        for h in range(self.horizon):
+            _, anchors = encode(t, state, self.goal_pos, self.goal_quat, poses)
+            qdot, c = decode(t, raw[:, h], state, self.output_scale, self.velocity_scale,
+                             anchors, force_model=self.force_model,
+                             friction=self.weights.friction)
+            world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1),
+                                                    c.obj_points)
+            nxt = t.step(state, qdot, world, c.forces, torque=c.torque())
+            poses_next = t.body_poses(nxt.q)
+            terms.append(step_residuals(
+                t, state, nxt, qdot, c, self.goal_pos, self.goal_quat, self.weights, 1.0,
+                friction_model=self.friction_model, anchors=anchors,
+                poses=(poses[0][:, :n_links], poses[1][:, :n_links]),
+                poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links])))
+            state, poses = nxt, poses_next
+            path.append(state.pos)
+            forces.append(c.forces)
+        return terms, path, forces
+
+    def residual(self, raw: torch.Tensor) -> torch.Tensor:
+        """The stacked residual (1-D), normalised by ``sqrt(batch * horizon)`` as in training."""
+        self._check(raw)
+        terms, _, _ = self._rollout(raw)
+        return stack(terms) / math.sqrt(self.batch * self.horizon)
+
+    def evaluate(self, raw: torch.Tensor) -> Rollout:
+        self._check(raw)
+        with torch.no_grad():
+            terms, path, forces = self._rollout(raw)
+            r = stack(terms) / math.sqrt(self.batch * self.horizon)
+        scale = self.batch * self.horizon
+        return Rollout(loss=0.5 * float((r * r).sum()),
+                       terms={k: v / scale for k, v in term_losses(terms).items()},
+                       path=torch.stack(path, 1).numpy(), forces=torch.stack(forces, 1).numpy())
+
+    def repeat(self, out: torch.Tensor) -> torch.Tensor:
+        """(B, n_outputs) outputs held over the horizon: (B, horizon, n_outputs)."""
+        if tuple(out.shape) != (self.batch, self.n_out):
+            raise ValueError(f"outputs must have shape ({self.batch}, {self.n_out}), got "
+                             f"{tuple(out.shape)}")
+        return out.detach().unsqueeze(1).repeat(1, self.horizon, 1).clone()
+
+    def expert_outputs(self, forces: np.ndarray, points: np.ndarray,
+                       active: np.ndarray) -> torch.Tensor:
+        """(B, n_outputs) outputs proposing, for each pair, the world ``forces`` (B, K, 3) at
+        the world ``points`` (B, K, 3) on both bodies, where ``active`` (B, K); inactive pairs
+        get no force and their anchors' points; joint velocities 0. A table pair's point is
+        the object's point (its partner point on the table plane is derived from it, as in
+        training). Only ``force_model="free"`` takes a world force as it is."""
+        from trainers.contact_gn.trainer import encode, force_unit
+
+        if self.force_model != "free":
+            raise ValueError("expert_outputs writes world forces into the outputs, which only "
+                             f"force_model='free' takes as they are, not {self.force_model!r}")
+        t, s, k = self.template, self.start, self.template.n_pairs
+        n, n_links = t.n_joints, len(t.link_names)
+        want = (self.batch, k)
+        if np.shape(forces) != (*want, 3) or np.shape(points) != (*want, 3) \
+                or np.shape(active) != want:
+            raise ValueError(f"forces and points must have shape {(*want, 3)}, active {want}")
+        with torch.no_grad():
+            _, (obj_anchor, link_anchor) = encode(t, s, self.goal_pos, self.goal_quat)
+            link_pos, link_mat = t.link_poses(s.q)
+            rot_t = quat_to_mat(s.quat).transpose(-1, -2)
+        out = torch.zeros(self.batch, self.n_out, dtype=t.dtype)
+        unit = self.output_scale * force_unit(t)
+        f = torch.as_tensor(np.where(np.asarray(active)[..., None], forces, 0.0), dtype=t.dtype)
+        p = torch.as_tensor(np.nan_to_num(np.asarray(points, dtype=float)), dtype=t.dtype)
+        on = torch.as_tensor(np.asarray(active, dtype=bool))
+        for i in range(k):
+            base = n + 9 * i
+            out[:, base + 6:base + 9] = f[:, i] / unit
+            p_obj = rotate(rot_t, p[:, i] - s.pos)  # object frame
+            if i < n_links:
+                q_link = rotate(link_mat[:, i].transpose(-1, -2), p[:, i] - link_pos[:, i])
+                d_obj = (p_obj - obj_anchor[:, i]) / self.output_scale
+                d_link = (q_link - link_anchor[:, i]) / self.output_scale
+            else:  # a table pair: its object point is proposed directly, its table point
+                d_obj = p_obj / self.output_scale  # follows it
+                d_link = torch.zeros_like(d_obj)
+            out[:, base:base + 3] = torch.where(on[:, i:i + 1], d_obj, 0.0)
+            out[:, base + 3:base + 6] = torch.where(on[:, i:i + 1], d_link, 0.0)
+        return out
+
+    def optimise(self, raw: torch.Tensor, solver: str = "adam", iterations: int = 300,
+                 learning_rate: float = 1e-2, damping: float = 0.1,
+                 cg_iterations: int = 30, callback=None) -> torch.Tensor:
+        """Minimise the residual over ``raw`` (a copy is optimised and returned): ``adam`` at
+        ``learning_rate``, or ``gn``, the trainer's Levenberg-Marquardt with ``damping`` and
+        ``cg_iterations``. ``callback(iteration, raw)`` after each step."""
+        from trainers.contact_gn.solver import LevenbergMarquardt
+
+        self._check(raw)
+        if solver not in ("adam", "gn"):
+            raise ValueError(f"solver must be adam or gn, got {solver!r}")
+        if iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {iterations!r}")
+        x = raw.detach().clone().requires_grad_(True)
+        if solver == "gn":
+            opt = LevenbergMarquardt([x], damping=damping, cg_iterations=cg_iterations)
+        else:
+            opt = torch.optim.Adam([x], lr=learning_rate)
+        for it in range(int(iterations)):
+            if solver == "gn":
+                opt.step(lambda: self.residual(x))
+            else:
+                opt.zero_grad()
+                r = self.residual(x)
+                (0.5 * (r * r).sum()).backward()
+                opt.step()
+            if callback is not None:
+                callback(it + 1, x)
+        return x.detach()
