@@ -3,18 +3,20 @@ optimisation on the template from the states along expert demonstrations.
 
     python -m leaderboards.template_hold --env CubeGrasp-v2 --step 85 --demos 16 \\
         [--solver adam --iterations 300 --learning-rate 0.01 | --solver gn --iterations 30] \\
-        [--starts network expert] [--horizon 20] [--no-table] [--task-scale 1] \\
+        [--starts network bare expert] [--horizon 20] [--no-table] [--task-scale 1] \\
         [--weights '{"slip": 10}'] [--json OUT.json]
 
 Each demonstration (:mod:`dexenvs.demos`) is replayed to step ``--step`` (85 of CubeGrasp's
 100: the cube lifted and held). From the batch of those states the contact-proposal residual
 (:mod:`trainers.contact_gn.residuals`, the trainer's weights and options) is minimised over
 free per-step outputs, with no network (:class:`trainers.contact_gn.openloop.OpenLoop`), from
-each of two starts:
+each of the starts named (``--starts``; network and expert by default):
 
 * ``network``: what an untrained policy network of the trainer proposes in those states (the
   support carrying the object's weight, every other pair without force), held over the
   horizon: where training starts.
+* ``bare``: the same with the support's force taken away (every pair starts without force):
+  the object starts falling, and nothing but the optimiser gives the weight to a pair.
 * ``expert``: the contacts MuJoCo made in the same state, forces moved to static equilibrium,
   held over the horizon with the hand still (``OpenLoop.expert_outputs``): a hold.
 
@@ -30,6 +32,9 @@ import argparse
 import dataclasses
 import json
 import sys
+
+STARTS = ("network", "bare", "expert")
+"""Where :func:`run` starts the open-loop outputs (the module's doc says what each is)."""
 
 
 def demo_states(env_id: str, demos, step: int, links, *, dtype: str = "float64") -> dict:
@@ -128,9 +133,10 @@ def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
     )
 
     cfg = ContactGNConfig() if config is None else config
-    unknown = set(starts) - {"network", "expert"}
+    torch.set_num_threads(cfg.threads)  # one core, as the trainer (oversubscribing is slow)
+    unknown = set(starts) - set(STARTS)
     if unknown or not starts:
-        raise ValueError(f"starts must be among network, expert; got {list(starts)}")
+        raise ValueError(f"starts must be among {', '.join(STARTS)}; got {list(starts)}")
     t = states["template"]
     start = t.initial_state(states["qpos"], states["qvel"])
     gpos = torch.as_tensor(states["goal_pos"], dtype=t.dtype)
@@ -145,12 +151,16 @@ def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
                        table=table)
     out = {}
     for name in starts:
-        if name == "network":
+        if name in ("network", "bare"):
             torch.manual_seed(seed)
             net = make_network(n_features(t), n_outputs(t, "proposed"), cfg.hidden, t.dtype)
             resting_bias(net, t, cfg.output_scale, cfg.force_model)
             with torch.no_grad():
                 first = net(encode(t, start, gpos, gquat)[0])
+            if name == "bare":  # no pair carries the weight
+                n = t.n_joints
+                for i in range(t.n_pairs):
+                    first[:, n + 9 * i + 6:n + 9 * i + 9] = 0.0
         else:
             weight = t.mass * t.gravity.numpy()
             touching = states["touching"].copy()
@@ -190,8 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--demos", type=int, default=16, help="first N demonstrations of the split")
     p.add_argument("--dataset", default="expert", help="demonstration dataset name")
     p.add_argument("--split", default="train", choices=demo_io.SPLITS)
-    p.add_argument("--starts", nargs="+", default=["network", "expert"],
-                   choices=["network", "expert"])
+    p.add_argument("--starts", nargs="+", default=["network", "expert"], choices=STARTS)
     p.add_argument("--solver", default="adam", choices=["adam", "gn"])
     p.add_argument("--iterations", type=int, default=300)
     p.add_argument("--learning-rate", type=float, default=1e-2, help="adam's step size")

@@ -293,14 +293,19 @@ def test_template_hold_states_and_run(report, tmp_path, capsys):
         assert np.abs(qpos[states["template"].object_qpos:][:3]
                       - d.object_pose[84, 0, :3]).max() > 1e-4
     assert not states["touching"][:, -1].any() and states["touching"][:, :-1].any()
-    res = run(states, solver="gn", iterations=2, cg_iterations=5, horizon=3)
-    for start in ("network", "expert"):  # Levenberg-Marquardt keeps no step that fails
+    res = run(states, starts=("network", "bare", "expert"), solver="gn", iterations=2,
+              cg_iterations=5, horizon=3)
+    for start in ("network", "bare", "expert"):  # Levenberg-Marquardt keeps no step that fails
         assert res[start]["after"]["loss"] <= res[start]["before"]["loss"]
     # the expert's balanced contacts hold the cube over 3 steps; the network start's does not
     # carry it the same way (its support is the table, 8 cm below)
     assert abs(res["expert"]["before"]["height_change"]) < 2e-3
     assert res["expert"]["before"]["vertical_force"][-1] == 0.0
     assert res["network"]["before"]["vertical_force"][-1] > 0.5
+    # the bare start proposes no force: free fall, g dt^2 h (h + 1) / 2 over h = 3 steps
+    # (less the demonstration's vertical velocity, a few cm/s at most)
+    assert res["bare"]["before"]["vertical_force"] == [0.0] * k
+    assert abs(-res["bare"]["before"]["height_change"] - 9.81 * 0.04 ** 2 * 6) < 0.006
     with pytest.raises(ValueError, match="step"):
         demo_states(ENV, ds, 10_000, LINKS["CubeGrasp"])
     with pytest.raises(ValueError, match="starts"):
