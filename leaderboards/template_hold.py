@@ -3,7 +3,7 @@ optimisation on the template from the states along expert demonstrations.
 
     python -m leaderboards.template_hold --env CubeGrasp-v2 --step 85 --demos 16 \\
         [--solver adam --iterations 300 --learning-rate 0.01 | --solver gn --iterations 30] \\
-        [--starts network bare expert] [--horizon 20] [--no-table] [--task-scale 1] \\
+        [--starts network bare expert] [--horizon 20] [--no-table] [--at-rest] [--task-scale 1] \\
         [--weights '{"slip": 10}'] [--json OUT.json]
 
 Each demonstration (:mod:`dexenvs.demos`) is replayed to step ``--step`` (85 of CubeGrasp's
@@ -207,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cg-iterations", type=int, default=30, help="gn's CG iterations")
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--no-table", action="store_true", help="the table pair proposes no force")
+    p.add_argument("--at-rest", action="store_true",
+                   help="start the object at rest (its velocity set to zero): the expert's "
+                        "balanced contacts are then an exact hold")
     p.add_argument("--task-scale", type=float, default=1.0)
     p.add_argument("--weights", default="{}", help="residual weights as JSON")
     p.add_argument("--friction-model", default="stick", choices=["stick", "coulomb"])
@@ -227,10 +230,13 @@ def main(argv: list[str] | None = None) -> int:
         p.error(f"the {args.split} split of {args.dataset!r} has no demonstrations")
     links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
     states = demo_states(env_id, ds, args.step, links)
+    if args.at_rest:
+        states["qvel"][:] = 0.0
     n = len(states["qpos"])
     print(f"{env_id}: {n} states at step {args.step} ({args.dataset}, {args.split} split); "
           f"{args.solver}, {args.iterations} iterations, horizon {args.horizon}"
-          f"{', no table force' if args.no_table else ''}")
+          f"{', no table force' if args.no_table else ''}"
+          f"{', object at rest' if args.at_rest else ''}")
     res = run(states, starts=args.starts, solver=args.solver, iterations=args.iterations,
               learning_rate=args.learning_rate, cg_iterations=args.cg_iterations,
               horizon=args.horizon, table=not args.no_table, config=cfg, seed=args.seed)
