@@ -3,8 +3,8 @@ optimisation on the template from the states along expert demonstrations.
 
     python -m leaderboards.template_hold --env CubeGrasp-v2 --step 85 --demos 16 \\
         [--solver adam --iterations 300 --learning-rate 0.01 | --solver gn --iterations 30] \\
-        [--starts network bare expert] [--horizon 20] [--no-table] [--at-rest] [--task-scale 1] \\
-        [--weights '{"slip": 10}'] [--json OUT.json]
+        [--starts network bare expert] [--horizon 20] [--dt 0.01] [--no-table] [--at-rest] \\
+        [--task-scale 1] [--weights '{"slip": 10}'] [--json OUT.json]
 
 Each demonstration (:mod:`dexenvs.demos`) is replayed to step ``--step`` (85 of CubeGrasp's
 100: the cube lifted and held). From the batch of those states the contact-proposal residual
@@ -207,6 +207,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cg-iterations", type=int, default=30, help="gn's CG iterations")
     p.add_argument("--horizon", type=int, default=20)
     p.add_argument("--no-table", action="store_true", help="the table pair proposes no force")
+    p.add_argument("--dt", type=float, default=None,
+                   help="template step in seconds (default: the env's control step; the "
+                        "paper's authors roll out 0.01 s steps)")
     p.add_argument("--at-rest", action="store_true",
                    help="start the object at rest (its velocity set to zero): the expert's "
                         "balanced contacts are then an exact hold")
@@ -232,9 +235,14 @@ def main(argv: list[str] | None = None) -> int:
     states = demo_states(env_id, ds, args.step, links)
     if args.at_rest:
         states["qvel"][:] = 0.0
+    if args.dt is not None:
+        if not args.dt > 0:
+            p.error(f"--dt must be > 0 seconds, got {args.dt}")
+        states["template"].dt = float(args.dt)
     n = len(states["qpos"])
     print(f"{env_id}: {n} states at step {args.step} ({args.dataset}, {args.split} split); "
-          f"{args.solver}, {args.iterations} iterations, horizon {args.horizon}"
+          f"{args.solver}, {args.iterations} iterations, horizon {args.horizon} x "
+          f"{states['template'].dt:g} s"
           f"{', no table force' if args.no_table else ''}"
           f"{', object at rest' if args.at_rest else ''}")
     res = run(states, starts=args.starts, solver=args.solver, iterations=args.iterations,

@@ -312,9 +312,13 @@ def test_template_hold_states_and_run(report, tmp_path, capsys):
         run(states, starts=("random",))
     out = tmp_path / "hold.json"
     assert main(["--env", "CubeGrasp-v2", "--split", "all", "--iterations", "1", "--horizon",
-                 "2", "--starts", "expert", "--at-rest", "--json", str(out)]) == 0
+                 "2", "--starts", "expert", "--at-rest", "--dt", "0.01", "--json", str(out)]) == 0
     text = capsys.readouterr().out
     assert f"{n} states at step 85" in text and "expert optimised" in text
+    assert "horizon 2 x 0.01 s" in text
+    with pytest.raises(SystemExit):
+        main(["--env", "CubeGrasp-v2", "--split", "all", "--dt", "0"])
+    assert "--dt must be > 0" in capsys.readouterr().err
     # at rest, the expert's balanced contacts do not move the cube at all
     assert "object at rest" in text and "object height +0.0 cm, farthest 0.0 cm" in text
     saved = json.loads(out.read_text())
