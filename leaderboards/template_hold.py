@@ -107,12 +107,26 @@ def summary(result) -> dict:
             "vertical_force": [float(v) for v in np.median(result.forces[..., 2].mean(1), 0)]}
 
 
+def gradient_norms(problem, raw) -> dict:
+    """Norms of the loss's gradient at ``raw`` over the joint-velocity outputs, the contact
+    points' and the forces' (a hold the optimiser should keep has a small one)."""
+    x = raw.detach().clone().requires_grad_(True)
+    r = problem.residual(x)
+    (0.5 * (r * r).sum()).backward()
+    n, k = problem.template.n_joints, problem.template.n_pairs
+    g = x.grad
+    pairs = g[..., n:n + 9 * k].reshape(*g.shape[:2], k, 9)
+    return {"joint_velocities": float(g[..., :n].norm()), "points": float(pairs[..., :6].norm()),
+            "forces": float(pairs[..., 6:].norm())}
+
+
 def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
         iterations: int = 300, learning_rate: float = 1e-2, cg_iterations: int = 30,
         horizon: int = 20, table: bool = True, config=None, seed: int = 0,
         progress=None) -> dict:
     """Optimise the open-loop outputs from each start; returns ``{start: {"before": summary,
-    "after": summary, "seconds": s}}``. ``config``: a
+    "after": summary, "seconds": s}}`` (``before`` also holds the start's
+    :func:`gradient_norms` under ``"gradient"``). ``config``: a
     :class:`~trainers.contact_gn.trainer.ContactGNConfig` (weights, ``task_scale``, output
     scales, force and friction models; default the trainer's defaults); ``seed`` draws the
     untrained network of the ``network`` start."""
@@ -171,6 +185,7 @@ def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
             first = problem.expert_outputs(forces, states["points"], touching)
         raw = problem.repeat(first)
         before = summary(problem.evaluate(raw))
+        before["gradient"] = gradient_norms(problem, raw)
         t0 = time.perf_counter()
         raw = problem.optimise(raw, solver, iterations, learning_rate=learning_rate,
                                damping=cfg.damping, cg_iterations=cg_iterations,
@@ -249,7 +264,9 @@ def main(argv: list[str] | None = None) -> int:
               learning_rate=args.learning_rate, cg_iterations=args.cg_iterations,
               horizon=args.horizon, table=not args.no_table, config=cfg, seed=args.seed)
     for name, r in res.items():
-        print(f"  {name} start:  {_line(r['before'])}")
+        g = r["before"]["gradient"]
+        print(f"  {name} start:  {_line(r['before'])}; gradient norm: joint velocities "
+              f"{g['joint_velocities']:.3g}, points {g['points']:.3g}, forces {g['forces']:.3g}")
         print(f"  {name} optimised ({r['seconds']:.0f} s):  {_line(r['after'])}")
         forces = ", ".join(f"{v:+.2f}" for v in r["after"]["vertical_force"])
         print(f"    mean vertical force per pair (N; {', '.join(links)}"

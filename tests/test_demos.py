@@ -302,6 +302,8 @@ def test_template_hold_states_and_run(report, tmp_path, capsys):
     assert abs(res["expert"]["before"]["height_change"]) < 2e-3
     assert res["expert"]["before"]["vertical_force"][-1] == 0.0
     assert res["network"]["before"]["vertical_force"][-1] > 0.5
+    assert set(res["expert"]["before"]["gradient"]) == {"joint_velocities", "points", "forces"}
+    assert res["network"]["before"]["gradient"]["forces"] > 0.0
     # the bare start proposes no force: free fall, g dt^2 h (h + 1) / 2 over h = 3 steps
     # (less the demonstration's vertical velocity, a few cm/s at most)
     assert res["bare"]["before"]["vertical_force"] == [0.0] * k
