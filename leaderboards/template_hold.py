@@ -20,10 +20,15 @@ each of the starts named (``--starts``; network and expert by default):
 * ``expert``: the contacts MuJoCo made in the same state, forces moved to static equilibrium,
   held over the horizon with the hand still (``OpenLoop.expert_outputs``): a hold.
 
-For each start the script prints the loss before and after, its largest terms, and the
-object's median height change over the horizon and farthest excursion. If the optimised
-network start ends below the expert start's loss with the object falling, the residual
-itself ranks a fall below a hold from these states, whatever the network or its optimiser.
+For each start the script prints the loss before and after, its largest terms, the gradient's
+norm at the start, and the object's median height change over the horizon and farthest
+excursion. If an optimised start ends below the expert start's loss with the object falling,
+the residual itself ranks a fall below a hold from these states, whatever the network or its
+optimiser. If the expert start is lowest and the others still fall, the search fails. A
+moving object's expert start is only a crude hold, since its constant forces do not stop the
+motion; ``--at-rest`` sets the object's velocity to zero, and the expert's balanced contacts
+are then an exact hold. The object must be free (the cube tasks; WheelTurn's hinged wheel is
+not supported).
 """
 
 from __future__ import annotations
@@ -70,6 +75,9 @@ def demo_states(env_id: str, demos, step: int, links, *, dtype: str = "float64")
             for k, _ in demo_io.replay(env, d):
                 if template is None:
                     template = template_for(u, links, dtype)
+                    if template.hinge:
+                        raise ValueError(f"template_hold models a free object (the cube tasks); "
+                                         f"{env_id}'s {template.object_body!r} is hinged")
                     groups = [[int(u.model.body(name).id)] for name in links]
                     if template.table_z is not None:
                         groups.append([int(u.model.geom("table_top").bodyid[0])])

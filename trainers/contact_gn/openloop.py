@@ -4,8 +4,8 @@ per-step outputs in place of the policy network.
 The trainer asks a network to find, from many states at once, outputs whose rollouts make the
 residual small. When no trained policy holds an object, two questions are mixed: does the
 residual *prefer* holding it (is a hold its minimum from these states), and can a network and
-its optimiser *find* that minimum? This module answers the first one alone. From a batch of
-template states it optimises one output vector per rollout and step (the very numbers
+its optimiser *find* that minimum? This module separates the two. From a batch of template
+states it optimises one output vector per rollout and step (the very numbers
 :func:`~trainers.contact_gn.trainer.decode` turns into joint velocities and contacts), so
 there is no network, no generalisation across states and no continuation: only the residual,
 the template's dynamics and a solver.
@@ -17,8 +17,8 @@ physics substep's contact forces do not balance the object's weight; their avera
 control step does). Rolled out unchanged (the hand still, the forces constant), this is a
 hold the residual can score beside whatever the optimiser finds.
 
-``leaderboards/template_hold.py`` runs both starts from the states along expert
-demonstrations.
+``leaderboards/template_hold.py`` runs these starts, and the untrained network's, from the
+states along expert demonstrations of the cube tasks.
 """
 
 from __future__ import annotations
