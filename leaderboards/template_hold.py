@@ -144,14 +144,11 @@ def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
     import torch
 
     from trainers.contact_gn.openloop import OpenLoop, equilibrium_forces
-    from trainers.contact_gn.residuals import Weights
     from trainers.contact_gn.trainer import (
         ContactGNConfig,
         encode,
-        make_network,
-        n_features,
-        n_outputs,
-        resting_bias,
+        initial_network,
+        residual_weights,
     )
 
     cfg = ContactGNConfig() if config is None else config
@@ -164,10 +161,7 @@ def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
     gpos = torch.as_tensor(states["goal_pos"], dtype=t.dtype)
     gquat = None if states["goal_quat"] is None else torch.as_tensor(states["goal_quat"],
                                                                       dtype=t.dtype)
-    w = dataclasses.replace(Weights(), **{k: float(v) for k, v in cfg.weights.items()})
-    w = dataclasses.replace(w, task_pos=w.task_pos * cfg.task_scale,
-                            task_rot=w.task_rot * cfg.task_scale)
-    problem = OpenLoop(t, w, start, gpos, gquat, horizon=horizon,
+    problem = OpenLoop(t, residual_weights(cfg), start, gpos, gquat, horizon=horizon,
                        output_scale=cfg.output_scale, velocity_scale=cfg.velocity_scale,
                        force_model=cfg.force_model, friction_model=cfg.friction_model,
                        table=table)
@@ -175,8 +169,8 @@ def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
     for name in starts:
         if name in ("network", "bare"):
             torch.manual_seed(seed)
-            net = make_network(n_features(t), n_outputs(t, "proposed"), cfg.hidden, t.dtype)
-            resting_bias(net, t, cfg.output_scale, cfg.force_model)
+            net = initial_network(t, dataclasses.replace(cfg, contact_model="proposed"),
+                                  t.dtype)
             with torch.no_grad():
                 first = net(encode(t, start, gpos, gquat)[0])
             if name == "bare":  # no pair carries the weight

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from trainers.contact_gn.residuals import Weights, stack, step_residuals, term_losses
+from trainers.contact_gn.residuals import Weights, stack, term_losses
 from trainers.contact_gn.template import State, TemplateModel, quat_to_mat, rotate
 
 
@@ -109,29 +109,22 @@ class OpenLoop:
                              f"got {tuple(raw.shape)}")
 
     def _rollout(self, raw: torch.Tensor):
-        from trainers.contact_gn.trainer import decode, encode
+        from trainers.contact_gn.trainer import encode, proposed_step
 
-        t, n_links = self.template, len(self.template.link_names)
+        t = self.template
         raw = raw * self._mask
         state, terms, path, forces = self.start, [], [self.start.pos], []
         poses = t.body_poses(state.q)
         for h in range(self.horizon):
             _, anchors = encode(t, state, self.goal_pos, self.goal_quat, poses)
-            qdot, c = decode(t, raw[:, h], state, self.output_scale, self.velocity_scale,
-                             anchors, force_model=self.force_model,
-                             friction=self.weights.friction)
-            world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1),
-                                                    c.obj_points)
-            nxt = t.step(state, qdot, world, c.forces, torque=c.torque())
-            poses_next = t.body_poses(nxt.q)
-            terms.append(step_residuals(
-                t, state, nxt, qdot, c, self.goal_pos, self.goal_quat, self.weights, 1.0,
-                friction_model=self.friction_model, anchors=anchors,
-                poses=(poses[0][:, :n_links], poses[1][:, :n_links]),
-                poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links])))
-            state, poses = nxt, poses_next
+            state, poses, step_terms, contacts = proposed_step(
+                t, state, poses, raw[:, h], anchors, self.goal_pos, self.goal_quat,
+                self.weights, 1.0, output_scale=self.output_scale,
+                velocity_scale=self.velocity_scale, force_model=self.force_model,
+                friction_model=self.friction_model)
+            terms.append(step_terms)
             path.append(state.pos)
-            forces.append(c.forces)
+            forces.append(contacts.forces)
         return terms, path, forces
 
     def residual(self, raw: torch.Tensor) -> torch.Tensor:

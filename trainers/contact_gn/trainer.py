@@ -616,6 +616,59 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
     return qdot, Contacts(obj, partner, force, torsion)
 
 
+def initial_network(template, config, dtype):
+    """The untrained policy network of ``config`` for ``template`` (torch ``dtype``): small
+    outputs, and with proposed contacts the support carrying the object (:func:`resting_bias`);
+    its parameters come from torch's current random state."""
+    net = make_network(n_features(template), n_outputs(template, config.contact_model),
+                       config.hidden, dtype)
+    if config.contact_model == "proposed":
+        resting_bias(net, template, config.output_scale, config.force_model)
+    return net
+
+
+def residual_weights(config):
+    """The :class:`~trainers.contact_gn.residuals.Weights` of ``config``: the defaults, its
+    ``weights`` over them, the task weights times its ``task_scale``."""
+    from trainers.contact_gn.residuals import Weights
+
+    w = dataclasses.replace(Weights(), **{k: float(v) for k, v in config.weights.items()})
+    return dataclasses.replace(w, task_pos=w.task_pos * config.task_scale,
+                               task_rot=w.task_rot * config.task_scale)
+
+
+def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, weights,
+                  consistency: float, *, output_scale: float, velocity_scale: float,
+                  force_model: str = "free", friction_model: str = "stick"):
+    """One step of a contact-proposal rollout from the outputs ``out`` (B, n_outputs) at
+    ``state`` (its :meth:`~trainers.contact_gn.template.TemplateModel.body_poses` ``poses``
+    and :func:`encode` ``anchors``): decode them, step the template, and weigh the step's
+    residual terms (:func:`~trainers.contact_gn.residuals.step_residuals`). Returns ``(next
+    state, its body poses, the terms, the contacts)``; training and the open-loop study
+    (:mod:`trainers.contact_gn.openloop`) share it."""
+    import torch
+
+    from trainers.contact_gn.residuals import step_residuals
+    from trainers.contact_gn.template import quat_to_mat
+
+    t = template
+    n_links = len(t.link_names)
+    n_first = n_links + len(t.extra_names)  # the collision bodies' first index
+    qdot, contacts = decode(t, out, state, output_scale, velocity_scale, anchors,
+                            force_model=force_model, friction=weights.friction)
+    world = state.pos.unsqueeze(1) + torch.einsum(
+        "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
+    nxt = t.step(state, qdot, world, contacts.forces, torque=contacts.torque())
+    poses_next = t.body_poses(nxt.q)
+    terms = step_residuals(
+        t, state, nxt, qdot, contacts, goal_pos, goal_quat, weights, consistency,
+        friction_model=friction_model, anchors=anchors,
+        poses=(poses[0][:, :n_links], poses[1][:, :n_links]),
+        poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links]),
+        collision_poses=(poses[0][:, n_first:], poses[1][:, n_first:]))
+    return nxt, poses_next, terms, contacts
+
+
 # ------------------------------------------------------------------------ the trainer
 class ContactGNPolicy(BasePolicy):
     """Deploys a trained contact-proposal network in the env (``joint_pos`` actions)."""
@@ -855,7 +908,6 @@ class ContactGNTrainer(Trainer):
     def _setup(self, env_id: str, seed: int) -> None:
         import torch
 
-        from trainers.contact_gn.residuals import Weights
         from trainers.contact_gn.solver import LevenbergMarquardt
 
         cfg = self.config
@@ -883,14 +935,9 @@ class ContactGNTrainer(Trainer):
         finally:
             env.close()
         t = self.template
-        self.net = make_network(n_features(t), n_outputs(t, cfg.contact_model), cfg.hidden,
-                                self._dtype)
-        if cfg.contact_model == "proposed":
-            resting_bias(self.net, t, cfg.output_scale, cfg.force_model)
+        self.net = initial_network(t, cfg, self._dtype)
         self.params = list(self.net.parameters())
-        w = dataclasses.replace(Weights(), **{k: float(v) for k, v in cfg.weights.items()})
-        self.weights = dataclasses.replace(w, task_pos=w.task_pos * cfg.task_scale,
-                                           task_rot=w.task_rot * cfg.task_scale)
+        self.weights = residual_weights(cfg)
         if cfg.solver == "gn":
             self.opt = LevenbergMarquardt(self.params, damping=cfg.damping,
                                           cg_iterations=cfg.cg_iterations)
@@ -1026,8 +1073,7 @@ class ContactGNTrainer(Trainer):
         import torch
 
         from trainers.contact_gn.penalty import PENALTY, penalty_step
-        from trainers.contact_gn.residuals import stack, step_residuals, task_residuals
-        from trainers.contact_gn.template import quat_to_mat
+        from trainers.contact_gn.residuals import stack, task_residuals
 
         t, cfg = self.template, self.config
         if start is None:
@@ -1041,7 +1087,6 @@ class ContactGNTrainer(Trainer):
         n_rollouts = start.q.shape[0]
 
         n_links = len(t.link_names)
-        n_first = n_links + len(t.extra_names)  # the collision bodies' first index
         penalty = cfg.contact_model == "penalty"
 
         def residual():
@@ -1060,20 +1105,11 @@ class ContactGNTrainer(Trainer):
                     terms.append(task_residuals(t, nxt, qdot, gpos, gquat, self.weights))
                     state, poses = nxt, poses_next
                     continue
-                qdot, contacts = decode(t, out, state, cfg.output_scale,
-                                        cfg.velocity_scale, anchors, force_model=cfg.force_model,
-                                        friction=self.weights.friction)
-                world = state.pos.unsqueeze(1) + torch.einsum(
-                    "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
-                nxt = t.step(state, qdot, world, contacts.forces, torque=contacts.torque())
-                poses_next = t.body_poses(nxt.q)
-                terms.append(step_residuals(
-                    t, state, nxt, qdot, contacts, gpos, gquat, self.weights, consistency,
-                    friction_model=cfg.friction_model, anchors=anchors,
-                    poses=(poses[0][:, :n_links], poses[1][:, :n_links]),
-                    poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links]),
-                    collision_poses=(poses[0][:, n_first:], poses[1][:, n_first:])))
-                state, poses = nxt, poses_next
+                state, poses, step_terms, _ = proposed_step(
+                    t, state, poses, out, anchors, gpos, gquat, self.weights, consistency,
+                    output_scale=cfg.output_scale, velocity_scale=cfg.velocity_scale,
+                    force_model=cfg.force_model, friction_model=cfg.friction_model)
+                terms.append(step_terms)
             if terms_out is not None:
                 terms_out[:] = terms
             if end_out is not None:
