@@ -4,7 +4,8 @@ optimisation on the template from the states along expert demonstrations.
     python -m leaderboards.template_hold --env CubeGrasp-v2 --step 85 --demos 16 \\
         [--solver adam --iterations 300 --learning-rate 0.01 | --solver gn --iterations 30] \\
         [--starts network bare expert] [--horizon 20] [--dt 0.01] [--no-table] [--at-rest] \\
-        [--task-scale 1] [--weights '{"slip": 10}'] [--json OUT.json]
+        [--task-scale 1] [--weights '{"slip": 10}'] [--force-model free] [--balance] \
+        [--json OUT.json]
 
 Each demonstration (:mod:`dexenvs.demos`) is replayed to step ``--step`` (85 of CubeGrasp's
 100: the cube lifted and held). From the batch of those states the contact-proposal residual
@@ -15,8 +16,9 @@ each of the starts named (``--starts``; network and expert by default):
 * ``network``: what an untrained policy network of the trainer proposes in those states (the
   support carrying the object's weight, every other pair without force), held over the
   horizon: where training starts.
-* ``bare``: the same with the support's force taken away (every pair starts without force):
-  the object starts falling, and nothing but the optimiser gives the weight to a pair.
+* ``bare``: the same with the support's force taken away (every pair starts without force;
+  with ``--balance`` the proposed wrench is zeroed too): the object starts falling, and
+  nothing but the optimiser gives the weight to a pair.
 * ``expert``: the contacts MuJoCo made in the same state, forces moved to static equilibrium,
   held over the horizon with the hand still (``OpenLoop.expert_outputs``): a hold.
 
@@ -28,7 +30,10 @@ optimiser. If the expert start is lowest and the others still fall, the search f
 moving object's expert start is only a crude hold, since its constant forces do not stop the
 motion; ``--at-rest`` sets the object's velocity to zero, and the expert's balanced contacts
 are then an exact hold. The object must be free (the cube tasks; WheelTurn's hinged wheel is
-not supported).
+not supported). ``--balance`` runs the trainer's ``balance`` parametrisation: the outputs also
+propose the contact wrench and the forces are corrected to it, shared among the pairs by their
+gaps (the ``network`` start's wrench carries the weight, and the pairs touching the lifted
+cube take it).
 """
 
 from __future__ import annotations
@@ -149,6 +154,7 @@ def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
         encode,
         initial_network,
         residual_weights,
+        wrench_index,
     )
 
     cfg = ContactGNConfig() if config is None else config
@@ -164,7 +170,7 @@ def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
     problem = OpenLoop(t, residual_weights(cfg), start, gpos, gquat, horizon=horizon,
                        output_scale=cfg.output_scale, velocity_scale=cfg.velocity_scale,
                        force_model=cfg.force_model, friction_model=cfg.friction_model,
-                       table=table)
+                       table=table, balance=cfg.balance)
     out = {}
     for name in starts:
         if name in ("network", "bare"):
@@ -177,6 +183,9 @@ def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
                 n = t.n_joints
                 for i in range(t.n_pairs):
                     first[:, n + 9 * i + 6:n + 9 * i + 9] = 0.0
+                if cfg.balance:  # nor the proposed wrench
+                    w = wrench_index(t)
+                    first[:, w:w + 6] = 0.0
         else:
             weight = t.mass * t.gravity.numpy()
             touching = states["touching"].copy()
@@ -233,15 +242,24 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task-scale", type=float, default=1.0)
     p.add_argument("--weights", default="{}", help="residual weights as JSON")
     p.add_argument("--friction-model", default="stick", choices=["stick", "coulomb"])
+    p.add_argument("--force-model", default="free", choices=["free", "cone", "push"],
+                   help="the pairs' force parametrisation (the expert start needs free)")
+    p.add_argument("--balance", action="store_true",
+                   help="propose the contact wrench and correct the forces to it (the "
+                        "trainer's balance=true)")
     p.add_argument("--seed", type=int, default=0, help="draws the untrained network")
     p.add_argument("--json", default=None, help="also write the results here")
     args = p.parse_args(argv)
     if args.demos < 1 or args.iterations < 0 or args.horizon < 1:
         p.error("need --demos >= 1, --iterations >= 0 and --horizon >= 1")
+    if args.force_model != "free" and "expert" in args.starts:
+        p.error("the expert start writes MuJoCo's world forces, which only --force-model free "
+                "takes as they are")
     try:
         weights = json.loads(args.weights)
         cfg = ContactGNConfig(weights=weights, task_scale=args.task_scale,
-                              friction_model=args.friction_model)
+                              friction_model=args.friction_model,
+                              force_model=args.force_model, balance=args.balance)
     except (json.JSONDecodeError, ValueError, TypeError) as e:
         p.error(f"--weights / --task-scale: {e}")
     env_id = resolve_env_id(args.env)

@@ -129,6 +129,33 @@ def test_expert_outputs_hold_a_resting_cube_and_no_force_drops_it(resting):
     np.testing.assert_allclose(gone.path[:, -1, 2], dropped.path[:, -1, 2], atol=1e-12)
 
 
+def test_balance_expert_outputs_propose_their_own_wrench(resting):
+    """With ``balance`` the expert start proposes its forces' own wrench, so the correction
+    leaves them as they are and the resting cube stays put; the same outputs with the wrench
+    zeroed drop it, whatever the pairs propose (the wrench alone sets the motion)."""
+    u = resting
+    t = template_for(u, LINKS_, "float64")
+    t.dt = 0.04
+    start = t.initial_state(np.repeat(u.data.qpos[None], 2, 0), np.zeros((2, u.model.nv)))
+    problem = OpenLoop(t, Weights(), start, start.pos.clone(), None, horizon=3,
+                       output_scale=0.1, velocity_scale=2.0, balance=True)
+    forces, points, touching = mujoco_pair_contacts(u.model, u.data, t.object_geoms,
+                                                    _groups(u))
+    balanced = equilibrium_forces(forces, points, touching, start.pos[0].numpy(),
+                                  t.mass * t.gravity.numpy())
+    out = problem.expert_outputs(np.stack([balanced] * 2), np.stack([points] * 2),
+                                 np.stack([touching] * 2))
+    held = problem.evaluate(problem.repeat(out))
+    assert np.abs(held.path - held.path[:, :1]).max() < 1e-9
+    np.testing.assert_allclose(held.forces[:, 0, -1], [balanced[-1]] * 2, atol=1e-9)
+    from trainers.contact_gn.trainer import wrench_index
+
+    out[:, wrench_index(t):] = 0.0
+    dropped = problem.evaluate(problem.repeat(out))
+    fall = dropped.path[:, 0, 2] - dropped.path[:, -1, 2]
+    np.testing.assert_allclose(fall, 9.81 * 0.04 ** 2 * 3 * 4 / 2, rtol=1e-3)
+
+
 def test_optimise_lowers_the_residual_and_leaves_its_input(resting):
     _, problem = _problem(resting, 3)
     raw = problem.repeat(torch.zeros(2, problem.n_out, dtype=torch.float64))

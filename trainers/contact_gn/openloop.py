@@ -75,13 +75,14 @@ class OpenLoop:
     outputs ``raw`` of shape (B, horizon, n_outputs): the network's output layout
     (:func:`~trainers.contact_gn.trainer.n_outputs`), decoded exactly as in training, at
     full consistency. ``table=False`` zeroes the table pairs' forces (their points are still
-    proposed), to ask what the links alone would do."""
+    proposed), to ask what the links alone would do. ``balance``: the outputs also propose the
+    contact wrench, and the forces are corrected to it (the trainer's ``balance``)."""
 
     def __init__(self, template: TemplateModel, weights: Weights, start: State,
                  goal_pos: torch.Tensor | None, goal_quat: torch.Tensor | None, *,
                  horizon: int, output_scale: float, velocity_scale: float,
                  force_model: str = "free", friction_model: str = "stick",
-                 table: bool = True) -> None:
+                 table: bool = True, balance: bool = False) -> None:
         from trainers.contact_gn.trainer import n_outputs
 
         if horizon < 1:
@@ -91,7 +92,8 @@ class OpenLoop:
         self.horizon = int(horizon)
         self.output_scale, self.velocity_scale = float(output_scale), float(velocity_scale)
         self.force_model, self.friction_model = force_model, friction_model
-        self.n_out = n_outputs(template, "proposed")
+        self.balance = bool(balance)
+        self.n_out = n_outputs(template, "proposed", self.balance)
         self.batch = int(start.q.shape[0])
         mask = torch.ones(self.n_out, dtype=template.dtype)
         n, k = template.n_joints, template.n_pairs
@@ -121,7 +123,7 @@ class OpenLoop:
                 t, state, poses, raw[:, h], anchors, self.goal_pos, self.goal_quat,
                 self.weights, 1.0, output_scale=self.output_scale,
                 velocity_scale=self.velocity_scale, force_model=self.force_model,
-                friction_model=self.friction_model)
+                friction_model=self.friction_model, balance=self.balance)
             terms.append(step_terms)
             path.append(state.pos)
             forces.append(contacts.forces)
@@ -156,8 +158,9 @@ class OpenLoop:
         the world ``points`` (B, K, 3) on both bodies, where ``active`` (B, K); inactive pairs
         get no force and their anchors' points; joint velocities 0. A table pair's point is
         the object's point (its partner point on the table plane is derived from it, as in
-        training). Only ``force_model="free"`` takes a world force as it is."""
-        from trainers.contact_gn.trainer import encode, force_unit
+        training). Only ``force_model="free"`` takes a world force as it is. With ``balance``
+        the proposed contact wrench is the forces' own (so the correction leaves them be)."""
+        from trainers.contact_gn.trainer import encode, force_unit, wrench_index
 
         if self.force_model != "free":
             raise ValueError("expert_outputs writes world forces into the outputs, which only "
@@ -190,6 +193,12 @@ class OpenLoop:
                 d_link = torch.zeros_like(d_obj)
             out[:, base:base + 3] = torch.where(on[:, i:i + 1], d_obj, 0.0)
             out[:, base + 3:base + 6] = torch.where(on[:, i:i + 1], d_link, 0.0)
+        if self.balance:
+            w = wrench_index(t)
+            lever = float(t.object_half.max())
+            out[:, w:w + 3] = f.sum(1) / unit
+            out[:, w + 3:w + 6] = torch.linalg.cross(p - s.pos.unsqueeze(1), f,
+                                                     dim=-1).sum(1) / (unit * lever)
         return out
 
     def optimise(self, raw: torch.Tensor, solver: str = "adam", iterations: int = 300,

@@ -184,6 +184,18 @@ class ContactGNConfig:
     tangential part free in the tangent plane, with the ``cone`` residual keeping it inside the
     cone (a pair can carry a load by friction before its push has grown to hold it, which the
     saturating map of ``cone`` cannot)."""
+    balance: bool = False
+    """The network also proposes the contact wrench on the object (a net force and a moment
+    about its centre of mass, six more outputs, starting at the weight's support), and the
+    pairs' proposed forces are corrected by the least change that sums to that wrench, a
+    pair's share of the change weighted down by its gap (:func:`balance_forces`: a pair
+    :data:`BALANCE_GAP` from touching takes half a touching pair's share, one 15 cm away a
+    225th). The same motions and forces are reachable as without it (any forces give back
+    their own wrench), but the object's motion is set by six outputs directly, and a change of
+    the pairs' forces that the consistency terms ask for no longer moves it: measured with the
+    open-loop study, the default parametrisation's hold is a narrow valley and its table pair
+    keeps carrying a lifted cube from 15 cm below (README, contact_gn section). Not for a
+    hinged object, whose hinge takes the rest of the wrench."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
     e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
@@ -253,6 +265,9 @@ class ContactGNConfig:
             raise ValueError("table_torsion models the face's torsional friction at one bound; "
                              "table_corners already resists spin with four corner pairs: "
                              "choose one")
+        if self.balance and self.contact_model != "proposed":
+            raise ValueError("balance corrects proposed forces; contact_model='penalty' "
+                             "proposes none")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"hidden must be positive layer sizes, got {self.hidden!r}")
         if not 0 <= self.continue_fraction < 1:
@@ -449,12 +464,13 @@ def n_torsions(template) -> int:
     return template.table_pairs if template.table_torsion else 0
 
 
-def n_outputs(template, contact_model: str) -> int:
+def n_outputs(template, contact_model: str, balance: bool = False) -> int:
     """Joint velocities, plus 9 numbers per contact pair (and one torsional moment per table
-    pair with ``table_torsion``) when the network proposes contacts."""
+    pair with ``table_torsion``, and the six numbers of the contact wrench with ``balance``)
+    when the network proposes contacts."""
     if contact_model != "proposed":
         return template.n_joints
-    return template.n_joints + 9 * template.n_pairs + n_torsions(template)
+    return template.n_joints + 9 * template.n_pairs + n_torsions(template) + 6 * bool(balance)
 
 
 def force_unit(template) -> float:
@@ -521,14 +537,18 @@ def cone_forces(raw, normals, friction: float, saturate: bool = True):
     return fn.unsqueeze(-1) * (normals + t)
 
 
-def resting_bias(net, template, output_scale: float, force_model: str = "free") -> None:
+def resting_bias(net, template, output_scale: float, force_model: str = "free",
+                 balance: bool = False) -> None:
     """Start the network at static equilibrium: the object's support (the table pairs, or the
     palm pair for an in-hand task) proposes forces carrying the object's weight, one table pair
     at the bottom face's centre (several: evenly spread on a ring of half the face's
     half-width, sharing the weight), so the first rollouts do not drop the object (a fall of
     metres over a rollout dwarfs every other residual and the optimiser spends its first steps
     undoing it). The other pairs start at zero force; with ``force_model="cone"`` (or
-    ``"push"``) at a normal output of ``CONE_START`` instead (:data:`CONE_EPS` says why)."""
+    ``"push"``) at a normal output of ``CONE_START`` instead (:data:`CONE_EPS` says why). With
+    ``balance`` the proposed contact wrench carries the weight instead, and the support pairs
+    start at their points without force: :func:`balance_forces` then gives the weight to
+    whichever pairs touch (the table at rest, the fingers holding a lifted object)."""
     import torch
 
     n, k = template.n_joints, len(template.link_names)
@@ -539,6 +559,10 @@ def resting_bias(net, template, output_scale: float, force_model: str = "free") 
     if template.hinge:  # the hinge carries the object
         return
     weight = -template.mass * float(template.gravity[2])
+    if balance:
+        with torch.no_grad():
+            net[-1].bias[wrench_index(template) + 2] = weight / (output_scale
+                                                                 * force_unit(template))
     if template.table_z is not None:
         bases = [n + 9 * (k + i) for i in range(template.table_pairs)]
         share = weight / template.table_pairs
@@ -556,17 +580,86 @@ def resting_bias(net, template, output_scale: float, force_model: str = "free") 
                     bias[base + 0] = 0.5 * half[0] * np.cos(a) / output_scale
                     bias[base + 1] = 0.5 * half[1] * np.sin(a) / output_scale
                 bias[base + 2] = -float(half[2]) / output_scale
+            if balance:  # the wrench carries the weight; the pairs near the object take it
+                continue
             share_raw = share / (output_scale * force_unit(template))
             if force_model in ("cone", "push"):  # the normal's number, pushing up (cone_forces)
                 share_raw = _smooth_abs_inverse(share_raw)
             bias[base + 8] = share_raw
 
 
+BALANCE_GAP = 0.01
+"""``balance``: the gap (m) at which a pair takes half the share of the balancing change that a
+touching pair takes (:func:`balance_forces`)."""
+
+
+def wrench_index(template) -> int:
+    """Where the proposed contact wrench's six outputs start (``balance``)."""
+    return template.n_joints + 9 * template.n_pairs + n_torsions(template)
+
+
+def pair_gaps(template, state, anchors, link_poses):
+    """(B, K) the distance of each pair's bodies: a link's nearest point to the object
+    (``anchors``, :func:`encode`) from the object's, and for the table pairs the height of
+    the object's lowest corner above the table (0 when below)."""
+    import torch
+
+    from trainers.contact_gn.residuals import _geometry
+    from trainers.contact_gn.template import quat_to_mat, rotate
+
+    rot = quat_to_mat(state.quat)
+    link_pos, link_mat = link_poses
+    obj_anchor, link_anchor = anchors
+    d = (state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), obj_anchor)
+         - link_pos - rotate(link_mat, link_anchor))
+    gaps = [d.pow(2).sum(-1).add(1e-12).sqrt()]
+    n_table = template.n_pairs - len(template.link_names)
+    if n_table:
+        low = (state.pos[:, 2:3] + rotate(rot.unsqueeze(1), _geometry(template).corners)[..., 2]
+               ).min(-1, keepdim=True).values
+        gaps.append(torch.relu(low - template.table_z).expand(-1, n_table))
+    return torch.cat(gaps, 1)
+
+
+def balance_forces(template, state, points, forces, wrench, gaps, torque=None):
+    """The forces (B, K, 3) nearest to ``forces`` whose net force and moment about the object's
+    centre of mass (plus ``torque`` (B, 3), a moment already acting, e.g. the table's torsion)
+    are ``wrench`` (B, 6): the change of pair ``k`` is weighted by ``1 + (gap_k /
+    BALANCE_GAP)^2`` (``gaps`` (B, K), :func:`pair_gaps`), so the pairs in contact take it and
+    one far from the object next to none. ``points`` (B, K, 3): the world points on the object
+    where the forces act. The moment rows are scaled by the object's size, and a ridge of
+    1e-9 of the system's mean diagonal keeps the 6 x 6 solve regular when the points are
+    collinear (the wrench is then met as nearly as they allow)."""
+    import torch
+
+    lever = float(template.object_half.max())
+    r = (points - state.pos.unsqueeze(1)) / lever
+    zero = torch.zeros_like(r[..., 0])
+    skew = torch.stack([torch.stack([zero, -r[..., 2], r[..., 1]], -1),
+                        torch.stack([r[..., 2], zero, -r[..., 0]], -1),
+                        torch.stack([-r[..., 1], r[..., 0], zero], -1)], -2)  # r x . (B,K,3,3)
+    eye = torch.eye(3, dtype=r.dtype).expand_as(skew)
+    g = torch.cat([eye, skew], -2)  # (B, K, 6, 3): force and scaled moment of each pair
+    inv_w = 1.0 / (1.0 + (gaps / BALANCE_GAP).pow(2))
+    target = torch.cat([wrench[:, :3], wrench[:, 3:] / lever], -1)
+    if torque is not None:
+        target = target - torch.cat([torch.zeros_like(torque), torque / lever], -1)
+    have = torch.einsum("bkij,bkj->bi", g, forces)
+    m = torch.einsum("bk,bkij,bklj->bil", inv_w, g, g)
+    ridge = 1e-9 * m.diagonal(dim1=-2, dim2=-1).mean(-1)
+    m = m + ridge[:, None, None] * torch.eye(6, dtype=r.dtype)
+    lam = torch.linalg.solve(m, (target - have).unsqueeze(-1)).squeeze(-1)
+    return forces + inv_w.unsqueeze(-1) * torch.einsum("bkij,bi->bkj", g, lam)
+
+
 def decode(template, out, state, output_scale, velocity_scale, anchors, *,
-           force_model: str = "free", friction: float = 0.8):
+           force_model: str = "free", friction: float = 0.8, balance: bool = False,
+           link_poses=None):
     """Network output -> (joint velocities, Contacts). Link pairs' points are offsets from the
     nearest points of link and object (``anchors``, from :func:`encode`). ``force_model``: as
-    :class:`ContactGNConfig` has it; ``friction``: the cone's ``mu`` (``Weights.friction``)."""
+    :class:`ContactGNConfig` has it; ``friction``: the cone's ``mu`` (``Weights.friction``);
+    ``balance``: correct the forces to the proposed contact wrench (:func:`balance_forces`),
+    with the contact links' ``link_poses`` (positions, rotations) when already computed."""
     import torch
 
     from trainers.contact_gn.residuals import Contacts
@@ -613,17 +706,32 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
     elif force_model not in FORCE_MODELS:
         raise ValueError(f"force_model must be one of {', '.join(FORCE_MODELS)}, got "
                          f"{force_model!r}")
-    return qdot, Contacts(obj, partner, force, torsion)
+    contacts = Contacts(obj, partner, force, torsion)
+    if balance:
+        if template.hinge:
+            raise ValueError("balance needs a free object: a hinge takes part of the wrench")
+        if link_poses is None:
+            link_poses = template.link_poses(state.q)
+        w = out[:, wrench_index(template):wrench_index(template) + 6]
+        unit = output_scale * force_unit(template)
+        wrench = torch.cat([unit * w[:, :3],
+                            (unit * float(template.object_half.max())) * w[:, 3:]], -1)
+        world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), obj)
+        contacts.forces = balance_forces(template, state, world, force, wrench,
+                                         pair_gaps(template, state, anchors, link_poses),
+                                         contacts.torque())
+    return qdot, contacts
 
 
 def initial_network(template, config, dtype):
     """The untrained policy network of ``config`` for ``template`` (torch ``dtype``): small
     outputs, and with proposed contacts the support carrying the object (:func:`resting_bias`);
     its parameters come from torch's current random state."""
-    net = make_network(n_features(template), n_outputs(template, config.contact_model),
+    net = make_network(n_features(template),
+                       n_outputs(template, config.contact_model, config.balance),
                        config.hidden, dtype)
     if config.contact_model == "proposed":
-        resting_bias(net, template, config.output_scale, config.force_model)
+        resting_bias(net, template, config.output_scale, config.force_model, config.balance)
     return net
 
 
@@ -639,7 +747,8 @@ def residual_weights(config):
 
 def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, weights,
                   consistency: float, *, output_scale: float, velocity_scale: float,
-                  force_model: str = "free", friction_model: str = "stick"):
+                  force_model: str = "free", friction_model: str = "stick",
+                  balance: bool = False):
     """One step of a contact-proposal rollout from the outputs ``out`` (B, n_outputs) at
     ``state`` (its :meth:`~trainers.contact_gn.template.TemplateModel.body_poses` ``poses``
     and :func:`encode` ``anchors``): decode them, step the template, and weigh the step's
@@ -655,7 +764,9 @@ def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, wei
     n_links = len(t.link_names)
     n_first = n_links + len(t.extra_names)  # the collision bodies' first index
     qdot, contacts = decode(t, out, state, output_scale, velocity_scale, anchors,
-                            force_model=force_model, friction=weights.friction)
+                            force_model=force_model, friction=weights.friction,
+                            balance=balance,
+                            link_poses=(poses[0][:, :n_links], poses[1][:, :n_links]))
     world = state.pos.unsqueeze(1) + torch.einsum(
         "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
     nxt = t.step(state, qdot, world, contacts.forces, torque=contacts.torque())
@@ -677,8 +788,10 @@ class ContactGNPolicy(BasePolicy):
                  velocity_scale: float, stiffness: float, loss_curve=None,
                  contact_model: str = "proposed", table_pairs: int = 1,
                  table_corners: bool = False, table_torsion: bool = False,
-                 force_model: str = "free", friction: float = 0.8, **info) -> None:
+                 force_model: str = "free", friction: float = 0.8, balance: bool = False,
+                 **info) -> None:
         super().__init__(**info)
+        self.balance = bool(balance)
         if force_model not in FORCE_MODELS:
             raise CheckpointError(f"force_model must be one of {', '.join(FORCE_MODELS)}, got "
                                   f"{force_model!r}")
@@ -713,7 +826,10 @@ class ContactGNPolicy(BasePolicy):
                                      table_corners=self.table_corners,
                                      table_torsion=self.table_torsion)
         n_in = n_features(self.template)
-        n_out = n_outputs(self.template, self.contact_model)
+        if self.balance and self.template.hinge:
+            raise CheckpointError("a balance policy needs a free object; "
+                                  f"{env.spec.id if env.spec else env} has a hinged one")
+        n_out = n_outputs(self.template, self.contact_model, self.balance)
         net = make_network(n_in, n_out, self.hidden, torch.float64)
         state = net.state_dict()
         if set(state) != set(self.weights) or any(
@@ -764,7 +880,8 @@ class ContactGNPolicy(BasePolicy):
             else:
                 qdot, contacts = decode(
                     t, out, state, self.output_scale, self.velocity_scale, anchors,
-                    force_model=self.force_model, friction=self.friction)
+                    force_model=self.force_model, friction=self.friction,
+                    balance=self.balance)
         self._command = qdot
         self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low, t.act_high)
         if contacts is not None:
@@ -804,7 +921,8 @@ class ContactGNPolicy(BasePolicy):
             for _ in range(int(steps)):
                 x, anchors = encode(t, state, gp, gq)
                 qdot, c = decode(t, self.net(x), state, self.output_scale, self.velocity_scale,
-                                 anchors, force_model=self.force_model, friction=self.friction)
+                                 anchors, force_model=self.force_model, friction=self.friction,
+                                 balance=self.balance)
                 world = state.pos.unsqueeze(1) + torch.einsum(
                     "bij,bkj->bki", quat_to_mat(state.quat), c.obj_points)
                 state = t.step(state, qdot, world, c.forces, torque=c.torque())
@@ -852,7 +970,8 @@ class ContactGNPolicy(BasePolicy):
                 "stiffness": self.stiffness, "loss_curve": self.loss_curve,
                 "contact_model": self.contact_model, "table_pairs": self.table_pairs,
                 "table_corners": self.table_corners, "table_torsion": self.table_torsion,
-                "force_model": self.force_model, "friction": self.friction}
+                "force_model": self.force_model, "friction": self.friction,
+                "balance": self.balance}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -877,7 +996,7 @@ class ContactGNPolicy(BasePolicy):
                    table_pairs=table_pairs, table_corners=bool(extra.get("table_corners", False)),
                    table_torsion=bool(extra.get("table_torsion", False)),
                    force_model=str(extra.get("force_model", "free")), friction=friction,
-                   **kw,
+                   balance=bool(extra.get("balance", False)), **kw,
                    **cls._common(manifest))
 
 
@@ -926,6 +1045,9 @@ class ContactGNTrainer(Trainer):
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
                                  f"{env_id} needs contact_model='proposed'")
+            if cfg.balance and self.template.hinge:
+                raise ValueError(f"balance proposes the whole contact wrench on a free object; "
+                                 f"the hinge of {env_id} takes part of it")
             self._pool = self._draw_states(env, cfg.pool)
             self._test_pool = self._draw_states(env, cfg.test_rollouts)
             self._demo_pool = (self._demo_states(env, env_id) if cfg.demo_fraction > 0
@@ -1108,7 +1230,8 @@ class ContactGNTrainer(Trainer):
                 state, poses, step_terms, _ = proposed_step(
                     t, state, poses, out, anchors, gpos, gquat, self.weights, consistency,
                     output_scale=cfg.output_scale, velocity_scale=cfg.velocity_scale,
-                    force_model=cfg.force_model, friction_model=cfg.friction_model)
+                    force_model=cfg.force_model, friction_model=cfg.friction_model,
+                    balance=cfg.balance)
                 terms.append(step_terms)
             if terms_out is not None:
                 terms_out[:] = terms
@@ -1268,6 +1391,6 @@ class ContactGNTrainer(Trainer):
                                contact_model=cfg.contact_model, table_pairs=cfg.table_pairs,
                                table_corners=cfg.table_corners, table_torsion=cfg.table_torsion,
                                force_model=cfg.force_model, friction=self.weights.friction,
-                               output_scale=cfg.output_scale,
+                               balance=cfg.balance, output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
