@@ -267,3 +267,19 @@ def test_the_reach_term_is_off_by_default_and_measures_each_links_gap(parts):
     dist = gap.norm(dim=-1)
     assert torch.all((dist > 0.4) & (dist < 0.5)), dist
     assert torch.all(gap[:, 0] > 0.3)
+
+
+def test_overlap_margin_forgives_that_depth_of_the_links(parts):
+    """``overlap_margin`` takes its depth off every link sample's penetration: the deepest
+    overlap falls by exactly the margin, and a margin deeper than it leaves none."""
+    t, q0, link_pos = parts
+    state, contacts, qdot = _resting(t, q0, link_pos)
+    state, contacts, qdot = _violate("overlap", t, state, contacts, qdot, link_pos)
+    w = Weights()
+    deepest = _norms(_terms(t, state, contacts, qdot))["overlap"] / w.overlap
+    assert deepest > 1e-3
+    half = dataclasses.replace(w, overlap_margin=0.5 * deepest)
+    assert _norms(_terms(t, state, contacts, qdot, weights=half))["overlap"] == pytest.approx(
+        w.overlap * 0.5 * deepest, rel=1e-9)
+    deep = dataclasses.replace(w, overlap_margin=1.01 * deepest)
+    assert _norms(_terms(t, state, contacts, qdot, weights=deep))["overlap"] == 0.0

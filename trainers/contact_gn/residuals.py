@@ -8,7 +8,8 @@ points, the terms are (each a tensor ``(B, ...)``, already multiplied by its wei
 * ``gap_force``  ``(P_k - Q_k) ⊗ f_k``, the 9 products of the paper's Eq. (1): zero when the
   points meet *or* the force vanishes, so the optimiser may choose either;
 * ``force``      ``f_k`` (the force magnitude term of Eq. (1); a small regulariser);
-* ``overlap``    depth by which link shapes (and the template's collision bodies, e.g. the
+* ``overlap``    depth (less ``Weights.overlap_margin`` for the contact links) by which
+  link shapes (and the template's collision bodies, e.g. the
   rest of the hand above WheelTurn's wheel) sink into the object (a box, or a union of shapes
   for a hinged wheel), and the object box into the table (the overlap ``o`` of Eq. (1));
 * ``table``      depth by which link shapes sink below the table top;
@@ -95,6 +96,12 @@ class Weights:
     see no gain in moving them there before it ends."""
     friction: float = 0.8
     """Friction coefficient of the cone (not a weight)."""
+    overlap_margin: float = 0.0
+    """Depth (m) to which a contact link may sink into the object before ``overlap`` counts it
+    (not a weight). MuJoCo's soft contacts hold an object with the links about a millimetre
+    inside it: with no margin the residual pushes the links out of such a grip, and the
+    template's links then carry the object from a few millimetres away, which MuJoCo cannot
+    (CubeGrasp, README's contact_gn section)."""
 
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -329,7 +336,8 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     world = link_pos[:, geo.sample_link] + rotate(link_mat[:, geo.sample_link],
                                                    geo.sample_points)
     in_obj = rotate(rot.transpose(-1, -2).unsqueeze(1), world - state.pos.unsqueeze(1))
-    overlap = [torch.relu(geo.sample_radii - template.object_shape.sdf(in_obj))]
+    overlap = [torch.relu(geo.sample_radii - w.overlap_margin
+                          - template.object_shape.sdf(in_obj))]
     if template.collision_names:
         if collision_poses is None:
             pos_all, mat_all = template.body_poses(state.q)
