@@ -4,8 +4,11 @@ optimisation on the template from the states along expert demonstrations.
     python -m leaderboards.template_hold --env CubeGrasp-v2 --step 85 --demos 16 \\
         [--solver adam --iterations 300 --learning-rate 0.01 | --solver gn --iterations 30] \\
         [--starts network bare expert] [--horizon 20] [--dt 0.01] [--no-table] [--at-rest] \\
-        [--task-scale 1] [--weights '{"slip": 10}'] [--force-model free] [--balance] \
+        [--task-scale 1] [--weights '{"slip": 10}'] [--force-model free] [--balance] \\
         [--json OUT.json]
+    python -m leaderboards.template_hold --env CubeGrasp-v2 --step 75 --demos 8 \\
+        --horizon 25 --policy DIR
+
 
 Each demonstration (:mod:`dexenvs.demos`) is replayed to step ``--step`` (85 of CubeGrasp's
 100: the cube lifted and held). From the batch of those states the contact-proposal residual
@@ -34,6 +37,12 @@ not supported). ``--balance`` runs the trainer's ``balance`` parametrisation: th
 propose the contact wrench and the forces are corrected to it, shared among the pairs by their
 gaps (the ``network`` start's wrench carries the weight, and the pairs touching the lifted
 cube take it).
+
+``--policy DIR`` studies a trained contact_gn policy instead (:func:`policy_pairs`): its
+network rolled out in its own template from the same states (``--horizon`` steps), printing
+every 4 steps the object's height change and, per pair, the median gap and force, and the
+force's vertical part. A vertical force at a link on the cube's side is friction alone, which
+MuJoCo gives only to a squeeze; a force across a gap of millimetres, MuJoCo does not give.
 """
 
 from __future__ import annotations
@@ -207,6 +216,53 @@ def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
     return out
 
 
+def policy_pairs(policy, states: dict, horizon: int, env_id: str) -> dict:
+    """Roll a trained contact-proposal ``policy`` (its network, in its own template, as
+    :meth:`~trainers.contact_gn.trainer.ContactGNPolicy.imagine` does) from each of the
+    ``states`` for ``horizon`` steps. Returns ``gaps`` (horizon, B, K): each pair's gap
+    (:func:`~trainers.contact_gn.trainer.pair_gaps`, m), ``forces`` (horizon, B, K, 3): its
+    proposed force, and ``height`` (horizon + 1, B): the object's height change. It tells
+    whether the template carries the object with the links on it, and how (vertical forces
+    at side contacts are friction alone)."""
+    import gymnasium as gym
+    import numpy as np
+    import torch
+
+    from trainers.contact_gn.template import quat_to_mat, rotate
+    from trainers.contact_gn.trainer import decode, encode, pair_gaps
+
+    if getattr(policy, "contact_model", None) != "proposed":
+        raise ValueError("policy_pairs rolls out proposed contacts: give a contact_gn policy "
+                         "with contact_model='proposed'")
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon!r}")
+    env = gym.make(env_id)
+    try:
+        env.reset(seed=0)
+        policy.bind(env.unwrapped)
+    finally:
+        env.close()
+    t = policy.template
+    s = t.initial_state(states["qpos"], states["qvel"])
+    gp = torch.as_tensor(states["goal_pos"], dtype=t.dtype)
+    gq = None if states["goal_quat"] is None else torch.as_tensor(states["goal_quat"],
+                                                                   dtype=t.dtype)
+    z0 = s.pos[:, 2].clone()
+    gaps, forces, height = [], [], [np.zeros(len(z0))]
+    with torch.no_grad():
+        for _ in range(int(horizon)):
+            x, anchors = encode(t, s, gp, gq)
+            qdot, c = decode(t, policy.net(x), s, policy.output_scale, policy.velocity_scale,
+                             anchors, force_model=policy.force_model, friction=policy.friction,
+                             balance=policy.balance)
+            gaps.append(pair_gaps(t, s, anchors, t.link_poses(s.q)).numpy())
+            forces.append(c.forces.numpy())
+            world = s.pos.unsqueeze(1) + rotate(quat_to_mat(s.quat).unsqueeze(1), c.obj_points)
+            s = t.step(s, qdot, world, c.forces, torque=c.torque())
+            height.append((s.pos[:, 2] - z0).numpy())
+    return {"gaps": np.array(gaps), "forces": np.array(forces), "height": np.array(height)}
+
+
 def _line(s: dict) -> str:
     top = sorted(s["terms"].items(), key=lambda kv: -kv[1])[:4]
     return (f"loss {s['loss']:.3g} ({', '.join(f'{k} {v:.2g}' for k, v in top)}); object "
@@ -249,6 +305,10 @@ def main(argv: list[str] | None = None) -> int:
                         "trainer's balance=true)")
     p.add_argument("--seed", type=int, default=0, help="draws the untrained network")
     p.add_argument("--json", default=None, help="also write the results here")
+    p.add_argument("--policy", default=None,
+                   help="instead of the open-loop study, roll this trained contact_gn policy "
+                        "out in its template from the states and print each pair's gap and "
+                        "force every 4 steps")
     args = p.parse_args(argv)
     if args.demos < 1 or args.iterations < 0 or args.horizon < 1:
         p.error("need --demos >= 1, --iterations >= 0 and --horizon >= 1")
@@ -275,6 +335,27 @@ def main(argv: list[str] | None = None) -> int:
             p.error(f"--dt must be > 0 seconds, got {args.dt}")
         states["template"].dt = float(args.dt)
     n = len(states["qpos"])
+    if args.policy is not None:
+        import numpy as np
+
+        from trainers.api import load_policy
+
+        pairs = policy_pairs(load_policy(args.policy), states, args.horizon, env_id)
+        names = ", ".join(links) + (", table" if states["template"].table_z is not None else "")
+        print(f"{env_id}: {args.policy} from {n} states at step {args.step}, medians over the "
+              f"states (pairs: {names})")
+        for h in range(0, args.horizon, 4):
+            f = pairs["forces"][h]
+            print(f"  step {h:2d}: object {100 * np.median(pairs['height'][h]):+.1f} cm; gap mm "
+                  f"{np.round(1000 * np.median(pairs['gaps'][h], 0), 1).tolist()}; force N "
+                  f"{np.round(np.median(np.linalg.norm(f, axis=-1), 0), 3).tolist()}, of it "
+                  f"vertical {np.round(np.median(f[..., 2], 0), 3).tolist()}")
+        print(f"  end: object {100 * np.median(pairs['height'][-1]):+.1f} cm")
+        if args.json:
+            write_json(args.json, {"env_id": env_id, "step": args.step, "states": n,
+                                   "policy": args.policy,
+                                   **{k: v.tolist() for k, v in pairs.items()}})
+        return 0
     print(f"{env_id}: {n} states at step {args.step} ({args.dataset}, {args.split} split); "
           f"{args.solver}, {args.iterations} iterations, horizon {args.horizon} x "
           f"{states['template'].dt:g} s"

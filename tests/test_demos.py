@@ -325,3 +325,32 @@ def test_template_hold_states_and_run(report, tmp_path, capsys):
     assert "object at rest" in text and "object height +0.0 cm, farthest 0.0 cm" in text
     saved = json.loads(out.read_text())
     assert saved["states"] == n and set(saved["results"]) == {"expert"}
+
+
+def test_template_hold_rolls_a_trained_policy_out(report, tmp_path, capsys):
+    """``--policy``: a (barely trained) balance policy rolled out in its template from the
+    lifted cube: per step and pair a gap and a force; the forces it proposes carry the
+    cube's weight (its wrench), and the lifted cube's table pair is far below it."""
+    import trainers
+    from leaderboards.template_hold import demo_states, main, policy_pairs
+    from trainers.contact_gn.trainer import LINKS
+
+    policy = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
+                           hidden=(8,), test_rollouts=2, balance=True).fit(
+        ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    ds = demos.load(ENV, split="all")
+    states = demo_states(ENV, ds, 85, LINKS["CubeGrasp"])
+    pairs = policy_pairs(policy, states, 3, ENV)
+    n, k = len(ds), len(LINKS["CubeGrasp"]) + 1
+    assert pairs["gaps"].shape == (3, n, k) and pairs["forces"].shape == (3, n, k, 3)
+    assert pairs["height"].shape == (4, n) and np.all(pairs["height"][0] == 0.0)
+    assert np.all(pairs["gaps"][0, :, -1] > 0.05)  # the table, 8 cm and more below
+    weight = 0.070875 * 9.81
+    np.testing.assert_allclose(pairs["forces"][0, ..., 2].sum(-1), weight, rtol=0.2)
+    path = policy.save(tmp_path / "p")
+    assert main(["--env", "CubeGrasp-v2", "--split", "all", "--horizon", "5",
+                 "--policy", str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "step  4: object" in text and "gap mm" in text and "end: object" in text
+    with pytest.raises(ValueError, match="horizon"):
+        policy_pairs(policy, states, 0, ENV)

@@ -192,10 +192,10 @@ class ContactGNConfig:
     :data:`BALANCE_GAP` from touching takes half a touching pair's share, one 15 cm away a
     225th). The same motions and forces are reachable as without it (any forces give back
     their own wrench), but the object's motion is set by six outputs directly, and a change of
-    the pairs' forces that the consistency terms ask for no longer moves it: measured with the
-    open-loop study, the default parametrisation's hold is a narrow valley and its table pair
-    keeps carrying a lifted cube from 15 cm below (README, contact_gn section). Not for a
-    hinged object, whose hinge takes the rest of the wrench."""
+    the pairs' forces that the consistency terms ask for no longer moves it. Without it, the
+    open-loop study found the hold of a lifted cube a narrow valley, and the table pair kept
+    carrying the cube from 15 cm below; with it, the fingers carry it (README, contact_gn
+    section). Not for a hinged object, whose hinge takes the rest of the wrench."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
     e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
