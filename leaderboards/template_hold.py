@@ -228,8 +228,7 @@ def policy_pairs(policy, states: dict, horizon: int, env_id: str) -> dict:
     import numpy as np
     import torch
 
-    from trainers.contact_gn.template import quat_to_mat, rotate
-    from trainers.contact_gn.trainer import decode, encode, pair_gaps
+    from trainers.contact_gn.trainer import pair_gaps
 
     if getattr(policy, "contact_model", None) != "proposed":
         raise ValueError("policy_pairs rolls out proposed contacts: give a contact_gn policy "
@@ -249,17 +248,10 @@ def policy_pairs(policy, states: dict, horizon: int, env_id: str) -> dict:
                                                                    dtype=t.dtype)
     z0 = s.pos[:, 2].clone()
     gaps, forces, height = [], [], [np.zeros(len(z0))]
-    with torch.no_grad():
-        for _ in range(int(horizon)):
-            x, anchors = encode(t, s, gp, gq)
-            qdot, c = decode(t, policy.net(x), s, policy.output_scale, policy.velocity_scale,
-                             anchors, force_model=policy.force_model, friction=policy.friction,
-                             balance=policy.balance)
-            gaps.append(pair_gaps(t, s, anchors, t.link_poses(s.q)).numpy())
-            forces.append(c.forces.numpy())
-            world = s.pos.unsqueeze(1) + rotate(quat_to_mat(s.quat).unsqueeze(1), c.obj_points)
-            s = t.step(s, qdot, world, c.forces, torque=c.torque())
-            height.append((s.pos[:, 2] - z0).numpy())
+    for state, anchors, c, nxt in policy.template_rollout(s, gp, gq, int(horizon)):
+        gaps.append(pair_gaps(t, state, anchors, t.link_poses(state.q)).numpy())
+        forces.append(c.forces.numpy())
+        height.append((nxt.pos[:, 2] - z0).numpy())
     return {"gaps": np.array(gaps), "forces": np.array(forces), "height": np.array(height)}
 
 

@@ -26,3 +26,36 @@ def scene(request):
     state = t.initial_state(u.data.qpos[None], u.data.qvel[None])
     yield env, t, state
     env.close()
+
+
+@pytest.fixture
+def reloaded(tmp_path):
+    """A function ``(policy, env_id, check=None) -> (loaded policy, its forces)``: save a
+    trained contact_gn ``policy``, load it back, and assert that both propose the same forces
+    at their first act in the env reset with seed 0; ``check(loaded)`` runs while that env is
+    still open (the policy bound to it)."""
+    import gymnasium as gym
+    import numpy as np
+
+    import trainers
+
+    def run(policy, env_id, check=None):
+        loaded = trainers.load_policy(policy.save(tmp_path / "p"))
+        env = gym.make(env_id)
+        try:
+            env.reset(seed=0)
+            loaded.bind(env.unwrapped)
+            assert np.all(np.isfinite(loaded.act(None)))
+            forces = loaded.last_forces
+            policy.bind(env.unwrapped)
+            policy.reset()
+            env.reset(seed=0)
+            policy.act(None)
+            np.testing.assert_allclose(forces, policy.last_forces, atol=1e-12)
+            if check is not None:
+                check(loaded)
+        finally:
+            env.close()
+        return loaded, forces
+
+    return run

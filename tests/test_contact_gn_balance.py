@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import gymnasium as gym
-import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -111,29 +109,19 @@ def test_a_lifted_cube_is_carried_by_the_touching_links(scene):
                                atol=1e-3 * weight, rtol=0)
 
 
-def test_a_balance_policy_trains_saves_and_acts(tmp_path):
+def test_a_balance_policy_trains_saves_and_acts(reloaded):
     """The option reaches the saved policy, whose rebuilt network gives the same forces in the
     env; a penalty model or a hinged object is refused with a reason."""
     trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
                             hidden=(8,), test_rollouts=2, balance=True)
     policy = trainer.fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
-    loaded = trainers.load_policy(policy.save(tmp_path / "p"))
-    assert loaded.balance is True
-    env = gym.make(ENV)
-    try:
-        env.reset(seed=0)
-        loaded.bind(env.unwrapped)
-        assert np.all(np.isfinite(loaded.act(None)))
-        forces = loaded.last_forces
-        policy.bind(env.unwrapped)
-        policy.reset()
-        env.reset(seed=0)
-        policy.act(None)
-        np.testing.assert_allclose(forces, policy.last_forces, atol=1e-12)
+
+    def imagines(loaded):
         out = loaded.imagine(3)
         assert out["forces"].shape == (3, len(loaded.links) + 1, 3)
-    finally:
-        env.close()
+
+    loaded, _ = reloaded(policy, ENV, imagines)
+    assert loaded.balance is True
     assert wrench_index(loaded.template) + 6 == loaded.net[-1].out_features
     with pytest.raises(ValueError, match="proposes none"):
         trainers.make("contact_gn", contact_model="penalty", balance=True)

@@ -4,7 +4,6 @@ residual)."""
 
 from __future__ import annotations
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -142,7 +141,7 @@ def test_the_cone_resting_bias_carries_the_cube_on_the_table(scene):
                           torch.full((len(t.link_names),), push, dtype=F64), rtol=1e-9)
 
 
-def test_a_cone_policy_trains_saves_and_acts(tmp_path):
+def test_a_cone_policy_trains_saves_and_acts(reloaded):
     """The option and the cone's friction reach the saved policy, which rebuilds the same
     forces in the env; bad values are refused with the valid ones named."""
     from trainers.api import CheckpointError
@@ -152,24 +151,11 @@ def test_a_cone_policy_trains_saves_and_acts(tmp_path):
                             hidden=(8,), test_rollouts=2, force_model="cone",
                             weights={"friction": 0.5})
     policy = trainer.fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
-    loaded = trainers.load_policy(policy.save(tmp_path / "p"))
+    loaded, forces = reloaded(policy, ENV)
     assert (loaded.force_model, loaded.friction) == ("cone", 0.5)
-    env = gym.make(ENV)
-    try:
-        env.reset(seed=0)
-        loaded.bind(env.unwrapped)
-        assert np.all(np.isfinite(loaded.act(None)))
-        forces = loaded.last_forces
-        policy.bind(env.unwrapped)
-        policy.reset()
-        env.reset(seed=0)
-        policy.act(None)
-        np.testing.assert_allclose(forces, policy.last_forces, atol=1e-12)
-        normals = np.array([0.0, 0.0, 1.0])  # the table pair pushes up, inside its cone
-        fn = forces[-1] @ normals
-        assert fn > 0 and np.linalg.norm(forces[-1] - fn * normals) <= 0.5 * fn
-    finally:
-        env.close()
+    normals = np.array([0.0, 0.0, 1.0])  # the table pair pushes up, inside its cone
+    fn = forces[-1] @ normals
+    assert fn > 0 and np.linalg.norm(forces[-1] - fn * normals) <= 0.5 * fn
     with pytest.raises(ValueError, match="force_model must be one of free, cone, push"):
         trainers.make("contact_gn", force_model="soft")
     with pytest.raises(ValueError, match="proposes none"):

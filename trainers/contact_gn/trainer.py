@@ -903,8 +903,6 @@ class ContactGNPolicy(BasePolicy):
         what MuJoCo does from the same state measures the template's mismatch."""
         import torch
 
-        from trainers.contact_gn.template import quat_to_mat
-
         if self._env is None:
             raise RuntimeError("ContactGNPolicy.imagine reads the simulator state: call "
                                "policy.bind(env.unwrapped) first")
@@ -917,19 +915,33 @@ class ContactGNPolicy(BasePolicy):
         state, gp, gq = self._observe(torch.zeros(1, t.n_joints, dtype=t.dtype)
                                       if self._targets is None else self._command)
         pos, quat, forces = [state.pos[0].numpy().copy()], [state.quat[0].numpy().copy()], []
+        for _, _, c, nxt in self.template_rollout(state, gp, gq, int(steps)):
+            pos.append(nxt.pos[0].numpy().copy())
+            quat.append(nxt.quat[0].numpy().copy())
+            forces.append(c.forces[0].numpy().copy())
+        return {"pos": np.array(pos), "quat": np.array(quat), "forces": np.array(forces)}
+
+    def template_rollout(self, state, goal_pos, goal_quat, steps: int):
+        """Roll the network forward ``steps`` steps in the bound template from ``state`` (a
+        batch of template states) toward the goal (torch tensors or None), without gradients.
+        Yields, per step, ``(state, anchors, contacts, next state)``: the state, its
+        :func:`encode` anchors, the decoded contacts, and where the template takes it."""
+        import torch
+
+        from trainers.contact_gn.template import quat_to_mat
+
+        t = self.template
         with torch.no_grad():
             for _ in range(int(steps)):
-                x, anchors = encode(t, state, gp, gq)
+                x, anchors = encode(t, state, goal_pos, goal_quat)
                 qdot, c = decode(t, self.net(x), state, self.output_scale, self.velocity_scale,
                                  anchors, force_model=self.force_model, friction=self.friction,
                                  balance=self.balance)
                 world = state.pos.unsqueeze(1) + torch.einsum(
                     "bij,bkj->bki", quat_to_mat(state.quat), c.obj_points)
-                state = t.step(state, qdot, world, c.forces, torque=c.torque())
-                pos.append(state.pos[0].numpy().copy())
-                quat.append(state.quat[0].numpy().copy())
-                forces.append(c.forces[0].numpy().copy())
-        return {"pos": np.array(pos), "quat": np.array(quat), "forces": np.array(forces)}
+                nxt = t.step(state, qdot, world, c.forces, torque=c.torque())
+                yield state, anchors, c, nxt
+                state = nxt
 
     def _force_offsets(self, state, contacts) -> np.ndarray:
         """Joint offsets pushing each link by ``f / stiffness`` (its reaction on the link is
