@@ -22,6 +22,7 @@ from trainers.contact_gn.trainer import (  # noqa: E402
     initial_network,
     n_outputs,
     pair_gaps,
+    passive_support,
     wrench_index,
 )
 
@@ -110,10 +111,10 @@ def test_a_lifted_cube_is_carried_by_the_touching_links(scene):
 
 
 def test_a_balance_policy_trains_saves_and_acts(reloaded):
-    """The option reaches the saved policy, whose rebuilt network gives the same forces in the
-    env; a penalty model or a hinged object is refused with a reason."""
+    """The options (with ``passive_table``) reach the saved policy, whose rebuilt network gives
+    the same forces in the env; a penalty model or a hinged object is refused with a reason."""
     trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
-                            hidden=(8,), test_rollouts=2, balance=True)
+                            hidden=(8,), test_rollouts=2, balance=True, passive_table=True)
     policy = trainer.fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
 
     def imagines(loaded):
@@ -121,7 +122,7 @@ def test_a_balance_policy_trains_saves_and_acts(reloaded):
         assert out["forces"].shape == (3, len(loaded.links) + 1, 3)
 
     loaded, _ = reloaded(policy, ENV, imagines)
-    assert loaded.balance is True
+    assert loaded.balance is True and loaded.passive_table is True
     assert wrench_index(loaded.template) + 6 == loaded.net[-1].out_features
     with pytest.raises(ValueError, match="proposes none"):
         trainers.make("contact_gn", contact_model="penalty", balance=True)
@@ -129,3 +130,31 @@ def test_a_balance_policy_trains_saves_and_acts(reloaded):
                            hidden=(4,), test_rollouts=1, balance=True)
     with pytest.raises(ValueError, match="hinge"):
         hinged.fit("dexenvs/WheelTurn-v1", trainers.Budget(seconds=1), seed=0, progress=False)
+
+
+def test_a_passive_table_stops_the_cube_and_never_throws_it(scene):
+    """``passive_support``: a table push beyond what stops the cube's vertical motion over the
+    step is cut to it (the cube then ends the step at rest vertically, whatever was proposed),
+    one below it is left alone, and the links' forces are never changed."""
+    _, t, state = scene
+    b, k = 3, t.n_pairs
+    weight = -t.mass * float(t.gravity[2])
+    s = dataclasses.replace(state, pos=state.pos.expand(b, 3), quat=state.quat.expand(b, 4),
+                            q=state.q.expand(b, -1),
+                            vel=torch.tensor([[0.0, 0, 0], [0, 0, -0.2], [0, 0, 0]], dtype=F64),
+                            omega=torch.zeros(b, 3, dtype=F64))
+    forces = torch.zeros(b, k, 3, dtype=F64)
+    forces[:, -1] = torch.tensor([0.1, 0.0, 5.0], dtype=F64)  # a table push of 7 weights
+    forces[2, -1, 2] = 0.5 * weight  # less than the weight: kept
+    forces[:, 0, 2] = 0.1  # a finger pushing up a little
+    out = passive_support(t, s, forces)
+    torch.testing.assert_close(out[:, :-1], forces[:, :-1], atol=0, rtol=0)
+    torch.testing.assert_close(out[2], forces[2], atol=0, rtol=0)
+    points = s.pos.unsqueeze(1).expand(b, k, 3)
+    nxt = t.step(s, torch.zeros_like(s.q), points, out)
+    torch.testing.assert_close(nxt.vel[:2, 2], torch.zeros(2, dtype=F64), atol=1e-12, rtol=0)
+    # the push is scaled as a whole (its friction with it): direction kept
+    torch.testing.assert_close(out[0, -1] / out[0, -1].norm(), forces[0, -1] / forces[0, -1]
+                               .norm())
+    # the falling cube (0.2 m/s down) may take more: the support that stops it
+    assert float(out[1, -1, 2]) > float(out[0, -1, 2])

@@ -196,6 +196,13 @@ class ContactGNConfig:
     open-loop study found the hold of a lifted cube a narrow valley, and the table pair kept
     carrying the cube from 15 cm below; with it, the fingers carry it (README, contact_gn
     section). Not for a hinged object, whose hinge takes the rest of the wrench."""
+    passive_table: bool = False
+    """The table pairs are a passive support: together they push the object up with no more
+    than the force that stops its vertical motion over the step (given the weight and the
+    links' forces), and any more is taken off their forces (:func:`passive_support`). Without
+    it, a proposed table force may launch the object off the table, which only ``slip``
+    penalises: with ``balance=true`` and ``task_scale=30`` the template threw CubeGrasp's cube
+    7 cm up in two steps from reset (README, contact_gn section)."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
     e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
@@ -652,14 +659,33 @@ def balance_forces(template, state, points, forces, wrench, gaps, torque=None):
     return forces + inv_w.unsqueeze(-1) * torch.einsum("bkij,bi->bkj", g, lam)
 
 
+def passive_support(template, state, forces):
+    """``forces`` (B, K, 3) with the table pairs' forces scaled down, where needed, so that
+    their summed vertical part is at most the support that brings the object's vertical
+    velocity to zero over one step, given its weight and the links' vertical forces: a passive
+    table can stop the object, not throw it. A table pulling down is left to the ``cone``
+    residual. The object is treated as a point mass here (its spin is not counted)."""
+    import torch
+
+    n_links = len(template.link_names)
+    table = forces[:, n_links:]
+    up = table[..., 2].sum(-1)
+    other = forces[:, :n_links, 2].sum(-1)
+    need = torch.relu(-template.mass * state.vel[:, 2] / template.dt
+                      - template.mass * template.gravity[2] - other)
+    scale = torch.where(up > need, need / up.clamp_min(1e-12), torch.ones_like(up))
+    return torch.cat([forces[:, :n_links], table * scale[:, None, None]], 1)
+
+
 def decode(template, out, state, output_scale, velocity_scale, anchors, *,
            force_model: str = "free", friction: float = 0.8, balance: bool = False,
-           link_poses=None):
+           link_poses=None, passive_table: bool = False):
     """Network output -> (joint velocities, Contacts). Link pairs' points are offsets from the
     nearest points of link and object (``anchors``, from :func:`encode`). ``force_model``: as
     :class:`ContactGNConfig` has it; ``friction``: the cone's ``mu`` (``Weights.friction``);
     ``balance``: correct the forces to the proposed contact wrench (:func:`balance_forces`),
-    with the contact links' ``link_poses`` (positions, rotations) when already computed."""
+    with the contact links' ``link_poses`` (positions, rotations) when already computed;
+    ``passive_table``: then limit the table's push (:func:`passive_support`)."""
     import torch
 
     from trainers.contact_gn.residuals import Contacts
@@ -720,6 +746,8 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
         contacts.forces = balance_forces(template, state, world, force, wrench,
                                          pair_gaps(template, state, anchors, link_poses),
                                          contacts.torque())
+    if passive_table and template.table_z is not None:
+        contacts.forces = passive_support(template, state, contacts.forces)
     return qdot, contacts
 
 
@@ -748,7 +776,7 @@ def residual_weights(config):
 def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, weights,
                   consistency: float, *, output_scale: float, velocity_scale: float,
                   force_model: str = "free", friction_model: str = "stick",
-                  balance: bool = False):
+                  balance: bool = False, passive_table: bool = False):
     """One step of a contact-proposal rollout from the outputs ``out`` (B, n_outputs) at
     ``state`` (its :meth:`~trainers.contact_gn.template.TemplateModel.body_poses` ``poses``
     and :func:`encode` ``anchors``): decode them, step the template, and weigh the step's
@@ -765,7 +793,7 @@ def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, wei
     n_first = n_links + len(t.extra_names)  # the collision bodies' first index
     qdot, contacts = decode(t, out, state, output_scale, velocity_scale, anchors,
                             force_model=force_model, friction=weights.friction,
-                            balance=balance,
+                            balance=balance, passive_table=passive_table,
                             link_poses=(poses[0][:, :n_links], poses[1][:, :n_links]))
     world = state.pos.unsqueeze(1) + torch.einsum(
         "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
@@ -789,9 +817,10 @@ class ContactGNPolicy(BasePolicy):
                  contact_model: str = "proposed", table_pairs: int = 1,
                  table_corners: bool = False, table_torsion: bool = False,
                  force_model: str = "free", friction: float = 0.8, balance: bool = False,
-                 **info) -> None:
+                 passive_table: bool = False, **info) -> None:
         super().__init__(**info)
         self.balance = bool(balance)
+        self.passive_table = bool(passive_table)
         if force_model not in FORCE_MODELS:
             raise CheckpointError(f"force_model must be one of {', '.join(FORCE_MODELS)}, got "
                                   f"{force_model!r}")
@@ -881,7 +910,7 @@ class ContactGNPolicy(BasePolicy):
                 qdot, contacts = decode(
                     t, out, state, self.output_scale, self.velocity_scale, anchors,
                     force_model=self.force_model, friction=self.friction,
-                    balance=self.balance)
+                    balance=self.balance, passive_table=self.passive_table)
         self._command = qdot
         self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low, t.act_high)
         if contacts is not None:
@@ -936,7 +965,7 @@ class ContactGNPolicy(BasePolicy):
                 x, anchors = encode(t, state, goal_pos, goal_quat)
                 qdot, c = decode(t, self.net(x), state, self.output_scale, self.velocity_scale,
                                  anchors, force_model=self.force_model, friction=self.friction,
-                                 balance=self.balance)
+                                 balance=self.balance, passive_table=self.passive_table)
                 world = state.pos.unsqueeze(1) + torch.einsum(
                     "bij,bkj->bki", quat_to_mat(state.quat), c.obj_points)
                 nxt = t.step(state, qdot, world, c.forces, torque=c.torque())
@@ -983,7 +1012,7 @@ class ContactGNPolicy(BasePolicy):
                 "contact_model": self.contact_model, "table_pairs": self.table_pairs,
                 "table_corners": self.table_corners, "table_torsion": self.table_torsion,
                 "force_model": self.force_model, "friction": self.friction,
-                "balance": self.balance}
+                "balance": self.balance, "passive_table": self.passive_table}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1008,7 +1037,8 @@ class ContactGNPolicy(BasePolicy):
                    table_pairs=table_pairs, table_corners=bool(extra.get("table_corners", False)),
                    table_torsion=bool(extra.get("table_torsion", False)),
                    force_model=str(extra.get("force_model", "free")), friction=friction,
-                   balance=bool(extra.get("balance", False)), **kw,
+                   balance=bool(extra.get("balance", False)),
+                   passive_table=bool(extra.get("passive_table", False)), **kw,
                    **cls._common(manifest))
 
 
@@ -1243,7 +1273,7 @@ class ContactGNTrainer(Trainer):
                     t, state, poses, out, anchors, gpos, gquat, self.weights, consistency,
                     output_scale=cfg.output_scale, velocity_scale=cfg.velocity_scale,
                     force_model=cfg.force_model, friction_model=cfg.friction_model,
-                    balance=cfg.balance)
+                    balance=cfg.balance, passive_table=cfg.passive_table)
                 terms.append(step_terms)
             if terms_out is not None:
                 terms_out[:] = terms
@@ -1403,6 +1433,7 @@ class ContactGNTrainer(Trainer):
                                contact_model=cfg.contact_model, table_pairs=cfg.table_pairs,
                                table_corners=cfg.table_corners, table_torsion=cfg.table_torsion,
                                force_model=cfg.force_model, friction=self.weights.friction,
-                               balance=cfg.balance, output_scale=cfg.output_scale,
+                               balance=cfg.balance, passive_table=cfg.passive_table,
+                               output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
