@@ -8,10 +8,10 @@ points, the terms are (each a tensor ``(B, ...)``, already multiplied by its wei
 * ``gap_force``  ``(P_k - Q_k) ⊗ f_k``, the 9 products of the paper's Eq. (1): zero when the
   points meet *or* the force vanishes, so the optimiser may choose either;
 * ``force``      ``f_k`` (the force magnitude term of Eq. (1); a small regulariser);
-* ``overlap``    depth (less ``Weights.overlap_margin`` for the contact links) by which
-  link shapes (and the template's collision bodies, e.g. the
-  rest of the hand above WheelTurn's wheel) sink into the object (a box, or a union of shapes
-  for a hinged wheel), and the object box into the table (the overlap ``o`` of Eq. (1));
+* ``overlap``    depth (less ``Weights.overlap_margin`` for the contact links) by which link
+  shapes (and the template's collision bodies, e.g. the rest of the hand above WheelTurn's
+  wheel) sink into the object (a box, or a union of shapes for a hinged wheel), and the
+  object box into the table (the overlap ``o`` of Eq. (1));
 * ``table``      depth by which link shapes sink below the table top;
 * ``cone``       ``relu(|f_t| - mu f_n)``: deviation from the friction cone around the inward
   surface normal (pulling forces included: ``f_n < 0`` is outside the cone); with the table's

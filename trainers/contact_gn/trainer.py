@@ -190,7 +190,7 @@ class ContactGNConfig:
     pairs' proposed forces are corrected by the least change that sums to that wrench, a
     pair's share of the change weighted down by its gap (:func:`balance_forces`: a pair
     :data:`BALANCE_GAP` from touching takes half a touching pair's share, one 15 cm away a
-    225th). The same motions and forces are reachable as without it (any forces give back
+    226th). The same motions and forces are reachable as without it (any forces give back
     their own wrench), but the object's motion is set by six outputs directly, and a change of
     the pairs' forces that the consistency terms ask for no longer moves it. Without it, the
     open-loop study found the hold of a lifted cube a narrow valley, and the table pair kept
@@ -202,7 +202,8 @@ class ContactGNConfig:
     links' forces), and any more is taken off their forces (:func:`passive_support`). Without
     it, a proposed table force may launch the object off the table, which only ``slip``
     penalises: with ``balance=true`` and ``task_scale=30`` the template threw CubeGrasp's cube
-    7 cm up in two steps from reset (README, contact_gn section)."""
+    7 cm up in two steps from reset (README, contact_gn section). No effect on the tasks
+    without a table pair (the in-hand flips, WheelTurn)."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
     e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
