@@ -902,16 +902,19 @@ class ContactGNPolicy(BasePolicy):
             self._offset = np.zeros(t.n_joints)
         state, gp, gq = self._observe(self._command)
         with torch.no_grad():
-            x, anchors = encode(t, state, gp, gq)
+            poses = t.body_poses(state.q)  # once, for the features and the contacts
+            x, anchors = encode(t, state, gp, gq, poses)
             out = self.net(x)
             if self.contact_model == "penalty":  # joint velocities only; MuJoCo does contact
                 qdot = limit_command(t, self.velocity_scale * out[:, :t.n_joints], state.qdot)
                 contacts = None
             else:
+                n = len(t.link_names)
                 qdot, contacts = decode(
                     t, out, state, self.output_scale, self.velocity_scale, anchors,
                     force_model=self.force_model, friction=self.friction,
-                    balance=self.balance, passive_table=self.passive_table)
+                    balance=self.balance, passive_table=self.passive_table,
+                    link_poses=(poses[0][:, :n], poses[1][:, :n]))
         self._command = qdot
         self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low, t.act_high)
         if contacts is not None:
@@ -961,12 +964,15 @@ class ContactGNPolicy(BasePolicy):
         from trainers.contact_gn.template import quat_to_mat
 
         t = self.template
+        n = len(t.link_names)
         with torch.no_grad():
             for _ in range(int(steps)):
-                x, anchors = encode(t, state, goal_pos, goal_quat)
+                poses = t.body_poses(state.q)
+                x, anchors = encode(t, state, goal_pos, goal_quat, poses)
                 qdot, c = decode(t, self.net(x), state, self.output_scale, self.velocity_scale,
                                  anchors, force_model=self.force_model, friction=self.friction,
-                                 balance=self.balance, passive_table=self.passive_table)
+                                 balance=self.balance, passive_table=self.passive_table,
+                                 link_poses=(poses[0][:, :n], poses[1][:, :n]))
                 world = state.pos.unsqueeze(1) + torch.einsum(
                     "bij,bkj->bki", quat_to_mat(state.quat), c.obj_points)
                 nxt = t.step(state, qdot, world, c.forces, torque=c.torque())
