@@ -17,7 +17,9 @@ points, the terms are (each a tensor ``(B, ...)``, already multiplied by its wei
   surface normal (pulling forces included: ``f_n < 0`` is outside the cone); with the table's
   torsion (``Contacts.torsion``, a moment ``tau`` about the vertical per table pair) also
   ``relu(|tau| / r - mu f_n)``, ``r`` the lever of a face contact
-  (``TemplateModel.torsion_radius``);
+  (``TemplateModel.torsion_radius``); with the links' torsion (``Contacts.link_torsion``, a
+  moment about each link's contact normal) ``relu(|tau| / mu_t - f_n)``, MuJoCo's condim-4
+  bound with its torsional coefficient ``mu_t`` (``TemplateModel.link_torsion_mu``, metres);
 * ``outside``    object points outside the object (for the box: relu of the face-plane
   distances), link points
   outside their link's collision shapes, table points off the table plane;
@@ -29,7 +31,8 @@ points, the terms are (each a tensor ``(B, ...)``, already multiplied by its wei
   (normal motion under a normal force). A static palm cannot then drag the object along by
   friction, and a cube may slide on the table against its friction. With the table's torsion,
   the object's turn ``s`` about the vertical over the step adds ``|s| tau + mu f_n r s``
-  (Coulomb) or ``s r f_n`` (stick);
+  (Coulomb) or ``s r f_n`` (stick); with the links' torsion, the object's turn relative to
+  each link about its contact normal adds ``|s| tau + mu_t f_n s`` or ``s mu_t f_n``;
 * ``joint_limit`` ``relu(q - q_high) + relu(q_low - q)``;
 * ``command``    the commanded joint velocities (a small regulariser);
 * ``reach``      (only with a non-zero weight) each link's gap to the object, a task shaping
@@ -117,13 +120,27 @@ class Contacts:
     #: (B, T) moments about the world vertical on the object, one per table pair (the table's
     #: torsional friction, ``TemplateModel.table_torsion``), or None
     torsion: torch.Tensor | None = None
+    #: (B, L) moments on the object about each link pair's contact normal (its torsional
+    #: friction, ``TemplateModel.link_torsion``), or None
+    link_torsion: torch.Tensor | None = None
+    #: (B, L, 3) those normals: unit, world, into the object at its proposed point
+    link_axes: torch.Tensor | None = None
 
-    def torque(self) -> torch.Tensor | None:
-        """The torsion as one world moment (B, 3) on the object, or None."""
+    def table_torque(self) -> torch.Tensor | None:
+        """The table pairs' torsion as one world moment (B, 3) on the object, or None."""
         if self.torsion is None:
             return None
         spin = self.torsion.sum(-1, keepdim=True)
         return torch.cat([torch.zeros_like(spin), torch.zeros_like(spin), spin], -1)
+
+    def torque(self) -> torch.Tensor | None:
+        """All proposed torsion (the table's and the links') as one world moment (B, 3) on
+        the object, or None."""
+        table = self.table_torque()
+        if self.link_torsion is None:
+            return table
+        links = (self.link_torsion.unsqueeze(-1) * self.link_axes).sum(1)
+        return links if table is None else table + links
 
 
 @dataclass(frozen=True)
@@ -373,6 +390,15 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
         tau_norm = tors.pow(2).add(1e-16).sqrt() - 1e-8
         cone = torch.cat([cone, torch.relu(tau_norm / r - w.friction * fn_table)], -1)
         out["force"] = torch.cat([out["force"], (w.force * c) * tors / r], -1)
+    link_tors = contacts.link_torsion
+    if link_tors is not None:
+        # a link's torsional friction: |tau| <= mu_t f_n (MuJoCo's condim-4 bound), in force
+        # units (divided by mu_t); f_n along the same normal as the moment
+        mu_t = template.link_torsion_mu
+        fn_link = (f[:, :n_links] * contacts.link_axes).sum(-1)
+        tau_norm = link_tors.pow(2).add(1e-16).sqrt() - 1e-8
+        cone = torch.cat([cone, torch.relu(tau_norm / mu_t - fn_link)], -1)
+        out["force"] = torch.cat([out["force"], (w.force * c) * link_tors / mu_t], -1)
     out["cone"] = (w.cone * c) * cone
 
     # slip: displacement of the object point relative to the partner point over the step
@@ -403,6 +429,23 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
             spin = s_abs * tors + (w.friction * r) * fn[:, n_links:] * s_turn
         else:
             spin = s_turn * r * fn[:, n_links:]
+        out["slip"] = torch.cat([out["slip"], (w.slip * c) * spin], -1)
+    if link_tors is not None:
+        # the object's turn relative to each link about the contact normal over the step
+        # (the link's turn from the antisymmetric part of R_next R^T), with the moment as
+        # the table's: at its bound against the turn (coulomb) or no turn under load (stick)
+        d_rot = link_mat_n @ link_mat.transpose(-1, -2)
+        turn = 0.5 * torch.stack([d_rot[..., 2, 1] - d_rot[..., 1, 2],
+                                  d_rot[..., 0, 2] - d_rot[..., 2, 0],
+                                  d_rot[..., 1, 0] - d_rot[..., 0, 1]], -1)
+        s_turn = ((nxt.omega.unsqueeze(1) * template.dt - turn) * contacts.link_axes).sum(-1)
+        mu_t = template.link_torsion_mu
+        fn_link = (f[:, :n_links] * contacts.link_axes).sum(-1)
+        if friction_model == "coulomb":
+            s_abs = s_turn.pow(2).add(1e-16).sqrt() - 1e-8
+            spin = s_abs * link_tors + mu_t * fn_link * s_turn
+        else:
+            spin = s_turn * mu_t * fn_link
         out["slip"] = torch.cat([out["slip"], (w.slip * c) * spin], -1)
 
     if w.reach > 0:

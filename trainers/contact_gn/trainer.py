@@ -121,6 +121,13 @@ class ContactGNConfig:
     """torch threads (the method's claim is one CPU core)."""
     stiffness: float = 100.0
     """Deployment: N/m turning a proposed force into a position offset of the link."""
+    robot_state: str = "measured"
+    """Deployment: the joint positions the network sees in MuJoCo. ``measured`` (MuJoCo's
+    ``qpos``) or ``commanded`` (the template's kinematic robot: the measured positions at the
+    episode's first step, then the integral of the commanded velocities; the object's pose and
+    velocity are still MuJoCo's). The template never sees a servo's lag, an arm's sag under
+    the load or a finger stopped by the object, so ``commanded`` shows the network the robot it
+    was trained on (README, contact_gn section)."""
     collisions: str = "auto"
     """Which hand bodies other than the contact links must stay out of the object (the
     ``overlap`` residual): ``all`` (every robot body with a collision shape), ``none``, or
@@ -184,6 +191,15 @@ class ContactGNConfig:
     tangential part free in the tangent plane, with the ``cone`` residual keeping it inside the
     cone (a pair can carry a load by friction before its push has grown to hold it, which the
     saturating map of ``cone`` cannot)."""
+    link_torsion: bool = False
+    """Each link pair also proposes a moment about its contact normal: the torsional friction
+    of MuJoCo's condim-4 contacts (the Shadow hand's fingertips and the cube have it), bounded
+    by ``mu_t x`` the pair's normal force, ``mu_t`` the model's torsional coefficient (0.005 m
+    here), with ``slip`` asking the object not to turn against the link under it. Point
+    contacts alone cannot resist a turn about the line through two of them: a cube pinched by
+    the thumb and one finger then swings about that line in the template, at up to 3 rad/s in
+    a trained CubeGrasp policy's rollouts, where MuJoCo's fingertips hold it still (README,
+    contact_gn section). Not for a hinged object or ``contact_model=penalty``."""
     balance: bool = False
     """The network also proposes the contact wrench on the object (a net force and a moment
     about its centre of mass, six more outputs, starting at the weight's support), and the
@@ -204,6 +220,14 @@ class ContactGNConfig:
     penalises: with ``balance=true`` and ``task_scale=30`` the template threw CubeGrasp's cube
     7 cm up in two steps from reset (README, contact_gn section). No effect on the tasks
     without a table pair (the in-hand flips, WheelTurn)."""
+    start_velocity_noise: float = 0.0
+    """Standard deviation (m/s) of Gaussian noise added to the object's linear velocity, per
+    axis, in every training rollout's start state (not the held-out ones), so the network
+    learns what to do with an object that moves in a way its own rollouts never made it move.
+    Deployed in MuJoCo, a network trained without it followed the held cube's small motions
+    with the arm and carried it down (README, contact_gn section). Not for a hinged object."""
+    start_spin_noise: float = 0.0
+    """The same for the object's angular velocity (rad/s, per world axis)."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
     e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
@@ -247,6 +271,14 @@ class ContactGNConfig:
         if self.force_model not in FORCE_MODELS:
             raise ValueError(f"force_model must be one of {', '.join(FORCE_MODELS)}, got "
                              f"{self.force_model!r}")
+        for name in ("start_velocity_noise", "start_spin_noise"):
+            value = getattr(self, name)
+            if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0 (m/s, rad/s), got "
+                                 f"{value!r}")
+        if self.robot_state not in ROBOT_STATES:
+            raise ValueError(f"robot_state must be one of {', '.join(ROBOT_STATES)}, got "
+                             f"{self.robot_state!r}")
         if self.contact_model == "penalty" and self.force_model != "free":
             raise ValueError("force_model shapes proposed forces; contact_model='penalty' "
                              "proposes none")
@@ -273,6 +305,9 @@ class ContactGNConfig:
             raise ValueError("table_torsion models the face's torsional friction at one bound; "
                              "table_corners already resists spin with four corner pairs: "
                              "choose one")
+        if self.link_torsion and self.contact_model != "proposed":
+            raise ValueError("link_torsion adds proposed moments; contact_model='penalty' "
+                             "proposes none")
         if self.balance and self.contact_model != "proposed":
             raise ValueError("balance corrects proposed forces; contact_model='penalty' "
                              "proposes none")
@@ -294,14 +329,16 @@ class ContactGNConfig:
 
 # ------------------------------------------------------------------------ env -> template
 def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int = 1,
-                 table_corners: bool = False, table_torsion: bool = False):
+                 table_corners: bool = False, table_torsion: bool = False,
+                 link_torsion: bool = False):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
     for the cube tasks, whose committed rows were measured without); ``table_pairs``: contact
     pairs between the object and the table, where there is one; ``table_corners``: those
     four pairs act at the box's lowest corners; ``table_torsion``: the table pairs also
-    propose a torsional moment (see :class:`ContactGNConfig`)."""
+    propose a torsional moment; ``link_torsion``: so do the link pairs, about their contact
+    normals (see :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -355,6 +392,13 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     if t.table_corners and (t.table_pairs != 4 or t.object_half is None):
         raise ValueError("table_corners needs table_pairs=4 and a box object")
     t.table_torsion = bool(table_torsion) and table_z is not None
+    t.link_torsion = bool(link_torsion)
+    t.link_torsion_mu = None
+    if t.link_torsion:
+        if t.hinge:
+            raise ValueError("link_torsion adds moments to a free object's motion; a hinged "
+                             "object's turn is set by its hinge")
+        t.link_torsion_mu = t._t(_torsional_friction(m, t.object_geoms, links))
     t.dt = float(env.control_dt)
     t.act_low = env.ctrl_low[env.active_actuators].copy()
     t.act_high = env.ctrl_high[env.active_actuators].copy()
@@ -467,6 +511,34 @@ def make_network(n_in: int, n_out: int, hidden, dtype):
     return net
 
 
+def _torsional_friction(model, object_geoms, links) -> np.ndarray:
+    """(L,) m: MuJoCo's torsional friction coefficient of each link's contact with the object
+    (the larger of the two geoms' ``friction[1]``, as MuJoCo mixes them), where the pair has
+    ``condim`` >= 4; a ValueError names the links whose contacts have none."""
+    obj = [int(g) for g in object_geoms]
+    mu, missing = [], []
+    for name in links:
+        body = model.body(name).id
+        geoms = [g for g in range(model.ngeom) if model.geom_bodyid[g] == body
+                 and (model.geom_contype[g] or model.geom_conaffinity[g])]
+        condim = max((max(int(model.geom_condim[g]), int(model.geom_condim[o]))
+                      for g in geoms for o in obj), default=0)
+        if condim < 4:
+            missing.append(name)
+            continue
+        mu.append(max(float(model.geom_friction[g, 1]) for g in geoms + obj))
+    if missing:
+        raise ValueError("link_torsion models MuJoCo's torsional friction, which a contact "
+                         f"has only with condim >= 4; the contacts of {', '.join(missing)} "
+                         "with the object have less")
+    return np.array(mu)
+
+
+def n_link_torsions(template) -> int:
+    """The link pairs' torsional moments the network proposes (0 without ``link_torsion``)."""
+    return len(template.link_names) if getattr(template, "link_torsion", False) else 0
+
+
 def n_torsions(template) -> int:
     """The table pairs' torsional moments the network proposes (0 without ``table_torsion``)."""
     return template.table_pairs if template.table_torsion else 0
@@ -474,11 +546,13 @@ def n_torsions(template) -> int:
 
 def n_outputs(template, contact_model: str, balance: bool = False) -> int:
     """Joint velocities, plus 9 numbers per contact pair (and one torsional moment per table
-    pair with ``table_torsion``, and the six numbers of the contact wrench with ``balance``)
+    pair with ``table_torsion`` and per link pair with ``link_torsion``, and the six numbers of
+    the contact wrench with ``balance``)
     when the network proposes contacts."""
     if contact_model != "proposed":
         return template.n_joints
-    return template.n_joints + 9 * template.n_pairs + n_torsions(template) + 6 * bool(balance)
+    return (template.n_joints + 9 * template.n_pairs + n_torsions(template)
+            + n_link_torsions(template) + 6 * bool(balance))
 
 
 def force_unit(template) -> float:
@@ -495,6 +569,7 @@ def force_unit(template) -> float:
 
 
 FORCE_MODELS = ("free", "cone", "push")
+ROBOT_STATES = ("measured", "commanded")
 """The parametrisations of a pair's proposed force (``ContactGNConfig.force_model``)."""
 
 CONE_EPS = 1e-2
@@ -603,7 +678,8 @@ touching pair takes (:func:`balance_forces`)."""
 
 def wrench_index(template) -> int:
     """Where the proposed contact wrench's six outputs start (``balance``)."""
-    return template.n_joints + 9 * template.n_pairs + n_torsions(template)
+    return (template.n_joints + 9 * template.n_pairs + n_torsions(template)
+            + n_link_torsions(template))
 
 
 def pair_gaps(template, state, anchors, link_poses):
@@ -629,7 +705,7 @@ def pair_gaps(template, state, anchors, link_poses):
     return torch.cat(gaps, 1)
 
 
-def balance_forces(template, state, points, forces, wrench, gaps, torque=None):
+def balance_forces(template, state, points, forces, wrench, gaps, torque=None, twists=None):
     """The forces (B, K, 3) nearest to ``forces`` whose net force and moment about the object's
     centre of mass (plus ``torque`` (B, 3), a moment already acting, e.g. the table's torsion)
     are ``wrench`` (B, 6): the change of pair ``k`` is weighted by ``1 + (gap_k /
@@ -637,7 +713,12 @@ def balance_forces(template, state, points, forces, wrench, gaps, torque=None):
     one far from the object next to none. ``points`` (B, K, 3): the world points on the object
     where the forces act. The moment rows are scaled by the object's size, and a ridge of
     1e-9 of the system's mean diagonal keeps the 6 x 6 solve regular when the points are
-    collinear (the wrench is then met as nearly as they allow)."""
+    collinear (the wrench is then met as nearly as they allow).
+
+    ``twists = (axes (B, L, 3), moments (B, L))``: the first ``L`` pairs (the links) also
+    transmit a moment about their unit ``axes``, corrected with their forces at their pair's
+    weight, a moment counted as the force that makes it at the object's size (so a touching
+    link's moment is changed before a far pair's force); returns ``(forces, moments)`` then."""
     import torch
 
     lever = float(template.object_half.max())
@@ -654,10 +735,20 @@ def balance_forces(template, state, points, forces, wrench, gaps, torque=None):
         target = target - torch.cat([torch.zeros_like(torque), torque / lever], -1)
     have = torch.einsum("bkij,bkj->bi", g, forces)
     m = torch.einsum("bk,bkij,bklj->bil", inv_w, g, g)
+    if twists is not None:
+        axes, moments = twists
+        n_tw = axes.shape[1]
+        # a moment's column, for the moment / lever: no force, the axis
+        col = torch.cat([torch.zeros_like(axes), axes], -1)  # (B, L, 6)
+        have = have + torch.einsum("bli,bl->bi", col, moments / lever)
+        m = m + torch.einsum("bl,bli,blj->bij", inv_w[:, :n_tw], col, col)
     ridge = 1e-9 * m.diagonal(dim1=-2, dim2=-1).mean(-1)
     m = m + ridge[:, None, None] * torch.eye(6, dtype=r.dtype)
     lam = torch.linalg.solve(m, (target - have).unsqueeze(-1)).squeeze(-1)
-    return forces + inv_w.unsqueeze(-1) * torch.einsum("bkij,bi->bkj", g, lam)
+    forces = forces + inv_w.unsqueeze(-1) * torch.einsum("bkij,bi->bkj", g, lam)
+    if twists is None:
+        return forces
+    return forces, moments + lever * inv_w[:, :n_tw] * torch.einsum("bli,bi->bl", col, lam)
 
 
 def passive_support(template, state, forces):
@@ -734,6 +825,12 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
         raise ValueError(f"force_model must be one of {', '.join(FORCE_MODELS)}, got "
                          f"{force_model!r}")
     contacts = Contacts(obj, partner, force, torsion)
+    if n_link_torsions(template):  # in units of the force's unit times each link's mu
+        start = n + 9 * k + n_torsions(template)
+        contacts.link_torsion = (output_scale * force_unit(template)) * \
+            template.link_torsion_mu * out[:, start:start + n_links]
+        contacts.link_axes = -rotate(quat_to_mat(state.quat).unsqueeze(1),
+                                     template.object_shape.normal(obj[:, :n_links]))
     if balance:
         if template.hinge:
             raise ValueError("balance needs a free object: a hinge takes part of the wrench")
@@ -744,9 +841,14 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
         wrench = torch.cat([unit * w[:, :3],
                             (unit * float(template.object_half.max())) * w[:, 3:]], -1)
         world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), obj)
-        contacts.forces = balance_forces(template, state, world, force, wrench,
-                                         pair_gaps(template, state, anchors, link_poses),
-                                         contacts.torque())
+        gaps = pair_gaps(template, state, anchors, link_poses)
+        if contacts.link_torsion is None:
+            contacts.forces = balance_forces(template, state, world, force, wrench, gaps,
+                                             contacts.torque())
+        else:
+            contacts.forces, contacts.link_torsion = balance_forces(
+                template, state, world, force, wrench, gaps, contacts.table_torque(),
+                twists=(contacts.link_axes, contacts.link_torsion))
     if passive_table and template.table_z is not None:
         contacts.forces = passive_support(template, state, contacts.forces)
     return qdot, contacts
@@ -818,8 +920,14 @@ class ContactGNPolicy(BasePolicy):
                  contact_model: str = "proposed", table_pairs: int = 1,
                  table_corners: bool = False, table_torsion: bool = False,
                  force_model: str = "free", friction: float = 0.8, balance: bool = False,
-                 passive_table: bool = False, **info) -> None:
+                 passive_table: bool = False, robot_state: str = "measured",
+                 link_torsion: bool = False, **info) -> None:
         super().__init__(**info)
+        self.link_torsion = bool(link_torsion)
+        if robot_state not in ROBOT_STATES:
+            raise CheckpointError(f"robot_state must be one of {', '.join(ROBOT_STATES)}, got "
+                                  f"{robot_state!r}")
+        self.robot_state = robot_state
         self.balance = bool(balance)
         self.passive_table = bool(passive_table)
         if force_model not in FORCE_MODELS:
@@ -845,6 +953,7 @@ class ContactGNPolicy(BasePolicy):
         self.loss_curve = list(loss_curve or [])  # training loss, not success: kept out of the
         self._env = None                           # result's learning_curve
         self._targets = None
+        self._q = None  # the commanded joint positions (robot_state="commanded")
         self.last_forces = np.zeros((0, 3))  # the forces proposed at the last act() (K, 3)
         self._jac = None
 
@@ -852,9 +961,15 @@ class ContactGNPolicy(BasePolicy):
         import torch
 
         self._env = env
-        self.template = template_for(env, self.links, "float64", table_pairs=self.table_pairs,
-                                     table_corners=self.table_corners,
-                                     table_torsion=self.table_torsion)
+        try:
+            self.template = template_for(env, self.links, "float64",
+                                         table_pairs=self.table_pairs,
+                                         table_corners=self.table_corners,
+                                         table_torsion=self.table_torsion,
+                                         link_torsion=self.link_torsion)
+        except ValueError as e:
+            raise CheckpointError(f"this contact_gn policy does not fit "
+                                  f"{env.spec.id if env.spec else env}: {e}") from None
         n_in = n_features(self.template)
         if self.balance and self.template.hinge:
             raise CheckpointError("a balance policy needs a free object; "
@@ -873,6 +988,7 @@ class ContactGNPolicy(BasePolicy):
 
     def reset(self, seed: int | None = None) -> None:
         self._targets = None
+        self._q = None
 
     def _observe(self, command):
         """``(State, goal_pos, goal_quat)``: the template state of the bound env now (one
@@ -887,6 +1003,8 @@ class ContactGNPolicy(BasePolicy):
         goal_pos, goal_quat = goal_of(env.task, env, t)
         gp = None if goal_pos is None else torch.as_tensor(goal_pos[None])
         gq = None if goal_quat is None else torch.as_tensor(goal_quat[None])
+        if self.robot_state == "commanded" and self._q is not None:
+            state = dataclasses.replace(state, q=self._q)
         return dataclasses.replace(state, qdot=command), gp, gq
 
     def act(self, obs) -> np.ndarray:
@@ -900,7 +1018,10 @@ class ContactGNPolicy(BasePolicy):
             self._targets = env.data.ctrl[env.active_actuators].copy()
             self._command = torch.zeros(1, t.n_joints, dtype=t.dtype)
             self._offset = np.zeros(t.n_joints)
+            self._q = None  # the commanded robot starts where the measured one is
         state, gp, gq = self._observe(self._command)
+        if self._q is None:
+            self._q = state.q.clone()
         with torch.no_grad():
             poses = t.body_poses(state.q)  # once, for the features and the contacts
             x, anchors = encode(t, state, gp, gq, poses)
@@ -917,6 +1038,8 @@ class ContactGNPolicy(BasePolicy):
                     link_poses=(poses[0][:, :n], poses[1][:, :n]))
         self._command = qdot
         self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low, t.act_high)
+        # the template's kinematic robot: its joints integrate the commands
+        self._q = torch.minimum(torch.maximum(state.q + t.dt * qdot, t.q_low), t.q_high)
         if contacts is not None:
             self.last_forces = contacts.forces[0].numpy().copy()
             # the push into the object, changing by no more than half the acceleration limit
@@ -1019,7 +1142,8 @@ class ContactGNPolicy(BasePolicy):
                 "contact_model": self.contact_model, "table_pairs": self.table_pairs,
                 "table_corners": self.table_corners, "table_torsion": self.table_torsion,
                 "force_model": self.force_model, "friction": self.friction,
-                "balance": self.balance, "passive_table": self.passive_table}
+                "balance": self.balance, "passive_table": self.passive_table,
+                "robot_state": self.robot_state, "link_torsion": self.link_torsion}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1045,7 +1169,9 @@ class ContactGNPolicy(BasePolicy):
                    table_torsion=bool(extra.get("table_torsion", False)),
                    force_model=str(extra.get("force_model", "free")), friction=friction,
                    balance=bool(extra.get("balance", False)),
-                   passive_table=bool(extra.get("passive_table", False)), **kw,
+                   passive_table=bool(extra.get("passive_table", False)),
+                   robot_state=str(extra.get("robot_state", "measured")),
+                   link_torsion=bool(extra.get("link_torsion", False)), **kw,
                    **cls._common(manifest))
 
 
@@ -1089,7 +1215,7 @@ class ContactGNTrainer(Trainer):
             self.links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
             self.template = template_for(base, self.links, cfg.dtype, cfg.collisions,
                                          cfg.table_pairs, cfg.table_corners,
-                                         cfg.table_torsion)
+                                         cfg.table_torsion, cfg.link_torsion)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -1097,6 +1223,9 @@ class ContactGNTrainer(Trainer):
             if cfg.balance and self.template.hinge:
                 raise ValueError(f"balance proposes the whole contact wrench on a free object; "
                                  f"the hinge of {env_id} takes part of it")
+            if (cfg.start_velocity_noise > 0 or cfg.start_spin_noise > 0) and self.template.hinge:
+                raise ValueError(f"start_velocity_noise / start_spin_noise kick a free object; "
+                                 f"the wheel of {env_id} turns on a hinge")
             self._pool = self._draw_states(env, cfg.pool)
             self._test_pool = self._draw_states(env, cfg.test_rollouts)
             self._demo_pool = (self._demo_states(env, env_id) if cfg.demo_fraction > 0
@@ -1334,6 +1463,10 @@ class ContactGNTrainer(Trainer):
             j = torch.as_tensor(self.rng.integers(len(buf["age"]), size=n_cont))
             join(State(*(buf[f][j] for f in fields)), buf["gpos"][j],
                  None if gquat is None else buf["gquat"][j], buf["age"][j.numpy()])
+        if cfg.start_velocity_noise > 0 or cfg.start_spin_noise > 0:
+            kick = torch.as_tensor(self.rng.normal(size=(2, *state.vel.shape)), dtype=t.dtype)
+            state = dataclasses.replace(state, vel=state.vel + cfg.start_velocity_noise * kick[0],
+                                        omega=state.omega + cfg.start_spin_noise * kick[1])
         return (state, gpos, gquat), ages
 
     def _remember(self, end, start, ages) -> None:
@@ -1441,6 +1574,7 @@ class ContactGNTrainer(Trainer):
                                table_corners=cfg.table_corners, table_torsion=cfg.table_torsion,
                                force_model=cfg.force_model, friction=self.weights.friction,
                                balance=cfg.balance, passive_table=cfg.passive_table,
+                               robot_state=cfg.robot_state, link_torsion=cfg.link_torsion,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())

@@ -1,0 +1,90 @@
+"""``contact_gn``'s deployment and robustness options: ``robot_state`` (the joint positions the
+deployed network sees) and the start-state kicks ``start_velocity_noise`` /
+``start_spin_noise``."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import dexenvs  # noqa: E402,F401
+import trainers  # noqa: E402
+
+ENV = "dexenvs/CubeGrasp-v2"
+
+
+def _tiny(**kw):
+    return trainers.make("contact_gn", **{"solver": "adam", "pool": 4, "batch": 2, "horizon": 2,
+                                          "hidden": (8,), "test_rollouts": 2, **kw})
+
+
+def test_a_commanded_robot_is_the_integral_of_the_commands(reloaded):
+    """With ``robot_state="commanded"`` the network sees the measured joints at the first step
+    and after that the template's kinematic robot (the commands integrated, within the joint
+    limits), not MuJoCo's lagging ``qpos``; the option survives a save and load, and the
+    default ``measured`` sees ``qpos``."""
+    policy = _tiny(robot_state="commanded").fit(ENV, trainers.Budget(seconds=2), seed=0,
+                                                progress=False)
+
+    def integrates(loaded):
+        t = loaded.template
+        d = loaded._env.data
+        loaded.reset()
+        expect = torch.as_tensor(d.qpos[t.qpos_index][None].copy())
+        for _ in range(4):
+            seen = loaded._observe(loaded._command if loaded._targets is not None else
+                                   torch.zeros(1, t.n_joints, dtype=t.dtype))[0].q
+            if loaded._targets is not None:
+                torch.testing.assert_close(seen, expect, atol=1e-12, rtol=0)
+            loaded._env.step(loaded.act(None))
+            expect = torch.minimum(torch.maximum(expect + t.dt * loaded._command, t.q_low),
+                                   t.q_high)
+        # the servo lags the kinematic robot: what MuJoCo measures is elsewhere
+        measured = torch.as_tensor(d.qpos[t.qpos_index][None])
+        assert float((measured - expect).abs().max()) > 1e-4
+
+    loaded, _ = reloaded(policy, ENV, integrates)
+    assert loaded.robot_state == "commanded"
+
+    measured = _tiny().fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    env = gym.make(ENV)
+    try:
+        env.reset(seed=0)
+        measured.bind(env.unwrapped)
+        for _ in range(3):
+            env.step(measured.act(None))
+        t = measured.template
+        seen = measured._observe(measured._command)[0].q
+        np.testing.assert_array_equal(seen[0].numpy(), env.unwrapped.data.qpos[t.qpos_index])
+    finally:
+        env.close()
+    with pytest.raises(ValueError, match="robot_state must be one of measured, commanded"):
+        trainers.make("contact_gn", robot_state="target")
+
+
+def test_start_kicks_move_the_training_rollouts_only():
+    """The kicks give the training batches' object the asked spread of linear and angular
+    velocity and leave the held-out loss alone; a negative size or a hinged object is refused."""
+    base = _tiny(batch=64)
+    base.fit(ENV, trainers.Budget(seconds=1), seed=0, progress=False)
+    kicked = _tiny(batch=64, start_velocity_noise=0.05, start_spin_noise=0.3)
+    kicked.fit(ENV, trainers.Budget(seconds=1), seed=0, progress=False)
+    (still, _, _), _ = base._batch_start()
+    (moving, _, _), _ = kicked._batch_start()
+    # the cube rests on the table at reset: all but the same velocity in every state
+    assert float(still.vel.std(0).max()) < 1e-3 and float(still.omega.std(0).max()) < 1e-2
+    spread = (moving.vel - still.vel.mean(0)).std().item()
+    spin = (moving.omega - still.omega.mean(0)).std().item()
+    assert 0.04 < spread < 0.06 and 0.24 < spin < 0.36
+    assert kicked.test_loss() == pytest.approx(kicked.test_loss())
+    held_out = kicked._initial(kicked._test_pool, np.arange(2))
+    assert float((held_out.vel - still.vel.mean(0)).abs().max()) < 1e-3
+    with pytest.raises(ValueError, match="start_velocity_noise must be a finite number >= 0"):
+        trainers.make("contact_gn", start_velocity_noise=-0.1)
+    hinged = trainers.make("contact_gn", solver="adam", pool=2, batch=1, horizon=1, hidden=(4,),
+                           test_rollouts=1, start_spin_noise=0.1)
+    with pytest.raises(ValueError, match="hinge"):
+        hinged.fit("dexenvs/WheelTurn-v1", trainers.Budget(seconds=1), seed=0, progress=False)
