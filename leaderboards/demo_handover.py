@@ -27,6 +27,11 @@ height near the start's can hide a cube thrown about on the way). A policy whose
 holds what MuJoCo drops, or the other way round, has learned something about its template and
 not about the task.
 
+``--agreement`` compares, for a contact-proposal policy, the force it proposes for each pair
+at each step after the hand-over with MuJoCo's contact force on the object from that pair's
+body (:mod:`trainers.contact_gn.agreement`): mean magnitudes, the share of steps where both
+agree on whether the pair touches, and the mean cosine where both push.
+
 Replay is exact (the demos module's contract), and the hand-over state is checked against the
 recorded object pose. The env is made with the dataset's env kwargs; the policy must have been
 trained on the same env id.
@@ -39,7 +44,8 @@ import sys
 
 
 def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
-             drift: dict | None = None, imagined: dict | None = None) -> dict:
+             drift: dict | None = None, imagined: dict | None = None,
+             forces: dict | None = None) -> dict:
     """Success at end per fraction (``{f: [bool, ...]}``) of ``policy`` (or of freezing the
     expert's last action when ``freeze``) taking over each demo at ``f`` of its length.
     ``drift`` (a dict) receives ``{f: [float, ...]}``: per demo, the mean over the steps after
@@ -47,7 +53,10 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
     have ``imagine(steps)``) receives ``{f: [(template_path, mujoco_path), ...]}``: per demo,
     the object's centre of mass from the hand-over to the episode's end (arrays (n + 1, 3),
     world, metres; row 0 the hand-over state) as the policy's own model predicts it and as
-    MuJoCo has it."""
+    MuJoCo has it. ``forces`` (a dict; a contact-proposal policy) receives ``{f: (names,
+    proposed (steps, K, 3), mujoco (steps, K, 3))}``: per pair, the force the policy proposed
+    at each step after the hand-over and MuJoCo's contact force on the object after it
+    (:func:`trainers.contact_gn.agreement.agreement_stats` summarises them)."""
     import gymnasium as gym
     import numpy as np
 
@@ -57,6 +66,9 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
     if imagined is not None and (freeze or not callable(getattr(policy, "imagine", None))):
         raise ValueError("imagined needs a policy with imagine(steps) (a contact-proposal "
                          "policy), not freezing")
+    if forces is not None and (freeze or not hasattr(policy, "last_forces")):
+        raise ValueError("forces needs a policy that proposes contact forces (a "
+                         "contact-proposal policy), not freezing")
     out: dict[float, list[bool]] = {float(f): [] for f in fractions}
     kwargs = demos[0].env_kwargs if demos else {}
     env = gym.make(env_id, action_mode="joint_pos", **kwargs)
@@ -82,6 +94,15 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
                     body = base.model.body(base.task.object_bodies[0]).id
                     path = [base.data.xipos[body].copy()]
                     expect = policy.imagine(len(d) - k)["pos"]
+                if forces is not None:
+                    from trainers.contact_gn.agreement import (
+                        mujoco_pair_forces,
+                        pair_groups,
+                        proposed_pairs,
+                    )
+
+                    groups, names = pair_groups(policy, base.model)
+                    _, prop, sim = forces.setdefault(f, (names, [], []))
                 info: dict = {}
                 moved = []
                 for _ in range(len(d) - k):
@@ -90,6 +111,10 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
                     obs, _, terminated, truncated, info = env.step(a)
                     if imagined is not None:
                         path.append(base.data.xipos[body].copy())
+                    if forces is not None:
+                        prop.append(proposed_pairs(policy))
+                        sim.append(mujoco_pair_forces(base.model, base.data,
+                                                      policy.template.object_geoms, groups))
                     if terminated or truncated:
                         break
                 results.append(bool(info.get("is_success", False)))
@@ -122,6 +147,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--imagine", action="store_true",
                    help="also compare each policy's own prediction of the object's motion "
                         "(its imagine()) with MuJoCo's")
+    p.add_argument("--agreement", action="store_true",
+                   help="also compare each contact-proposal policy's proposed forces with "
+                        "MuJoCo's contact forces, per pair, after the hand-over")
     args = p.parse_args(argv)
     env_id = resolve_env_id(args.env)
     ds = demo_io.load(env_id, episodes=args.episodes, split=args.split, name=args.dataset)
@@ -134,14 +162,18 @@ def main(argv: list[str] | None = None) -> int:
         if args.imagine and pol is not None and not callable(getattr(pol, "imagine", None)):
             p.error(f"--imagine: {path} is a {type(pol).__name__}, which has no model of its "
                     "own to roll out (imagine())")
+        if args.agreement and pol is not None and not hasattr(pol, "last_forces"):
+            p.error(f"--agreement: {path} is a {type(pol).__name__}, which proposes no "
+                    "contact forces")
     print(f"{env_id}: {len(ds)} demonstrations ({args.dataset}, {args.split} split), success "
           "at end after handing over at each fraction of the episode [95 % CI]")
     frozen: dict = {}
     for path, pol in runs:
         moved: dict = {}
         seen: dict | None = {} if args.imagine and pol is not None else None
+        pushed: dict | None = {} if args.agreement and pol is not None else None
         res = handover(env_id, pol, args.fractions, ds, freeze=pol is None, drift=moved,
-                       imagined=seen)
+                       imagined=seen, forces=pushed)
         frozen = frozen or res
         cells = []
         for f, ok in res.items():
@@ -165,6 +197,17 @@ def main(argv: list[str] | None = None) -> int:
                   f"{dz[0]:+.1f} cm, MuJoCo {dz[1]:+.1f} cm; farthest from the hand-over: "
                   f"template {far[0]:.1f} cm, MuJoCo {far[1]:.1f} cm; end distance "
                   f"template-MuJoCo {gap:.1f} cm")
+        for f, (names, prop, sim) in (pushed or {}).items():
+            from trainers.contact_gn.agreement import agreement_stats
+
+            stats = agreement_stats(names, np.array(prop), np.array(sim))
+            print(f"    {f:.2f}: forces per pair, mean |f| proposed / MuJoCo (N), steps in "
+                  f"agreement on contact (both or neither above {stats['threshold']} N), "
+                  "cosine where both are:")
+            for name, st in stats["pairs"].items():
+                cos = "—" if st["cosine"] is None else f"{st['cosine']:+.2f}"
+                print(f"      {name}: {st['proposed_mean']:.2f} / {st['mujoco_mean']:.2f}, "
+                      f"{100 * st['contact_agreement']:.0f} %, cosine {cos}")
     print("  (+gained/-lost: demonstrations the policy finishes and freezing does not, and the "
           "other way round; drift: median over demonstrations of the mean |action - frozen "
           "action| after the hand-over, in normalised action units)")

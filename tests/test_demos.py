@@ -254,6 +254,38 @@ def test_demo_handover_command(report, capsys):
     assert f"freeze: 0.90: {n}/{n} [100-100 %]" in capsys.readouterr().out
 
 
+def test_demo_handover_compares_proposed_and_mujoco_forces(report, tmp_path, capsys):
+    """``forces`` / ``--agreement``: per step after the hand-over, the (barely trained) balance
+    policy's proposed force per pair and MuJoCo's: at the first step the expert's grip still
+    holds the cube in MuJoCo (the thumb pushes), and the proposals carry its weight."""
+    import trainers
+    from leaderboards.demo_handover import handover, main
+    from trainers.contact_gn.agreement import agreement_stats
+
+    policy = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
+                           hidden=(8,), test_rollouts=2, balance=True).fit(
+        ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    ds = demos.load(ENV, split="all")[:1]
+    pushed: dict = {}
+    handover(ENV, policy, [0.9], ds, forces=pushed)
+    names, prop, sim = pushed[0.9]
+    steps = len(ds[0]) - int(round(0.9 * len(ds[0])))
+    assert names == [*policy.links, "table"]
+    assert np.shape(prop) == np.shape(sim) == (steps, len(names), 3)
+    assert np.linalg.norm(sim[0][names.index("rh_thdistal")]) > 0.3
+    np.testing.assert_allclose(np.sum(prop[0], 0)[2], 0.070875 * 9.81, rtol=0.2)
+    stats = agreement_stats(names, np.array(prop), np.array(sim))
+    assert stats["steps"] == steps and 0.0 <= stats["pairs"]["rh_thdistal"][
+        "contact_agreement"] <= 1.0
+    with pytest.raises(ValueError, match="proposes contact forces"):
+        handover(ENV, None, [0.9], ds, freeze=True, forces={})
+    path = policy.save(tmp_path / "p")
+    assert main(["--env", "CubeGrasp-v2", "--split", "all", "--episodes", "1",
+                 "--fractions", "0.9", "--agreement", "--policy", str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "forces per pair" in text and "rh_thdistal:" in text and "table:" in text
+
+
 def test_replay_yields_the_recorded_states_and_checks_them(report):
     import dataclasses
 

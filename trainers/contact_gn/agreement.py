@@ -84,14 +84,8 @@ def force_agreement(policy, env_id: str, seeds, threshold: float = 0.05,
     env = gym.make(env_id, **kwargs)
     try:
         u = env.unwrapped
-        m = u.model
         policy.bind(u)
-        obj = policy.template.object_geoms
-        groups = [[int(m.body(name).id)] for name in policy.links]
-        names = list(policy.links)
-        if policy.template.table_z is not None:
-            groups.append([int(m.geom("table_top").bodyid[0])])
-            names.append("table")
+        groups, names = pair_groups(policy, u.model)
         proposed, simulated = [], []
         for seed in seeds:
             obs, _ = env.reset(seed=int(seed))
@@ -100,17 +94,44 @@ def force_agreement(policy, env_id: str, seeds, threshold: float = 0.05,
             while not done:
                 obs, _, term, trunc, _ = env.step(policy.act(obs))
                 done = term or trunc
-                forces = policy.last_forces
-                if len(forces) > len(policy.links):  # the table pairs, summed
-                    forces = np.concatenate([forces[:len(policy.links)],
-                                             forces[len(policy.links):].sum(0, keepdims=True)])
-                proposed.append(forces.copy())
-                simulated.append(mujoco_pair_forces(m, u.data, obj, groups))
+                proposed.append(proposed_pairs(policy))
+                simulated.append(mujoco_pair_forces(u.model, u.data,
+                                                    policy.template.object_geoms, groups))
     finally:
         env.close()
     if not proposed:
         raise ValueError("seeds is empty")
-    prop, sim = np.array(proposed), np.array(simulated)
+    return agreement_stats(names, np.array(proposed), np.array(simulated), threshold)
+
+
+def pair_groups(policy, model: mujoco.MjModel) -> tuple[list[list[int]], list[str]]:
+    """The partner bodies of a bound contact_gn ``policy``'s pairs in ``model`` (one group per
+    contact link, and the table's body where the template has a table) and their names."""
+    groups = [[int(model.body(name).id)] for name in policy.links]
+    names = list(policy.links)
+    if policy.template.table_z is not None:
+        groups.append([int(model.geom("table_top").bodyid[0])])
+        names.append("table")
+    return groups, names
+
+
+def proposed_pairs(policy) -> np.ndarray:
+    """The forces ``policy`` proposed at its last act, one row per :func:`pair_groups` group
+    (the table pairs summed)."""
+    forces = policy.last_forces
+    n = len(policy.links)
+    if len(forces) > n:
+        forces = np.concatenate([forces[:n], forces[n:].sum(0, keepdims=True)])
+    return forces.copy()
+
+
+def agreement_stats(names, proposed: np.ndarray, simulated: np.ndarray,
+                    threshold: float = 0.05) -> dict:
+    """:func:`force_agreement`'s summary of ``proposed`` and ``simulated`` forces (steps, K,
+    3) of the pairs ``names``."""
+    if not float(threshold) > 0:
+        raise ValueError(f"threshold must be > 0 newtons, got {threshold!r}")
+    prop, sim = np.asarray(proposed), np.asarray(simulated)
     pn, sn = np.linalg.norm(prop, axis=-1), np.linalg.norm(sim, axis=-1)
     pairs = {}
     for k, name in enumerate(names):
