@@ -59,3 +59,23 @@ def reloaded(tmp_path):
         return loaded, forces
 
     return run
+
+
+@pytest.fixture
+def refused():
+    """A function ``(penalty=True, **option)``: assert that contact_gn refuses ``option`` with
+    ``contact_model="penalty"`` (unless ``penalty=False``) and on WheelTurn's hinged wheel,
+    each with a reason."""
+    import trainers
+
+    def check(penalty: bool = True, **option):
+        if penalty:
+            with pytest.raises(ValueError, match="proposes none"):
+                trainers.make("contact_gn", contact_model="penalty", **option)
+        hinged = trainers.make("contact_gn", solver="adam", pool=2, batch=1, horizon=1,
+                               hidden=(4,), test_rollouts=1, **option)
+        with pytest.raises(ValueError, match="hinge"):
+            hinged.fit("dexenvs/WheelTurn-v1", trainers.Budget(seconds=1), seed=0,
+                       progress=False)
+
+    return check

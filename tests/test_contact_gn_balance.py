@@ -110,7 +110,7 @@ def test_a_lifted_cube_is_carried_by_the_touching_links(scene):
                                atol=1e-3 * weight, rtol=0)
 
 
-def test_a_balance_policy_trains_saves_and_acts(reloaded):
+def test_a_balance_policy_trains_saves_and_acts(reloaded, refused):
     """The options (with ``passive_table``) reach the saved policy, whose rebuilt network gives
     the same forces in the env; a penalty model or a hinged object is refused with a reason."""
     trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
@@ -124,12 +124,7 @@ def test_a_balance_policy_trains_saves_and_acts(reloaded):
     loaded, _ = reloaded(policy, ENV, imagines)
     assert loaded.balance is True and loaded.passive_table is True
     assert wrench_index(loaded.template) + 6 == loaded.net[-1].out_features
-    with pytest.raises(ValueError, match="proposes none"):
-        trainers.make("contact_gn", contact_model="penalty", balance=True)
-    hinged = trainers.make("contact_gn", solver="adam", pool=2, batch=1, horizon=1,
-                           hidden=(4,), test_rollouts=1, balance=True)
-    with pytest.raises(ValueError, match="hinge"):
-        hinged.fit("dexenvs/WheelTurn-v1", trainers.Budget(seconds=1), seed=0, progress=False)
+    refused(balance=True)
 
 
 def test_a_passive_table_stops_the_cube_and_never_throws_it(scene):

@@ -65,7 +65,7 @@ def test_a_commanded_robot_is_the_integral_of_the_commands(reloaded):
         trainers.make("contact_gn", robot_state="target")
 
 
-def test_start_kicks_move_the_training_rollouts_only():
+def test_start_kicks_move_the_training_rollouts_only(refused):
     """The kicks give the training batches' object the asked spread of linear and angular
     velocity and leave the held-out loss alone; a negative size or a hinged object is refused."""
     base = _tiny(batch=64)
@@ -84,7 +84,4 @@ def test_start_kicks_move_the_training_rollouts_only():
     assert float((held_out.vel - still.vel.mean(0)).abs().max()) < 1e-3
     with pytest.raises(ValueError, match="start_velocity_noise must be a finite number >= 0"):
         trainers.make("contact_gn", start_velocity_noise=-0.1)
-    hinged = trainers.make("contact_gn", solver="adam", pool=2, batch=1, horizon=1, hidden=(4,),
-                           test_rollouts=1, start_spin_noise=0.1)
-    with pytest.raises(ValueError, match="hinge"):
-        hinged.fit("dexenvs/WheelTurn-v1", trainers.Budget(seconds=1), seed=0, progress=False)
+    refused(penalty=False, start_spin_noise=0.1)

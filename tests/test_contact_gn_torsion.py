@@ -129,15 +129,10 @@ def test_the_torsion_terms_bound_the_moment_and_forbid_a_turn_under_load(pinch):
     assert float(turn[others].abs().max()) < 1e-12
 
 
-def test_a_link_torsion_policy_trains_saves_and_acts(reloaded):
+def test_a_link_torsion_policy_trains_saves_and_acts(reloaded, refused):
     trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
                             hidden=(8,), test_rollouts=2, balance=True, link_torsion=True)
     policy = trainer.fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
     loaded, _ = reloaded(policy, ENV)
     assert loaded.link_torsion is True and loaded.template.link_torsion
-    with pytest.raises(ValueError, match="proposes none"):
-        trainers.make("contact_gn", contact_model="penalty", link_torsion=True)
-    hinged = trainers.make("contact_gn", solver="adam", pool=2, batch=1, horizon=1,
-                           hidden=(4,), test_rollouts=1, link_torsion=True)
-    with pytest.raises(ValueError, match="hinge"):
-        hinged.fit("dexenvs/WheelTurn-v1", trainers.Budget(seconds=1), seed=0, progress=False)
+    refused(link_torsion=True)
