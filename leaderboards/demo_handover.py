@@ -27,6 +27,11 @@ height near the start's can hide a cube thrown about on the way). A policy whose
 holds what MuJoCo drops, or the other way round, has learned something about its template and
 not about the task.
 
+``--open-loop`` adds, for each contact-proposal policy, the hand-over to its own template plan
+from the hand-over state executed without feedback (``ContactGNPolicy.follow_plan``): where the
+plan holds and the closed loop does not, the policy's reactions to MuJoCo's states are what
+fails, not the grip it planned.
+
 ``--agreement`` compares, for a contact-proposal policy, the force it proposes for each pair
 at each step after the hand-over with MuJoCo's contact force on the object from that pair's
 body (:mod:`trainers.contact_gn.agreement`): mean magnitudes, the share of steps where both
@@ -45,7 +50,7 @@ import sys
 
 def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
              drift: dict | None = None, imagined: dict | None = None,
-             forces: dict | None = None) -> dict:
+             forces: dict | None = None, open_loop: bool = False) -> dict:
     """Success at end per fraction (``{f: [bool, ...]}``) of ``policy`` (or of freezing the
     expert's last action when ``freeze``) taking over each demo at ``f`` of its length.
     ``drift`` (a dict) receives ``{f: [float, ...]}``: per demo, the mean over the steps after
@@ -56,7 +61,9 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
     MuJoCo has it. ``forces`` (a dict; a contact-proposal policy) receives ``{f: (names,
     proposed (steps, K, 3), mujoco (steps, K, 3))}``: per pair, the force the policy proposed
     at each step after the hand-over and MuJoCo's contact force on the object after it
-    (:func:`trainers.contact_gn.agreement.agreement_stats` summarises them)."""
+    (:func:`trainers.contact_gn.agreement.agreement_stats` summarises them). ``open_loop``:
+    the policy (one with ``follow_plan(steps)``) plans the rest of the episode in its own
+    model at the hand-over, and that plan is executed without feedback."""
     import gymnasium as gym
     import numpy as np
 
@@ -66,6 +73,9 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
     if imagined is not None and (freeze or not callable(getattr(policy, "imagine", None))):
         raise ValueError("imagined needs a policy with imagine(steps) (a contact-proposal "
                          "policy), not freezing")
+    if open_loop and (freeze or not callable(getattr(policy, "follow_plan", None))):
+        raise ValueError("open_loop needs a policy with follow_plan(steps) (a "
+                         "contact-proposal policy), not freezing")
     if forces is not None and (freeze or not hasattr(policy, "last_forces")):
         raise ValueError("forces needs a policy that proposes contact forces (a "
                          "contact-proposal policy), not freezing")
@@ -90,6 +100,8 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
                     policy.reset(seed=d.seed)
                     if callable(bind):
                         bind(base)
+                    if open_loop:
+                        policy.follow_plan(len(d) - k)
                 if imagined is not None:
                     body = base.model.body(base.task.object_bodies[0]).id
                     path = [base.data.xipos[body].copy()]
@@ -147,6 +159,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--imagine", action="store_true",
                    help="also compare each policy's own prediction of the object's motion "
                         "(its imagine()) with MuJoCo's")
+    p.add_argument("--open-loop", action="store_true",
+                   help="also run each contact-proposal policy's own template plan from the "
+                        "hand-over open loop (follow_plan), beside its closed loop")
     p.add_argument("--agreement", action="store_true",
                    help="also compare each contact-proposal policy's proposed forces with "
                         "MuJoCo's contact forces, per pair, after the hand-over")
@@ -162,18 +177,25 @@ def main(argv: list[str] | None = None) -> int:
         if args.imagine and pol is not None and not callable(getattr(pol, "imagine", None)):
             p.error(f"--imagine: {path} is a {type(pol).__name__}, which has no model of its "
                     "own to roll out (imagine())")
+        if args.open_loop and pol is not None and not callable(getattr(pol, "follow_plan",
+                                                                      None)):
+            p.error(f"--open-loop: {path} is a {type(pol).__name__}, which has no plan of its "
+                    "own (follow_plan())")
         if args.agreement and pol is not None and not hasattr(pol, "last_forces"):
             p.error(f"--agreement: {path} is a {type(pol).__name__}, which proposes no "
                     "contact forces")
     print(f"{env_id}: {len(ds)} demonstrations ({args.dataset}, {args.split} split), success "
           "at end after handing over at each fraction of the episode [95 % CI]")
     frozen: dict = {}
-    for path, pol in runs:
+    runs = [(path, pol, False) for path, pol in runs]
+    if args.open_loop:
+        runs += [(f"{path} (open loop)", pol, True) for path, pol, _ in runs if pol is not None]
+    for path, pol, open_loop in runs:
         moved: dict = {}
         seen: dict | None = {} if args.imagine and pol is not None else None
         pushed: dict | None = {} if args.agreement and pol is not None else None
         res = handover(env_id, pol, args.fractions, ds, freeze=pol is None, drift=moved,
-                       imagined=seen, forces=pushed)
+                       imagined=seen, forces=pushed, open_loop=open_loop)
         frozen = frozen or res
         cells = []
         for f, ok in res.items():

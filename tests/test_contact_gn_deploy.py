@@ -85,3 +85,37 @@ def test_start_kicks_move_the_training_rollouts_only(refused):
     with pytest.raises(ValueError, match="start_velocity_noise must be a finite number >= 0"):
         trainers.make("contact_gn", start_velocity_noise=-0.1)
     refused(penalty=False, start_spin_noise=0.1)
+
+
+def test_follow_plan_executes_the_templates_commands_open_loop():
+    """``follow_plan(n)``: the next ``n`` actions carry the template plan's joint commands
+    (the first equal to the closed loop's, from the same state); then the network acts again;
+    ``reset`` drops a plan, and a bad length or an unbound policy is refused."""
+    policy = _tiny(balance=True).fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    with pytest.raises(RuntimeError, match="bind"):
+        policy.follow_plan(3)
+    env = gym.make(ENV)
+    try:
+        env.reset(seed=0)
+        policy.bind(env.unwrapped)
+        policy.reset()
+        closed = policy.act(None)
+        env.reset(seed=0)
+        policy.reset()
+        policy.follow_plan(3)
+        plan = [q.clone() for q, _ in policy._plan]
+        first = policy.act(None)
+        np.testing.assert_allclose(first, closed, atol=1e-6)
+        torch.testing.assert_close(policy._command, plan[0])
+        for k in (1, 2):
+            env.step(policy.act(None))
+            torch.testing.assert_close(policy._command, plan[k])
+        assert policy._plan == []
+        assert np.all(np.isfinite(policy.act(None)))  # the network again
+        policy.follow_plan(2)
+        policy.reset()
+        assert policy._plan == []
+        with pytest.raises(ValueError, match="steps must be an int >= 1"):
+            policy.follow_plan(0)
+    finally:
+        env.close()

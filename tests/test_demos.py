@@ -257,7 +257,8 @@ def test_demo_handover_command(report, capsys):
 def test_demo_handover_compares_proposed_and_mujoco_forces(report, tmp_path, capsys):
     """``forces`` / ``--agreement``: per step after the hand-over, the (barely trained) balance
     policy's proposed force per pair and MuJoCo's: at the first step the expert's grip still
-    holds the cube in MuJoCo (the thumb pushes), and the proposals carry its weight."""
+    holds the cube in MuJoCo (the thumb pushes), and the proposals carry its weight.
+    ``--open-loop`` adds the policy's own plan executed without feedback."""
     import trainers
     from leaderboards.demo_handover import handover, main
     from trainers.contact_gn.agreement import agreement_stats
@@ -279,11 +280,15 @@ def test_demo_handover_compares_proposed_and_mujoco_forces(report, tmp_path, cap
         "contact_agreement"] <= 1.0
     with pytest.raises(ValueError, match="proposes contact forces"):
         handover(ENV, None, [0.9], ds, freeze=True, forces={})
+    with pytest.raises(ValueError, match="follow_plan"):
+        handover(ENV, None, [0.9], ds, freeze=True, open_loop=True)
     path = policy.save(tmp_path / "p")
     assert main(["--env", "CubeGrasp-v2", "--split", "all", "--episodes", "1",
-                 "--fractions", "0.9", "--agreement", "--policy", str(path)]) == 0
+                 "--fractions", "0.9", "--agreement", "--open-loop", "--policy",
+                 str(path)]) == 0
     text = capsys.readouterr().out
     assert "forces per pair" in text and "rh_thdistal:" in text and "table:" in text
+    assert f"{path} (open loop): 0.90:" in text
 
 
 def test_replay_yields_the_recorded_states_and_checks_them(report):

@@ -954,6 +954,7 @@ class ContactGNPolicy(BasePolicy):
         self._env = None                           # result's learning_curve
         self._targets = None
         self._q = None  # the commanded joint positions (robot_state="commanded")
+        self._plan = []  # follow_plan's remaining (command, contacts)
         self.last_forces = np.zeros((0, 3))  # the forces proposed at the last act() (K, 3)
         self._jac = None
 
@@ -989,6 +990,7 @@ class ContactGNPolicy(BasePolicy):
     def reset(self, seed: int | None = None) -> None:
         self._targets = None
         self._q = None
+        self._plan = []
 
     def _observe(self, command):
         """``(State, goal_pos, goal_quat)``: the template state of the bound env now (one
@@ -1022,20 +1024,10 @@ class ContactGNPolicy(BasePolicy):
         state, gp, gq = self._observe(self._command)
         if self._q is None:
             self._q = state.q.clone()
-        with torch.no_grad():
-            poses = t.body_poses(state.q)  # once, for the features and the contacts
-            x, anchors = encode(t, state, gp, gq, poses)
-            out = self.net(x)
-            if self.contact_model == "penalty":  # joint velocities only; MuJoCo does contact
-                qdot = limit_command(t, self.velocity_scale * out[:, :t.n_joints], state.qdot)
-                contacts = None
-            else:
-                n = len(t.link_names)
-                qdot, contacts = decode(
-                    t, out, state, self.output_scale, self.velocity_scale, anchors,
-                    force_model=self.force_model, friction=self.friction,
-                    balance=self.balance, passive_table=self.passive_table,
-                    link_poses=(poses[0][:, :n], poses[1][:, :n]))
+        if self._plan:  # follow_plan: the template's commands and forces, open loop
+            qdot, contacts = self._plan.pop(0)
+        else:
+            qdot, contacts = self._decide(state, gp, gq)
         self._command = qdot
         self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low, t.act_high)
         # the template's kinematic robot: its joints integrate the commands
@@ -1049,6 +1041,47 @@ class ContactGNPolicy(BasePolicy):
                                     step)
         target = np.clip(self._targets + self._offset, t.act_low, t.act_high)
         return (2.0 * (target - t.act_low) / (t.act_high - t.act_low) - 1.0).astype(np.float32)
+
+    def _decide(self, state, gp, gq):
+        """``(joint velocity command, contacts or None)`` of the network at ``state``."""
+        import torch
+
+        t = self.template
+        with torch.no_grad():
+            poses = t.body_poses(state.q)  # once, for the features and the contacts
+            x, anchors = encode(t, state, gp, gq, poses)
+            out = self.net(x)
+            if self.contact_model == "penalty":  # joint velocities only; MuJoCo does contact
+                return limit_command(t, self.velocity_scale * out[:, :t.n_joints],
+                                     state.qdot), None
+            n = len(t.link_names)
+            return decode(t, out, state, self.output_scale, self.velocity_scale, anchors,
+                          force_model=self.force_model, friction=self.friction,
+                          balance=self.balance, passive_table=self.passive_table,
+                          link_poses=(poses[0][:, :n], poses[1][:, :n]))
+
+    def follow_plan(self, steps: int) -> None:
+        """Plan ``steps`` steps from the bound env's current state in the template (as
+        :meth:`imagine` does) and make the next ``steps`` calls of :meth:`act` execute that
+        plan open loop: the template's joint commands and proposed forces, turned into joint
+        targets and force offsets as usual, whatever MuJoCo then does. Comparing it with the
+        closed loop separates a plan that does not transfer from feedback that goes wrong
+        (``leaderboards.demo_handover --open-loop``). :meth:`reset` drops a plan."""
+        import torch
+
+        if self._env is None:
+            raise RuntimeError("ContactGNPolicy.follow_plan reads the simulator state: call "
+                               "policy.bind(env.unwrapped) first")
+        if self.contact_model != "proposed":
+            raise ValueError("follow_plan rolls out proposed contacts; a "
+                             "contact_model='penalty' policy proposes none")
+        if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
+            raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+        t = self.template
+        state, gp, gq = self._observe(torch.zeros(1, t.n_joints, dtype=t.dtype)
+                                      if self._targets is None else self._command)
+        self._plan = [(nxt.qdot, c) for _, _, c, nxt in
+                      self.template_rollout(state, gp, gq, int(steps))]
 
     def imagine(self, steps: int) -> dict[str, np.ndarray]:
         """What the policy expects: its network rolled forward ``steps`` steps in its template
