@@ -777,7 +777,9 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
     :class:`ContactGNConfig` has it; ``friction``: the cone's ``mu`` (``Weights.friction``);
     ``balance``: correct the forces to the proposed contact wrench (:func:`balance_forces`),
     with the contact links' ``link_poses`` (positions, rotations) when already computed;
-    ``passive_table``: then limit the table's push (:func:`passive_support`)."""
+    ``passive_table``: then limit the table's push (:func:`passive_support`). With the
+    template's ``link_torsion`` the contacts also carry each link's moment about its contact
+    normal (``Contacts.link_torsion``, ``link_axes``), which ``balance`` corrects too."""
     import torch
 
     from trainers.contact_gn.residuals import Contacts
