@@ -439,8 +439,6 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
                                   d_rot[..., 0, 2] - d_rot[..., 2, 0],
                                   d_rot[..., 1, 0] - d_rot[..., 0, 1]], -1)
         s_turn = ((nxt.omega.unsqueeze(1) * template.dt - turn) * contacts.link_axes).sum(-1)
-        mu_t = template.link_torsion_mu
-        fn_link = (f[:, :n_links] * contacts.link_axes).sum(-1)
         if friction_model == "coulomb":
             s_abs = s_turn.pow(2).add(1e-16).sqrt() - 1e-8
             spin = s_abs * link_tors + mu_t * fn_link * s_turn
