@@ -119,3 +119,27 @@ def test_follow_plan_executes_the_templates_commands_open_loop():
             policy.follow_plan(0)
     finally:
         env.close()
+
+
+def test_command_margin_scales_the_command_limits_in_training_and_deployment(reloaded):
+    """``command_margin``: the commands' speed and acceleration limits are that fraction of
+    the harness's, in the trainer's template and in the saved policy's; out of (0, 1] is
+    refused."""
+    from trainers.contact_gn.trainer import COMMAND_MARGIN
+
+    slow = _tiny(command_margin=0.3)
+    policy = slow.fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    base = _tiny()
+    base.fit(ENV, trainers.Budget(seconds=1), seed=0, progress=False)
+    ratio = 0.3 / COMMAND_MARGIN
+    torch.testing.assert_close(slow.template.vel_limit, ratio * base.template.vel_limit)
+    torch.testing.assert_close(slow.template.acc_limit, ratio * base.template.acc_limit)
+
+    def limited(loaded):
+        torch.testing.assert_close(loaded.template.vel_limit, slow.template.vel_limit)
+
+    loaded, _ = reloaded(policy, ENV, limited)
+    assert loaded.command_margin == 0.3
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match=r"command_margin must be in \(0, 1\]"):
+            trainers.make("contact_gn", command_margin=bad)

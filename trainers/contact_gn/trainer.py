@@ -121,6 +121,12 @@ class ContactGNConfig:
     """torch threads (the method's claim is one CPU core)."""
     stiffness: float = 100.0
     """Deployment: N/m turning a proposed force into a position offset of the link."""
+    command_margin: float = COMMAND_MARGIN
+    """Fraction of the harness's joint speed and acceleration limits the commands may use, in
+    training and deployment alike (:func:`limit_command`). The template's joints follow their
+    commands at once; MuJoCo's finger servos, commanded at 0.7 of the Shadow hand's 2 rad/s,
+    lag their targets by 0.1-0.2 rad, so a reach planned at that speed misses the cube
+    (README, contact_gn section)."""
     robot_state: str = "measured"
     """Deployment: the joint positions the network sees in MuJoCo. ``measured`` (MuJoCo's
     ``qpos``) or ``commanded`` (the template's kinematic robot: the measured positions at the
@@ -276,6 +282,9 @@ class ContactGNConfig:
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0 (m/s, rad/s), got "
                                  f"{value!r}")
+        if not (isinstance(self.command_margin, int | float)
+                and 0.0 < self.command_margin <= 1.0):
+            raise ValueError(f"command_margin must be in (0, 1], got {self.command_margin!r}")
         if self.robot_state not in ROBOT_STATES:
             raise ValueError(f"robot_state must be one of {', '.join(ROBOT_STATES)}, got "
                              f"{self.robot_state!r}")
@@ -330,7 +339,7 @@ class ContactGNConfig:
 # ------------------------------------------------------------------------ env -> template
 def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int = 1,
                  table_corners: bool = False, table_torsion: bool = False,
-                 link_torsion: bool = False):
+                 link_torsion: bool = False, command_margin: float = COMMAND_MARGIN):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
@@ -338,7 +347,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     pairs between the object and the table, where there is one; ``table_corners``: those
     four pairs act at the box's lowest corners; ``table_torsion``: the table pairs also
     propose a torsional moment; ``link_torsion``: so do the link pairs, about their contact
-    normals (see :class:`ContactGNConfig`)."""
+    normals; ``command_margin``: the fraction of the harness's joint speed and acceleration
+    limits the commands may use (see :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -406,8 +416,11 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     # commands are limited to these in training and deployment alike (limit_command)
     mount = set(env.mount_info.joints)
     vel = dict(zip(env.robot_joints, np.asarray(env.robot_velocity_limits, float), strict=True))
-    t.vel_limit = t._t([COMMAND_MARGIN * vel[j] for j in act_joint])
-    t.acc_limit = t._t([COMMAND_MARGIN * (ARM_ACCELERATION_LIMIT if j in mount
+    margin = float(command_margin)
+    if not 0.0 < margin <= 1.0:
+        raise ValueError(f"command_margin must be in (0, 1], got {command_margin!r}")
+    t.vel_limit = t._t([margin * vel[j] for j in act_joint])
+    t.acc_limit = t._t([margin * (ARM_ACCELERATION_LIMIT if j in mount
                                           else HAND_ACCELERATION_LIMIT) for j in act_joint])
     return t
 
@@ -923,9 +936,14 @@ class ContactGNPolicy(BasePolicy):
                  table_corners: bool = False, table_torsion: bool = False,
                  force_model: str = "free", friction: float = 0.8, balance: bool = False,
                  passive_table: bool = False, robot_state: str = "measured",
-                 link_torsion: bool = False, **info) -> None:
+                 link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
+                 **info) -> None:
         super().__init__(**info)
         self.link_torsion = bool(link_torsion)
+        if not (isinstance(command_margin, int | float) and 0.0 < command_margin <= 1.0):
+            raise CheckpointError(f"command_margin must be a number in (0, 1], got "
+                                  f"{command_margin!r}")
+        self.command_margin = float(command_margin)
         if robot_state not in ROBOT_STATES:
             raise CheckpointError(f"robot_state must be one of {', '.join(ROBOT_STATES)}, got "
                                   f"{robot_state!r}")
@@ -969,7 +987,8 @@ class ContactGNPolicy(BasePolicy):
                                          table_pairs=self.table_pairs,
                                          table_corners=self.table_corners,
                                          table_torsion=self.table_torsion,
-                                         link_torsion=self.link_torsion)
+                                         link_torsion=self.link_torsion,
+                                         command_margin=self.command_margin)
         except ValueError as e:
             raise CheckpointError(f"this contact_gn policy does not fit "
                                   f"{env.spec.id if env.spec else env}: {e}") from None
@@ -1178,7 +1197,8 @@ class ContactGNPolicy(BasePolicy):
                 "table_corners": self.table_corners, "table_torsion": self.table_torsion,
                 "force_model": self.force_model, "friction": self.friction,
                 "balance": self.balance, "passive_table": self.passive_table,
-                "robot_state": self.robot_state, "link_torsion": self.link_torsion}
+                "robot_state": self.robot_state, "link_torsion": self.link_torsion,
+                "command_margin": self.command_margin}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1206,7 +1226,8 @@ class ContactGNPolicy(BasePolicy):
                    balance=bool(extra.get("balance", False)),
                    passive_table=bool(extra.get("passive_table", False)),
                    robot_state=str(extra.get("robot_state", "measured")),
-                   link_torsion=bool(extra.get("link_torsion", False)), **kw,
+                   link_torsion=bool(extra.get("link_torsion", False)),
+                   command_margin=extra.get("command_margin", COMMAND_MARGIN), **kw,
                    **cls._common(manifest))
 
 
@@ -1250,7 +1271,8 @@ class ContactGNTrainer(Trainer):
             self.links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
             self.template = template_for(base, self.links, cfg.dtype, cfg.collisions,
                                          cfg.table_pairs, cfg.table_corners,
-                                         cfg.table_torsion, cfg.link_torsion)
+                                         cfg.table_torsion, cfg.link_torsion,
+                                         cfg.command_margin)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -1610,6 +1632,7 @@ class ContactGNTrainer(Trainer):
                                force_model=cfg.force_model, friction=self.weights.friction,
                                balance=cfg.balance, passive_table=cfg.passive_table,
                                robot_state=cfg.robot_state, link_torsion=cfg.link_torsion,
+                               command_margin=cfg.command_margin,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
