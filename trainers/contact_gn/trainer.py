@@ -1088,21 +1088,27 @@ class ContactGNPolicy(BasePolicy):
         targets and force offsets as usual, whatever MuJoCo then does. Comparing it with the
         closed loop separates a plan that does not transfer from feedback that goes wrong
         (``leaderboards.demo_handover --open-loop``). :meth:`reset` drops a plan."""
+        state, gp, gq = self._rollout_start("follow_plan", steps)
+        self._plan = [(nxt.qdot, c) for _, _, c, nxt in
+                      self.template_rollout(state, gp, gq, int(steps))]
+
+    def _rollout_start(self, name: str, steps) -> tuple:
+        """The checks of a template rollout of ``steps`` steps by :meth:`imagine` or
+        :meth:`follow_plan` (``name``), and its start: the bound env's state now, with the
+        joint command the policy last gave (none before its first act)."""
         import torch
 
         if self._env is None:
-            raise RuntimeError("ContactGNPolicy.follow_plan reads the simulator state: call "
+            raise RuntimeError(f"ContactGNPolicy.{name} reads the simulator state: call "
                                "policy.bind(env.unwrapped) first")
         if self.contact_model != "proposed":
-            raise ValueError("follow_plan rolls out proposed contacts; a "
-                             "contact_model='penalty' policy proposes none")
+            raise ValueError(f"{name} rolls out proposed contacts; a contact_model='penalty' "
+                             "policy proposes none")
         if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
             raise ValueError(f"steps must be an int >= 1, got {steps!r}")
         t = self.template
-        state, gp, gq = self._observe(torch.zeros(1, t.n_joints, dtype=t.dtype)
-                                      if self._targets is None else self._command)
-        self._plan = [(nxt.qdot, c) for _, _, c, nxt in
-                      self.template_rollout(state, gp, gq, int(steps))]
+        return self._observe(torch.zeros(1, t.n_joints, dtype=t.dtype)
+                             if self._targets is None else self._command)
 
     def imagine(self, steps: int) -> dict[str, np.ndarray]:
         """What the policy expects: its network rolled forward ``steps`` steps in its template
@@ -1111,19 +1117,7 @@ class ContactGNPolicy(BasePolicy):
         ``pos`` (steps + 1, 3) and ``quat`` (steps + 1, 4), the object's pose at each template
         step, and ``forces`` (steps, K, 3), the proposed force of each pair. Comparing it with
         what MuJoCo does from the same state measures the template's mismatch."""
-        import torch
-
-        if self._env is None:
-            raise RuntimeError("ContactGNPolicy.imagine reads the simulator state: call "
-                               "policy.bind(env.unwrapped) first")
-        if self.contact_model != "proposed":
-            raise ValueError("imagine rolls out proposed contacts; a contact_model='penalty' "
-                             "policy proposes none")
-        if isinstance(steps, bool) or not isinstance(steps, int | np.integer) or steps < 1:
-            raise ValueError(f"steps must be an int >= 1, got {steps!r}")
-        t = self.template
-        state, gp, gq = self._observe(torch.zeros(1, t.n_joints, dtype=t.dtype)
-                                      if self._targets is None else self._command)
+        state, gp, gq = self._rollout_start("imagine", steps)
         pos, quat, forces = [state.pos[0].numpy().copy()], [state.quat[0].numpy().copy()], []
         for _, _, c, nxt in self.template_rollout(state, gp, gq, int(steps)):
             pos.append(nxt.pos[0].numpy().copy())
