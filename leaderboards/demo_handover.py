@@ -76,9 +76,15 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
     if open_loop and (freeze or not callable(getattr(policy, "follow_plan", None))):
         raise ValueError("open_loop needs a policy with follow_plan(steps) (a "
                          "contact-proposal policy), not freezing")
-    if forces is not None and (freeze or not hasattr(policy, "last_forces")):
-        raise ValueError("forces needs a policy that proposes contact forces (a "
-                         "contact-proposal policy), not freezing")
+    if forces is not None:
+        if freeze or not hasattr(policy, "last_forces"):
+            raise ValueError("forces needs a policy that proposes contact forces (a "
+                             "contact-proposal policy), not freezing")
+        from trainers.contact_gn.agreement import (
+            mujoco_pair_forces,
+            pair_groups,
+            proposed_pairs,
+        )
     out: dict[float, list[bool]] = {float(f): [] for f in fractions}
     kwargs = demos[0].env_kwargs if demos else {}
     env = gym.make(env_id, action_mode="joint_pos", **kwargs)
@@ -107,12 +113,6 @@ def handover(env_id: str, policy, fractions, demos, *, freeze: bool = False,
                     path = [base.data.xipos[body].copy()]
                     expect = policy.imagine(len(d) - k)["pos"]
                 if forces is not None:
-                    from trainers.contact_gn.agreement import (
-                        mujoco_pair_forces,
-                        pair_groups,
-                        proposed_pairs,
-                    )
-
                     groups, names = pair_groups(policy, base.model)
                     _, prop, sim = forces.setdefault(f, (names, [], []))
                 info: dict = {}
