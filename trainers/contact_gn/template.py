@@ -2,7 +2,10 @@
 
 * The **robot is kinematic**: its joint positions integrate the commanded joint velocities
   (``q' = q + dt * u``) and the link poses come from forward kinematics
-  (:class:`dexenvs.kinematics.TorchKinematics`). Nothing pushes back on it.
+  (:class:`dexenvs.kinematics.TorchKinematics`). Nothing pushes back on it. With
+  ``servo_tau`` set, the commands integrate into joint *targets* instead, which the joints
+  follow with a first-order lag of time constant ``tau`` per joint (a position servo's
+  ``damping / kp``; :meth:`TemplateModel.robot_step`).
 * The **object is a rigid body** with the model's mass and inertia, moved only by gravity and the
   proposed contact forces: semi-implicit Euler on the linear and angular velocity (world frame,
   with the gyroscopic term), then the position, and a first-order quaternion update followed by
@@ -249,6 +252,8 @@ class State:
     vel: torch.Tensor     #: (B, 3) object linear velocity, world frame
     omega: torch.Tensor   #: (B, 3) object angular velocity, world frame
     qdot: torch.Tensor | None = None  #: (B, n) the joint velocity command that led here
+    #: (B, n) target minus position of each joint (with ``servo_tau``; None: no lag modelled)
+    lag: torch.Tensor | None = None
 
 
 class TemplateModel:
@@ -277,6 +282,9 @@ class TemplateModel:
                  collision_bodies: Sequence[str] = ()) -> None:
         self.dtype = dtype
         self.dt = float(model.opt.timestep)  # overwritten by the trainer to the control dt
+        #: (n,) s: the joints' first-order lag behind their targets, or None (no lag; set by
+        #: the trainer, :func:`trainers.contact_gn.trainer.servo_time_constants`)
+        self.servo_tau: torch.Tensor | None = None
         jids = [model.joint(j).id for j in robot_joints]
         self.joint_names = tuple(robot_joints)
         self.qpos_index = torch.as_tensor([int(model.jnt_qposadr[j]) for j in jids])
@@ -418,12 +426,33 @@ class TemplateModel:
             axis = rotate(quat_to_mat(quat), self.axis_local)
             return State(q=q, pos=pos, quat=quat, vel=torch.zeros_like(pos),
                          omega=qvel[:, self.object_dof:self.object_dof + 1] * axis,
-                         qdot=torch.zeros_like(q))
+                         qdot=torch.zeros_like(q), lag=self._rest_lag(q))
         a, d = self.object_qpos, self.object_dof
         quat = qpos[:, a + 3:a + 7]
         omega_body = qvel[:, d + 3:d + 6]
         return State(q=q, pos=qpos[:, a:a + 3], quat=quat, qdot=torch.zeros_like(q),
-                     vel=qvel[:, d:d + 3], omega=rotate(quat_to_mat(quat), omega_body))
+                     vel=qvel[:, d:d + 3], omega=rotate(quat_to_mat(quat), omega_body),
+                     lag=self._rest_lag(q))
+
+    def _rest_lag(self, q: torch.Tensor) -> torch.Tensor | None:
+        """The lag of a robot at rest on its targets: zeros with ``servo_tau``, else None."""
+        return None if self.servo_tau is None else torch.zeros_like(q)
+
+    def robot_step(self, q: torch.Tensor, lag: torch.Tensor | None, qdot: torch.Tensor,
+                   dt: float | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The joints ``(q', lag')`` one step of ``dt`` after ``(q, lag)`` under the command
+        ``qdot``. Without ``servo_tau``, ``q' = q + dt * qdot`` (lag None). With it, the target
+        ``r = q + lag`` ramps at ``qdot`` over the step and each joint follows it with
+        ``tau dq/dt = r - q``, integrated exactly: ``lag' = a lag + qdot tau (1 - a)``,
+        ``a = exp(-dt / tau)``, so a constant command settles at ``lag = qdot tau``."""
+        dt = self.dt if dt is None else float(dt)
+        if self.servo_tau is None:
+            return q + dt * qdot, None
+        if lag is None:
+            lag = torch.zeros_like(q)
+        a = torch.exp(-dt / self.servo_tau)
+        new_lag = a * lag + qdot * self.servo_tau * (1.0 - a)
+        return q + lag + dt * qdot - new_lag, new_lag
 
     # ------------------------------------------------------------------ dynamics
     def step(self, state: State, qdot: torch.Tensor, points: torch.Tensor,
@@ -436,11 +465,11 @@ class TemplateModel:
         ``torque`` (B, 3): a pure moment on the free object besides the forces' (the table's
         torsional friction, world frame)."""
         dt = self.dt if dt is None else float(dt)
-        q = state.q + dt * qdot
+        q, lag = self.robot_step(state.q, state.lag, qdot, dt)
         if self.hinge:
             if torque is not None:
                 raise ValueError("a hinged object takes no extra torque")
-            return self._hinge_step(state, q, qdot, points, forces, dt)
+            return self._hinge_step(state, q, lag, qdot, points, forces, dt)
         total = forces.sum(1) + self.mass * self.gravity
         torque_f = torch.linalg.cross(points - state.pos.unsqueeze(1), forces, dim=-1).sum(1)
         torque = torque_f if torque is None else torque_f + torque
@@ -454,9 +483,9 @@ class TemplateModel:
         half = torch.cat([torch.zeros_like(omega[..., :1]), 0.5 * dt * omega], -1)
         quat = state.quat + quat_mul(half, state.quat)
         quat = quat / quat.pow(2).sum(-1, keepdim=True).sqrt()
-        return State(q=q, pos=pos, quat=quat, vel=vel, omega=omega, qdot=qdot)
+        return State(q=q, pos=pos, quat=quat, vel=vel, omega=omega, qdot=qdot, lag=lag)
 
-    def _hinge_step(self, state: State, q, qdot, points, forces, dt: float) -> State:
+    def _hinge_step(self, state: State, q, lag, qdot, points, forces, dt: float) -> State:
         """The hinged object: the forces' torque about the axis (through the body's origin,
         where its centre of mass is, so gravity has none) against the hinge's damping
         (implicit, stable for any ``dt``) and dry friction. The friction impulse over a step,
@@ -480,4 +509,4 @@ class TemplateModel:
         quat = state.quat + quat_mul(half, state.quat)
         quat = quat / quat.pow(2).sum(-1, keepdim=True).sqrt()
         return State(q=q, pos=state.pos, quat=quat, vel=torch.zeros_like(state.vel),
-                     omega=omega, qdot=qdot)
+                     omega=omega, qdot=qdot, lag=lag)

@@ -234,6 +234,18 @@ class ContactGNConfig:
     with the arm and carried it down (README, contact_gn section). Not for a hinged object."""
     start_spin_noise: float = 0.0
     """The same for the object's angular velocity (rad/s, per world axis)."""
+    servo_lag: bool = False
+    """The template's joints follow their targets (the integrated commands) with the
+    first-order lag of MuJoCo's position servos, ``tau = (damping + kv) / kp`` per joint
+    (:func:`servo_time_constants`: 0.1 s for the Shadow hand's joints, 0.047 s for the UR5e's),
+    instead of at once, and the network also sees each joint's lag (target minus position).
+    Measured on CubeGrasp from reset, random commands in the air: the lag model's one-step
+    error is half to a sixth of the error of taking the target for the position. Without it
+    a plan that reaches at the speed limit leaves MuJoCo's fingers 0.1-0.2 rad behind and
+    short of the cube (README, contact_gn section). In training every start state's robot is
+    at rest on its targets (zero lag); deployed with ``robot_state=measured`` the network sees
+    the policy's own targets minus MuJoCo's positions, with ``commanded`` the lag model's.
+    Not for ``contact_model=penalty``."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
     e.g. ``weights='{"slip": 1000}'`` (applied before ``task_scale``)."""
@@ -314,6 +326,9 @@ class ContactGNConfig:
             raise ValueError("table_torsion models the face's torsional friction at one bound; "
                              "table_corners already resists spin with four corner pairs: "
                              "choose one")
+        if self.servo_lag and self.contact_model != "proposed":
+            raise ValueError("servo_lag models the joints of the proposed-contact template; "
+                             "contact_model='penalty' steps its robot on its own")
         if self.link_torsion and self.contact_model != "proposed":
             raise ValueError("link_torsion adds proposed moments; contact_model='penalty' "
                              "proposes none")
@@ -339,7 +354,8 @@ class ContactGNConfig:
 # ------------------------------------------------------------------------ env -> template
 def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int = 1,
                  table_corners: bool = False, table_torsion: bool = False,
-                 link_torsion: bool = False, command_margin: float = COMMAND_MARGIN):
+                 link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
+                 servo_lag: bool = False):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
@@ -348,7 +364,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     four pairs act at the box's lowest corners; ``table_torsion``: the table pairs also
     propose a torsional moment; ``link_torsion``: so do the link pairs, about their contact
     normals; ``command_margin``: the fraction of the harness's joint speed and acceleration
-    limits the commands may use (see :class:`ContactGNConfig`)."""
+    limits the commands may use; ``servo_lag``: the joints lag their targets as MuJoCo's
+    servos do (see :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -410,6 +427,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                              "object's turn is set by its hinge")
         t.link_torsion_mu = t._t(_torsional_friction(m, t.object_geoms, links))
     t.dt = float(env.control_dt)
+    if servo_lag:
+        t.servo_tau = t._t(servo_time_constants(env))
     t.act_low = env.ctrl_low[env.active_actuators].copy()
     t.act_high = env.ctrl_high[env.active_actuators].copy()
     # the harness's speed and acceleration rules, with a margin for the actuators' lag: the
@@ -423,6 +442,35 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     t.acc_limit = t._t([margin * (ARM_ACCELERATION_LIMIT if j in mount
                                           else HAND_ACCELERATION_LIMIT) for j in act_joint])
     return t
+
+
+def servo_time_constants(env) -> np.ndarray:
+    """(n,) s: the first-order time constant of each active actuator's joint following its
+    target, ``(joint damping + kv) / kp`` of MuJoCo's position servo (``gainprm[0] = kp``,
+    ``biasprm = (0, -kp, -kv)``, gear 1): the servo torque ``kp (target - q) - kv qdot``
+    against the joint's damping, its inertia neglected (the Shadow hand's finger joints: 2 ms²
+    of inertia against 0.1 N·m·s/rad of damping, the faster pole 2.6x the slower). A
+    ValueError names an actuator that is no such servo."""
+    import mujoco
+
+    m = env.model
+    tau = []
+    for a in env.active_actuators:
+        kp, (b0, b1, b2) = float(m.actuator_gainprm[a, 0]), m.actuator_biasprm[a, :3]
+        joint = int(m.actuator_trnid[a, 0])
+        if (int(m.actuator_trntype[a]) != int(mujoco.mjtTrn.mjTRN_JOINT)
+                or kp <= 0 or b0 != 0 or abs(b1 + kp) > 1e-9 * kp
+                or abs(float(m.actuator_gear[a, 0]) - 1.0) > 1e-12):
+            raise ValueError(f"servo_lag models position servos on joints (kp > 0, bias (0, "
+                             f"-kp, -kv), gear 1); actuator {m.actuator(int(a)).name!r} has "
+                             f"gain {kp}, bias {tuple(float(b) for b in (b0, b1, b2))}, gear "
+                             f"{float(m.actuator_gear[a, 0])}")
+        damping = float(m.dof_damping[m.jnt_dofadr[joint]]) - float(b2)
+        if damping <= 0:
+            raise ValueError(f"servo_lag needs a damped servo; actuator "
+                             f"{m.actuator(int(a)).name!r} has no damping")
+        tau.append(damping / kp)
+    return np.array(tau)
 
 
 def limit_command(template, qdot, previous):
@@ -472,7 +520,8 @@ def object_pose(template, env) -> tuple[np.ndarray, np.ndarray] | None:
 
 
 def n_features(template) -> int:
-    return 2 * template.n_joints + 3 + 6 + 6 + 6 + 3 + 3 * len(template.link_names)
+    lag = template.n_joints if getattr(template, "servo_tau", None) is not None else 0
+    return 2 * template.n_joints + 3 + 6 + 6 + 6 + 3 + 3 * len(template.link_names) + lag
 
 
 def encode(template, state, goal_pos, goal_quat, poses=None):
@@ -483,7 +532,7 @@ def encode(template, state, goal_pos, goal_quat, poses=None):
     (:func:`~trainers.contact_gn.residuals.surface_anchors`), which :func:`decode` takes. The
     input holds the commanded joints, the object relative to the palm, its rotation (6-D),
     velocities, the goal rotation (6-D), the goal offset, and the gap from each link's nearest
-    point to the object's (world frame)."""
+    point to the object's (world frame), and with ``servo_lag`` each joint's lag."""
     import torch
 
     from trainers.contact_gn.residuals import surface_anchors
@@ -504,9 +553,12 @@ def encode(template, state, goal_pos, goal_quat, poses=None):
     else:
         gsix = torch.zeros_like(six)
     goff = (goal_pos - state.pos) if goal_pos is not None else torch.zeros_like(state.pos)
-    x = torch.cat([state.q, state.qdot, state.pos - palm, six, state.vel, state.omega * 0.1,
-                   gsix, goff, 10.0 * gaps.flatten(1)], -1)
-    return x, anchors
+    parts = [state.q, state.qdot, state.pos - palm, six, state.vel, state.omega * 0.1,
+             gsix, goff, 10.0 * gaps.flatten(1)]
+    if getattr(template, "servo_tau", None) is not None:
+        parts.append(10.0 * (state.lag if state.lag is not None
+                             else torch.zeros_like(state.q)))
+    return torch.cat(parts, -1), anchors
 
 
 def make_network(n_in: int, n_out: int, hidden, dtype):
@@ -937,9 +989,10 @@ class ContactGNPolicy(BasePolicy):
                  force_model: str = "free", friction: float = 0.8, balance: bool = False,
                  passive_table: bool = False, robot_state: str = "measured",
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
-                 **info) -> None:
+                 servo_lag: bool = False, **info) -> None:
         super().__init__(**info)
         self.link_torsion = bool(link_torsion)
+        self.servo_lag = bool(servo_lag)
         if not (isinstance(command_margin, int | float) and 0.0 < command_margin <= 1.0):
             raise CheckpointError(f"command_margin must be a number in (0, 1], got "
                                   f"{command_margin!r}")
@@ -974,6 +1027,7 @@ class ContactGNPolicy(BasePolicy):
         self._env = None                           # result's learning_curve
         self._targets = None
         self._q = None  # the commanded joint positions (robot_state="commanded")
+        self._lag = None  # their modelled lag (servo_lag)
         self._plan = []  # follow_plan's remaining (command, contacts)
         self.last_forces = np.zeros((0, 3))  # the forces proposed at the last act() (K, 3)
         self._jac = None
@@ -988,7 +1042,8 @@ class ContactGNPolicy(BasePolicy):
                                          table_corners=self.table_corners,
                                          table_torsion=self.table_torsion,
                                          link_torsion=self.link_torsion,
-                                         command_margin=self.command_margin)
+                                         command_margin=self.command_margin,
+                                         servo_lag=self.servo_lag)
         except ValueError as e:
             raise CheckpointError(f"this contact_gn policy does not fit "
                                   f"{env.spec.id if env.spec else env}: {e}") from None
@@ -1010,7 +1065,7 @@ class ContactGNPolicy(BasePolicy):
 
     def reset(self, seed: int | None = None) -> None:
         self._targets = None
-        self._q = None
+        self._q = self._lag = None
         self._plan = []
 
     def _observe(self, command):
@@ -1027,7 +1082,11 @@ class ContactGNPolicy(BasePolicy):
         gp = None if goal_pos is None else torch.as_tensor(goal_pos[None])
         gq = None if goal_quat is None else torch.as_tensor(goal_quat[None])
         if self.robot_state == "commanded" and self._q is not None:
-            state = dataclasses.replace(state, q=self._q)
+            state = dataclasses.replace(state, q=self._q, lag=self._lag)
+        elif t.servo_tau is not None and self._targets is not None:
+            # the lag MuJoCo's joints have now behind the targets the policy integrated
+            lag = torch.as_tensor(self._targets[None], dtype=t.dtype) - state.q
+            state = dataclasses.replace(state, lag=lag)
         return dataclasses.replace(state, qdot=command), gp, gq
 
     def act(self, obs) -> np.ndarray:
@@ -1041,18 +1100,21 @@ class ContactGNPolicy(BasePolicy):
             self._targets = env.data.ctrl[env.active_actuators].copy()
             self._command = torch.zeros(1, t.n_joints, dtype=t.dtype)
             self._offset = np.zeros(t.n_joints)
-            self._q = None  # the commanded robot starts where the measured one is
+            self._q = self._lag = None  # the commanded robot starts where the measured one is
         state, gp, gq = self._observe(self._command)
         if self._q is None:
-            self._q = state.q.clone()
+            self._q, self._lag = state.q.clone(), state.lag
         if self._plan:  # follow_plan: the template's commands and forces, open loop
             qdot, contacts = self._plan.pop(0)
         else:
             qdot, contacts = self._decide(state, gp, gq)
         self._command = qdot
         self._targets = np.clip(self._targets + t.dt * qdot[0].numpy(), t.act_low, t.act_high)
-        # the template's kinematic robot: its joints integrate the commands
-        self._q = torch.minimum(torch.maximum(state.q + t.dt * qdot, t.q_low), t.q_high)
+        # the template's kinematic robot: its joints integrate the commands (with servo_lag,
+        # they follow the integrated targets with the servos' lag)
+        if self.robot_state == "commanded":
+            q, self._lag = t.robot_step(self._q, self._lag, qdot)
+            self._q = torch.minimum(torch.maximum(q, t.q_low), t.q_high)
         if contacts is not None:
             self.last_forces = contacts.forces[0].numpy().copy()
             # the push into the object, changing by no more than half the acceleration limit
@@ -1192,7 +1254,7 @@ class ContactGNPolicy(BasePolicy):
                 "force_model": self.force_model, "friction": self.friction,
                 "balance": self.balance, "passive_table": self.passive_table,
                 "robot_state": self.robot_state, "link_torsion": self.link_torsion,
-                "command_margin": self.command_margin}
+                "command_margin": self.command_margin, "servo_lag": self.servo_lag}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1221,7 +1283,8 @@ class ContactGNPolicy(BasePolicy):
                    passive_table=bool(extra.get("passive_table", False)),
                    robot_state=str(extra.get("robot_state", "measured")),
                    link_torsion=bool(extra.get("link_torsion", False)),
-                   command_margin=extra.get("command_margin", COMMAND_MARGIN), **kw,
+                   command_margin=extra.get("command_margin", COMMAND_MARGIN),
+                   servo_lag=bool(extra.get("servo_lag", False)), **kw,
                    **cls._common(manifest))
 
 
@@ -1266,7 +1329,7 @@ class ContactGNTrainer(Trainer):
             self.template = template_for(base, self.links, cfg.dtype, cfg.collisions,
                                          cfg.table_pairs, cfg.table_corners,
                                          cfg.table_torsion, cfg.link_torsion,
-                                         cfg.command_margin)
+                                         cfg.command_margin, cfg.servo_lag)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -1495,11 +1558,13 @@ class ContactGNTrainer(Trainer):
         gquat = None if pool["gquat"] is None else torch.as_tensor(pool["gquat"][idx],
                                                                    dtype=t.dtype)
         ages = np.zeros(len(idx), dtype=int)
-        fields = ("q", "pos", "quat", "vel", "omega", "qdot")
+        fields = ("q", "pos", "quat", "vel", "omega", "qdot") + (
+            ("lag",) if state.lag is not None else ())
 
         def join(more, more_gpos, more_gquat, more_ages):
             nonlocal state, gpos, gquat, ages
-            state = State(*(torch.cat([getattr(state, f), getattr(more, f)]) for f in fields))
+            state = State(**{f: torch.cat([getattr(state, f), getattr(more, f)])
+                             for f in fields})
             gpos = torch.cat([gpos, more_gpos])
             if gquat is not None:
                 gquat = torch.cat([gquat, more_gquat])
@@ -1512,7 +1577,7 @@ class ContactGNTrainer(Trainer):
                  demo["age"][j])
         if n_cont:
             j = torch.as_tensor(self.rng.integers(len(buf["age"]), size=n_cont))
-            join(State(*(buf[f][j] for f in fields)), buf["gpos"][j],
+            join(State(**{f: buf[f][j] for f in fields}), buf["gpos"][j],
                  None if gquat is None else buf["gquat"][j], buf["age"][j.numpy()])
         if cfg.start_velocity_noise > 0 or cfg.start_spin_noise > 0:
             kick = torch.as_tensor(self.rng.normal(size=(2, *state.vel.shape)), dtype=t.dtype)
@@ -1530,7 +1595,8 @@ class ContactGNTrainer(Trainer):
             return
         _, gpos, gquat = start
         fields = {f: getattr(end, f).detach()
-                  for f in ("q", "pos", "quat", "vel", "omega", "qdot")}
+                  for f in ("q", "pos", "quat", "vel", "omega", "qdot", "lag")
+                  if getattr(end, f) is not None}
         ok = torch.stack([v.isfinite().all(-1) for v in fields.values()]).all(0)
         ok &= (fields["pos"] - gpos).norm(dim=-1) < 0.3
         ok &= torch.as_tensor(ages < self._episode_steps)
@@ -1626,7 +1692,7 @@ class ContactGNTrainer(Trainer):
                                force_model=cfg.force_model, friction=self.weights.friction,
                                balance=cfg.balance, passive_table=cfg.passive_table,
                                robot_state=cfg.robot_state, link_torsion=cfg.link_torsion,
-                               command_margin=cfg.command_margin,
+                               command_margin=cfg.command_margin, servo_lag=cfg.servo_lag,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
