@@ -4,6 +4,8 @@ residual)."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -164,3 +166,57 @@ def test_a_cone_policy_trains_saves_and_acts(reloaded):
         ContactGNPolicy(weights={}, links=["a"], hidden=[8], output_scale=0.1,
                         velocity_scale=1.0, stiffness=1.0, force_model="soft", env_id=ENV,
                         action_mode="joint_pos")
+
+
+def test_the_gap_gate_keeps_far_links_from_pushing(scene):
+    """``gap_gate``: each link pair's force is the ungated one times ``exp(-(gap / gate)^2)``
+    of its gap, so the links at reset (centimetres from the cube) transmit next to nothing
+    while the table pair is unchanged; a near link keeps most of its force. Negative sizes and
+    penalty contacts are refused."""
+    from trainers.contact_gn.trainer import pair_gaps
+
+    env, t, state = scene
+    net = _net(t, "free")
+    with torch.no_grad():
+        net[-1].bias.add_(torch.linspace(-3.0, 3.0, net[-1].bias.numel(), dtype=F64))
+    x, anchors = encode(t, state, state.pos, state.quat)
+    out = net(x).detach()
+    _, free = decode(t, out, state, 0.1, 2.0, anchors)
+    _, gated = decode(t, out, state, 0.1, 2.0, anchors, gap_gate=0.005)
+    n = len(t.link_names)
+    gaps = pair_gaps(t, state, anchors, t.link_poses(state.q))[:, :n]
+    assert float(gaps.min()) > 0.015  # the hand is away from the cube at reset
+    gate = torch.exp(-(gaps / 0.005) ** 2).unsqueeze(-1)
+    torch.testing.assert_close(gated.forces[:, :n], free.forces[:, :n] * gate)
+    assert float(free.forces[:, :n].norm(dim=-1).min()) > 1e-3
+    assert float(gated.forces[:, :n].norm(dim=-1).max()) < 1e-6
+    torch.testing.assert_close(gated.forces[:, n:], free.forces[:, n:])
+    # the cube moved along the first link's gap to about 1 mm from it: the link keeps most
+    # of its force
+    first = gaps[0, 0]
+    d = (state.pos + rotate(quat_to_mat(state.quat), anchors[0][:, 0])
+         - t.link_poses(state.q)[0][:, 0] - rotate(t.link_poses(state.q)[1][:, 0],
+                                                    anchors[1][:, 0]))
+    moved = dataclasses.replace(state, pos=state.pos - d * (1.0 - 0.001 / first))
+    x, near_anchors = encode(t, moved, moved.pos, moved.quat)
+    near_gap = pair_gaps(t, moved, near_anchors, t.link_poses(moved.q))[0, 0]
+    assert 0.0005 < float(near_gap) < 0.002
+    _, free = decode(t, out, moved, 0.1, 2.0, near_anchors)
+    _, gated = decode(t, out, moved, 0.1, 2.0, near_anchors, gap_gate=0.005)
+    kept = gated.forces[0, 0].norm() / free.forces[0, 0].norm()
+    assert float(kept) == pytest.approx(float(torch.exp(-(near_gap / 0.005) ** 2)))
+    assert float(kept) > 0.85
+    with pytest.raises(ValueError, match="gap_gate must be a finite number >= 0"):
+        trainers.make("contact_gn", gap_gate=-0.01)
+    with pytest.raises(ValueError, match="gap_gate scales proposed forces"):
+        trainers.make("contact_gn", contact_model="penalty", gap_gate=0.005)
+
+
+def test_a_gap_gated_policy_trains_saves_and_acts(reloaded):
+    """The gate travels with the policy: the loaded one proposes the same (gated) forces."""
+    policy = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2, hidden=(8,),
+                           test_rollouts=2, gap_gate=0.005).fit(
+        ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    loaded, forces = reloaded(policy, ENV)
+    assert loaded.gap_gate == 0.005
+    assert float(np.abs(forces[:len(loaded.links)]).max()) < 1e-6  # the hand is away at reset

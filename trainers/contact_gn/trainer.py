@@ -226,6 +226,15 @@ class ContactGNConfig:
     penalises: with ``balance=true`` and ``task_scale=30`` the template threw CubeGrasp's cube
     7 cm up in two steps from reset (README, contact_gn section). No effect on the tasks
     without a table pair (the in-hand flips, WheelTurn)."""
+    gap_gate: float = 0.0
+    """If > 0 (m): a link pair's force and moment reach the object only near it, scaled by
+    ``exp(-(gap / gap_gate)^2)`` of the gap between the link's and the object's nearest points
+    (:func:`pair_gaps`; 0.37 at ``gap_gate``, 1e-4 at three times it), after ``balance`` and
+    before ``passive_table``. The ``gap_force`` residual only penalises a force proposed from
+    afar, which the task's gain can outweigh: trained from reset with ``task_scale=30``, the
+    template lifted CubeGrasp's cube with the palm and thumb from 8 and 7.5 cm away (README,
+    contact_gn section). Gated, a far link transmits next to nothing, in training and at
+    deployment alike. Off by default."""
     start_velocity_noise: float = 0.0
     """Standard deviation (m/s) of Gaussian noise added to the object's linear velocity, per
     axis, in every training rollout's start state (not the held-out ones), so the network
@@ -326,6 +335,13 @@ class ContactGNConfig:
             raise ValueError("table_torsion models the face's torsional friction at one bound; "
                              "table_corners already resists spin with four corner pairs: "
                              "choose one")
+        if not (isinstance(self.gap_gate, int | float) and math.isfinite(self.gap_gate)
+                and self.gap_gate >= 0):
+            raise ValueError(f"gap_gate must be a finite number >= 0 (m), got "
+                             f"{self.gap_gate!r}")
+        if self.gap_gate > 0 and self.contact_model != "proposed":
+            raise ValueError("gap_gate scales proposed forces; contact_model='penalty' "
+                             "proposes none")
         if self.servo_lag and self.contact_model != "proposed":
             raise ValueError("servo_lag models the joints of the proposed-contact template; "
                              "contact_model='penalty' steps its robot on its own")
@@ -836,13 +852,15 @@ def passive_support(template, state, forces):
 
 def decode(template, out, state, output_scale, velocity_scale, anchors, *,
            force_model: str = "free", friction: float = 0.8, balance: bool = False,
-           link_poses=None, passive_table: bool = False):
+           link_poses=None, passive_table: bool = False, gap_gate: float = 0.0):
     """Network output -> (joint velocities, Contacts). Link pairs' points are offsets from the
     nearest points of link and object (``anchors``, from :func:`encode`). ``force_model``: as
     :class:`ContactGNConfig` has it; ``friction``: the cone's ``mu`` (``Weights.friction``);
     ``balance``: correct the forces to the proposed contact wrench (:func:`balance_forces`),
     with the contact links' ``link_poses`` (positions, rotations) when already computed;
-    ``passive_table``: then limit the table's push (:func:`passive_support`). With the
+    ``gap_gate``: scale the link pairs' forces and moments by their gaps (see
+    :class:`ContactGNConfig`); ``passive_table``: then limit the table's push
+    (:func:`passive_support`). With the
     template's ``link_torsion`` the contacts also carry each link's moment about its contact
     normal (``Contacts.link_torsion``, ``link_axes``), which ``balance`` corrects too."""
     import torch
@@ -916,6 +934,15 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
             contacts.forces, contacts.link_torsion = balance_forces(
                 template, state, world, force, wrench, gaps, contacts.table_torque(),
                 twists=(contacts.link_axes, contacts.link_torsion))
+    if gap_gate > 0:
+        if link_poses is None:
+            link_poses = template.link_poses(state.q)
+        gate = torch.exp(-(pair_gaps(template, state, anchors, link_poses)[:, :n_links]
+                           / gap_gate).pow(2))
+        contacts.forces = torch.cat([contacts.forces[:, :n_links] * gate.unsqueeze(-1),
+                                     contacts.forces[:, n_links:]], 1)
+        if contacts.link_torsion is not None:
+            contacts.link_torsion = contacts.link_torsion * gate
     if passive_table and template.table_z is not None:
         contacts.forces = passive_support(template, state, contacts.forces)
     return qdot, contacts
@@ -946,7 +973,8 @@ def residual_weights(config):
 def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, weights,
                   consistency: float, *, output_scale: float, velocity_scale: float,
                   force_model: str = "free", friction_model: str = "stick",
-                  balance: bool = False, passive_table: bool = False):
+                  balance: bool = False, passive_table: bool = False,
+                  gap_gate: float = 0.0):
     """One step of a contact-proposal rollout from the outputs ``out`` (B, n_outputs) at
     ``state`` (its :meth:`~trainers.contact_gn.template.TemplateModel.body_poses` ``poses``
     and :func:`encode` ``anchors``): decode them, step the template, and weigh the step's
@@ -963,7 +991,7 @@ def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, wei
     n_first = n_links + len(t.extra_names)  # the collision bodies' first index
     qdot, contacts = decode(t, out, state, output_scale, velocity_scale, anchors,
                             force_model=force_model, friction=weights.friction,
-                            balance=balance, passive_table=passive_table,
+                            balance=balance, passive_table=passive_table, gap_gate=gap_gate,
                             link_poses=(poses[0][:, :n_links], poses[1][:, :n_links]))
     world = state.pos.unsqueeze(1) + torch.einsum(
         "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
@@ -989,8 +1017,11 @@ class ContactGNPolicy(BasePolicy):
                  force_model: str = "free", friction: float = 0.8, balance: bool = False,
                  passive_table: bool = False, robot_state: str = "measured",
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
-                 servo_lag: bool = False, **info) -> None:
+                 servo_lag: bool = False, gap_gate: float = 0.0, **info) -> None:
         super().__init__(**info)
+        if not (isinstance(gap_gate, int | float) and math.isfinite(gap_gate) and gap_gate >= 0):
+            raise CheckpointError(f"gap_gate must be a finite number >= 0, got {gap_gate!r}")
+        self.gap_gate = float(gap_gate)
         self.link_torsion = bool(link_torsion)
         self.servo_lag = bool(servo_lag)
         if not (isinstance(command_margin, int | float) and 0.0 < command_margin <= 1.0):
@@ -1141,7 +1172,7 @@ class ContactGNPolicy(BasePolicy):
             return decode(t, out, state, self.output_scale, self.velocity_scale, anchors,
                           force_model=self.force_model, friction=self.friction,
                           balance=self.balance, passive_table=self.passive_table,
-                          link_poses=(poses[0][:, :n], poses[1][:, :n]))
+                          gap_gate=self.gap_gate, link_poses=(poses[0][:, :n], poses[1][:, :n]))
 
     def follow_plan(self, steps: int) -> None:
         """Plan ``steps`` steps from the bound env's current state in the template (as
@@ -1205,6 +1236,7 @@ class ContactGNPolicy(BasePolicy):
                 qdot, c = decode(t, self.net(x), state, self.output_scale, self.velocity_scale,
                                  anchors, force_model=self.force_model, friction=self.friction,
                                  balance=self.balance, passive_table=self.passive_table,
+                                 gap_gate=self.gap_gate,
                                  link_poses=(poses[0][:, :n], poses[1][:, :n]))
                 world = state.pos.unsqueeze(1) + torch.einsum(
                     "bij,bkj->bki", quat_to_mat(state.quat), c.obj_points)
@@ -1254,7 +1286,8 @@ class ContactGNPolicy(BasePolicy):
                 "force_model": self.force_model, "friction": self.friction,
                 "balance": self.balance, "passive_table": self.passive_table,
                 "robot_state": self.robot_state, "link_torsion": self.link_torsion,
-                "command_margin": self.command_margin, "servo_lag": self.servo_lag}
+                "command_margin": self.command_margin, "servo_lag": self.servo_lag,
+                "gap_gate": self.gap_gate}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1284,7 +1317,8 @@ class ContactGNPolicy(BasePolicy):
                    robot_state=str(extra.get("robot_state", "measured")),
                    link_torsion=bool(extra.get("link_torsion", False)),
                    command_margin=extra.get("command_margin", COMMAND_MARGIN),
-                   servo_lag=bool(extra.get("servo_lag", False)), **kw,
+                   servo_lag=bool(extra.get("servo_lag", False)),
+                   gap_gate=extra.get("gap_gate", 0.0), **kw,
                    **cls._common(manifest))
 
 
@@ -1523,7 +1557,8 @@ class ContactGNTrainer(Trainer):
                     t, state, poses, out, anchors, gpos, gquat, self.weights, consistency,
                     output_scale=cfg.output_scale, velocity_scale=cfg.velocity_scale,
                     force_model=cfg.force_model, friction_model=cfg.friction_model,
-                    balance=cfg.balance, passive_table=cfg.passive_table)
+                    balance=cfg.balance, passive_table=cfg.passive_table,
+                    gap_gate=cfg.gap_gate)
                 terms.append(step_terms)
             if terms_out is not None:
                 terms_out[:] = terms
@@ -1693,6 +1728,7 @@ class ContactGNTrainer(Trainer):
                                balance=cfg.balance, passive_table=cfg.passive_table,
                                robot_state=cfg.robot_state, link_torsion=cfg.link_torsion,
                                command_margin=cfg.command_margin, servo_lag=cfg.servo_lag,
+                               gap_gate=cfg.gap_gate,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
