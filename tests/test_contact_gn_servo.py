@@ -147,3 +147,23 @@ def test_a_servo_lag_policy_sees_its_joints_lag(reloaded):
         e.close()
     with pytest.raises(ValueError, match="servo_lag models the joints"):
         trainers.make("contact_gn", contact_model="penalty", servo_lag=True)
+
+
+def test_the_servo_lag_script_measures_both_models(tmp_path, capsys):
+    """``leaderboards.servo_lag``: per joint group, the lag model is nearer MuJoCo's joints than
+    the targets over the default random-command rollouts (6 x 25 steps); the JSON is written;
+    bad sizes exit 2."""
+    import json
+
+    from leaderboards import servo_lag
+
+    out = tmp_path / "lag.json"
+    assert servo_lag.main(["--env", "CubeGrasp-v2", "--episodes", "6", "--steps", "25",
+                           "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert set(res) == {"arm", "wrist", "fingers", "thumb"}
+    assert sum(r["joints"] for r in res.values()) == 26
+    for r in res.values():
+        assert 0 < r["model"] < r["target"]
+    assert "lag model" in capsys.readouterr().out
+    assert servo_lag.main(["--env", "CubeGrasp-v2", "--speed", "2"]) == 2

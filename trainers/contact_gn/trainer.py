@@ -248,12 +248,14 @@ class ContactGNConfig:
     first-order lag of MuJoCo's position servos, ``tau = (damping + kv) / kp`` per joint
     (:func:`servo_time_constants`: 0.1 s for the Shadow hand's joints, 0.047 s for the UR5e's),
     instead of at once, and the network also sees each joint's lag (target minus position).
-    Measured on CubeGrasp from reset, random commands in the air: the lag model's one-step
-    error is half to a sixth of the error of taking the target for the position. Without it
-    a plan that reaches at the speed limit leaves MuJoCo's fingers 0.1-0.2 rad behind and
-    short of the cube (README, contact_gn section). In training every start state's robot is
-    at rest on its targets (zero lag); deployed with ``robot_state=measured`` the network sees
-    the policy's own targets minus MuJoCo's positions, with ``commanded`` the lag model's.
+    Measured on CubeGrasp from reset (``python -m leaderboards.servo_lag``: 25-step open-loop
+    rollouts of random commands in the air), MuJoCo's joints are 1.3x (fingers) to 2.6x
+    (thumb) nearer the lag model than the targets, RMS; joints stopped by a limit or by
+    another finger follow neither. Without it a plan that reaches at the speed limit leaves
+    MuJoCo's fingers 0.1-0.2 rad behind and short of the cube (README, contact_gn section).
+    In training every start state's robot is at rest on its targets (zero lag); deployed with
+    ``robot_state=measured`` the network sees the policy's own targets minus MuJoCo's
+    positions, with ``commanded`` the lag model's (from the measured lag at the first step).
     Not for ``contact_model=penalty``."""
     weights: dict[str, float] = dataclasses.field(default_factory=dict)
     """Residual weights replacing :class:`~trainers.contact_gn.residuals.Weights` defaults,
