@@ -229,8 +229,9 @@ class ContactGNConfig:
     gap_gate: float = 0.0
     """If > 0 (m): a link pair's force and moment reach the object only near it, scaled by
     ``exp(-(gap / gap_gate)^2)`` of the gap between the link's and the object's nearest points
-    (:func:`pair_gaps`; 0.37 at ``gap_gate``, 1e-4 at three times it), after ``balance`` and
-    before ``passive_table``. The ``gap_force`` residual only penalises a force proposed from
+    (:func:`pair_gaps`; 0.37 at ``gap_gate``, 1e-4 at three times it), before ``balance``
+    (whose correction they then share in the same proportion, :func:`balance_forces`) and
+    ``passive_table``. The ``gap_force`` residual only penalises a force proposed from
     afar, which the task's gain can outweigh: trained from reset with ``task_scale=30``, the
     template lifted CubeGrasp's cube with the palm and thumb from 8 and 7.5 cm away (README,
     contact_gn section). Gated, a far link transmits next to nothing, in training and at
@@ -757,6 +758,9 @@ def resting_bias(net, template, output_scale: float, force_model: str = "free",
 BALANCE_GAP = 0.01
 """``balance``: the gap (m) at which a pair takes half the share of the balancing change that a
 touching pair takes (:func:`balance_forces`)."""
+GATE_FLOOR = 1e-3
+"""``balance`` with ``gap_gate``: the least gate a link pair's share of the balancing change is
+scaled by (:func:`balance_forces`)."""
 
 
 def wrench_index(template) -> int:
@@ -788,7 +792,8 @@ def pair_gaps(template, state, anchors, link_poses):
     return torch.cat(gaps, 1)
 
 
-def balance_forces(template, state, points, forces, wrench, gaps, torque=None, twists=None):
+def balance_forces(template, state, points, forces, wrench, gaps, torque=None, twists=None,
+                   gate=None):
     """The forces (B, K, 3) nearest to ``forces`` whose net force and moment about the object's
     centre of mass (plus ``torque`` (B, 3), a moment already acting, e.g. the table's torsion)
     are ``wrench`` (B, 6): the change of pair ``k`` is weighted by ``1 + (gap_k /
@@ -801,7 +806,14 @@ def balance_forces(template, state, points, forces, wrench, gaps, torque=None, t
     ``twists = (axes (B, L, 3), moments (B, L))``: the first ``L`` pairs (the links) also
     transmit a moment about their unit ``axes``, corrected with their forces at their pair's
     weight, a moment counted as the force that makes it at the object's size (so a touching
-    link's moment is changed before a far pair's force); returns ``(forces, moments)`` then."""
+    link's moment is changed before a far pair's force); returns ``(forces, moments)`` then.
+
+    ``gate`` (B, L): the link pairs' gap gates (``gap_gate``); their shares of the change are
+    multiplied by it, down to :data:`GATE_FLOOR`, so a far link takes only what the pairs
+    near the object cannot make (a moment the table's one point cannot, say). Without the
+    floor (or with the forces gated after the correction instead), an untrained CubeGrasp
+    network's held-out loss at full consistency was 1e6 against 600 ungated: the template's
+    cube slid away within ten steps."""
     import torch
 
     lever = float(template.object_half.max())
@@ -813,6 +825,9 @@ def balance_forces(template, state, points, forces, wrench, gaps, torque=None, t
     eye = torch.eye(3, dtype=r.dtype).expand_as(skew)
     g = torch.cat([eye, skew], -2)  # (B, K, 6, 3): force and scaled moment of each pair
     inv_w = 1.0 / (1.0 + (gaps / BALANCE_GAP).pow(2))
+    if gate is not None:
+        inv_w = torch.cat([inv_w[:, :gate.shape[1]] * gate.clamp_min(GATE_FLOOR),
+                           inv_w[:, gate.shape[1]:]], 1)
     target = torch.cat([wrench[:, :3], wrench[:, 3:] / lever], -1)
     if torque is not None:
         target = target - torch.cat([torch.zeros_like(torque), torque / lever], -1)
@@ -918,33 +933,32 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
             template.link_torsion_mu * out[:, start:start + n_links]
         contacts.link_axes = -rotate(quat_to_mat(state.quat).unsqueeze(1),
                                      template.object_shape.normal(obj[:, :n_links]))
+    gate = gaps = None
+    if gap_gate > 0 or balance:
+        if link_poses is None:
+            link_poses = template.link_poses(state.q)
+        gaps = pair_gaps(template, state, anchors, link_poses)
+    if gap_gate > 0:  # the links' proposals reach the object only near it
+        gate = torch.exp(-(gaps[:, :n_links] / gap_gate).pow(2))
+        contacts.forces = torch.cat([contacts.forces[:, :n_links] * gate.unsqueeze(-1),
+                                     contacts.forces[:, n_links:]], 1)
+        if contacts.link_torsion is not None:
+            contacts.link_torsion = contacts.link_torsion * gate
     if balance:
         if template.hinge:
             raise ValueError("balance needs a free object: a hinge takes part of the wrench")
-        if link_poses is None:
-            link_poses = template.link_poses(state.q)
         w = out[:, wrench_index(template):wrench_index(template) + 6]
         unit = output_scale * force_unit(template)
         wrench = torch.cat([unit * w[:, :3],
                             (unit * float(template.object_half.max())) * w[:, 3:]], -1)
         world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), obj)
-        gaps = pair_gaps(template, state, anchors, link_poses)
         if contacts.link_torsion is None:
-            contacts.forces = balance_forces(template, state, world, force, wrench, gaps,
-                                             contacts.torque())
+            contacts.forces = balance_forces(template, state, world, contacts.forces, wrench,
+                                             gaps, contacts.torque(), gate=gate)
         else:
             contacts.forces, contacts.link_torsion = balance_forces(
-                template, state, world, force, wrench, gaps, contacts.table_torque(),
-                twists=(contacts.link_axes, contacts.link_torsion))
-    if gap_gate > 0:
-        if link_poses is None:
-            link_poses = template.link_poses(state.q)
-        gate = torch.exp(-(pair_gaps(template, state, anchors, link_poses)[:, :n_links]
-                           / gap_gate).pow(2))
-        contacts.forces = torch.cat([contacts.forces[:, :n_links] * gate.unsqueeze(-1),
-                                     contacts.forces[:, n_links:]], 1)
-        if contacts.link_torsion is not None:
-            contacts.link_torsion = contacts.link_torsion * gate
+                template, state, world, contacts.forces, wrench, gaps, contacts.table_torque(),
+                twists=(contacts.link_axes, contacts.link_torsion), gate=gate)
     if passive_table and template.table_z is not None:
         contacts.forces = passive_support(template, state, contacts.forces)
     return qdot, contacts
