@@ -220,3 +220,35 @@ def test_a_gap_gated_policy_trains_saves_and_acts(reloaded):
     loaded, forces = reloaded(policy, ENV)
     assert loaded.gap_gate == 0.005
     assert float(np.abs(forces[:len(loaded.links)]).max()) < 1e-6  # the hand is away at reset
+
+
+def test_a_gated_balance_puts_the_wrench_on_the_table_not_the_far_links(scene):
+    """``balance`` with ``gap_gate`` at reset (the hand centimetres away), the network proposing
+    a push up from every link: ungated, the correction keeps most of those pushes (the links
+    lift the cube from afar); gated, the pairs' forces still sum to the proposed net force,
+    carried by the table pair, and the links keep under a tenth of what they had."""
+    from trainers.contact_gn.trainer import initial_network, wrench_index
+
+    env, t, state = scene
+    cfg = trainers.make("contact_gn", balance=True).config
+    torch.manual_seed(0)
+    net = initial_network(t, cfg, F64)
+    n = len(t.link_names)
+    with torch.no_grad():
+        for i in range(n):  # each link's force, raw output z
+            net[-1].bias[t.n_joints + 9 * i + 8] += 2.0
+        w = wrench_index(t)  # a wrench asking for more than the weight
+        net[-1].bias[w + 2] += 1.0
+    x, anchors = encode(t, state, state.pos, state.quat)
+    out = net(x).detach()
+    wanted = None
+    links = {}
+    for gate in (0.0, 0.005):
+        _, c = decode(t, out, state, 0.1, 2.0, anchors, balance=True, gap_gate=gate)
+        total = c.forces[0].sum(0)
+        if wanted is None:
+            wanted = total
+        torch.testing.assert_close(total, wanted, atol=1e-5, rtol=0)
+        links[gate] = float(c.forces[0, :n, 2].sum())
+    assert links[0.0] > 0.1  # newtons up, from links 10-17 cm away
+    assert abs(links[0.005]) < 0.1 * links[0.0]
