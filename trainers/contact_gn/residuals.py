@@ -63,6 +63,11 @@ from trainers.contact_gn.template import (
 )
 
 PHYSICAL = ("gap_force", "force", "overlap", "table", "cone", "outside", "slip")
+SELF_MARGIN = 0.02
+"""m: the clearance between the robot's own collision geoms below which ``self_collision``
+counts. MuJoCo's contacts between them start at zero distance; the template takes a cylinder
+for the capsule inside it, whose distances to the UR5e's other geoms run up to 3.7 cm above
+MuJoCo's (1.8 cm on average, pairs within 10 cm, ``tests/test_contact_gn_self.py``)."""
 
 
 @dataclass(frozen=True)
@@ -93,6 +98,9 @@ class Weights:
     """Joint-limit violation (per radian)."""
     command: float = 0.01
     """Commanded joint velocity (per rad/s)."""
+    self_collision: float = 300.0
+    """Robot collision geoms closer than :data:`SELF_MARGIN` to each other (per metre; only
+    with the trainer's ``self_collision``)."""
     reach: float = 0.0
     """Distance from each contact link to the object (per metre; off by default): a task
     shaping term that draws the links to the object, where a short rollout would otherwise
@@ -472,6 +480,14 @@ def task_residuals(template: TemplateModel, nxt: State, qdot: torch.Tensor,
     if goal_quat is not None:
         out["task_rot"] = w.task_rot * orientation_error(nxt.quat, goal_quat)
     return out
+
+
+def self_collision_residual(template: TemplateModel, pos: torch.Tensor, mat: torch.Tensor,
+                            weights: Weights) -> torch.Tensor:
+    """(B, P) ``self_collision * relu(SELF_MARGIN - d)`` of each of the template's
+    self-collision pairs at the body poses ``pos``, ``mat`` (:meth:`TemplateModel.body_poses`),
+    ``d`` their surface distance (:meth:`TemplateModel.self_distances`)."""
+    return weights.self_collision * torch.relu(SELF_MARGIN - template.self_distances(pos, mat))
 
 
 def stack(terms: list[dict[str, torch.Tensor]]) -> torch.Tensor:

@@ -241,6 +241,76 @@ class UnionShape:
         return torch.relu(self.sdf(p)).unsqueeze(-1)
 
 
+def segment_distance(p1, q1, p2, q2, eps: float = 1e-12) -> torch.Tensor:
+    """(...,) the distance between the segments ``p1 q1`` and ``p2 q2`` (..., 3), from their
+    closest points (the clamped solution of the two-parameter least squares, as in Ericson,
+    *Real-Time Collision Detection*, 5.1.9); a segment may have zero length (a sphere)."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a = (d1 * d1).sum(-1) + eps
+    e = (d2 * d2).sum(-1) + eps
+    f = (d2 * r).sum(-1)
+    c = (d1 * r).sum(-1)
+    b = (d1 * d2).sum(-1)
+    denom = a * e - b * b
+    s = torch.where(denom > 1e-12 * a * e, ((b * f - c * e) / denom.clamp_min(1e-30)),
+                    torch.zeros_like(a)).clamp(0.0, 1.0)
+    t = (b * s + f) / e
+    s = torch.where(t < 0, (-c / a).clamp(0.0, 1.0),
+                    torch.where(t > 1, ((b - c) / a).clamp(0.0, 1.0), s))
+    t = t.clamp(0.0, 1.0)
+    gap = p1 + s.unsqueeze(-1) * d1 - p2 - t.unsqueeze(-1) * d2
+    return gap.pow(2).sum(-1).add(1e-18).sqrt()
+
+
+def _self_pairs(model: mujoco.MjModel, bodies: Sequence[str]):
+    """``(body names, pairs)`` for :meth:`TemplateModel.self_distances`: the bodies that have
+    a capsule, cylinder or sphere collision geom, and for every pair of such geoms that MuJoCo
+    would collide, ``pairs = {"body": (P, 2) index into the names, "pos": (P, 2, 3) and "axis":
+    (P, 2, 3) the geom's centre and half axis in its body's frame, "radius": (P, 2), "geoms":
+    (P, 2) the MuJoCo geom ids}``."""
+    kinds = (_CAPSULE, _CYLINDER, _SPHERE)
+    geoms = []  # (body id, geom id)
+    for name in bodies:
+        b = model.body(name).id
+        for g in range(model.ngeom):
+            if (model.geom_bodyid[g] == b and int(model.geom_type[g]) in kinds
+                    and (model.geom_contype[g] or model.geom_conaffinity[g])):
+                geoms.append((b, g))
+    excluded = {int(x) for x in model.exclude_signature}
+    filter_parent = not (model.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_FILTERPARENT))
+    names = list(dict.fromkeys(model.body(b).name for b, _ in geoms))
+    index = {model.body(n).id: i for i, n in enumerate(names)}
+    rows = []
+    for i, (b1, g1) in enumerate(geoms):
+        for b2, g2 in geoms[i + 1:]:
+            if b1 == b2 or ((b1 << 16) + b2) in excluded or ((b2 << 16) + b1) in excluded:
+                continue
+            if filter_parent and (model.body_parentid[b1] == b2 or model.body_parentid[b2] == b1):
+                continue
+            if not ((model.geom_contype[g1] & model.geom_conaffinity[g2])
+                    or (model.geom_contype[g2] & model.geom_conaffinity[g1])):
+                continue
+            rows.append(((index[b1], index[b2]), (g1, g2)))
+    pos = np.zeros((len(rows), 2, 3))
+    axis = np.zeros((len(rows), 2, 3))
+    radius = np.zeros((len(rows), 2))
+    for k, (_, gs) in enumerate(rows):
+        for side, g in enumerate(gs):
+            mat = np.zeros(9)
+            mujoco.mju_quat2Mat(mat, model.geom_quat[g])
+            pos[k, side] = model.geom_pos[g]
+            kind, size = int(model.geom_type[g]), model.geom_size[g]
+            # a cylinder as the capsule inside it that reaches its flat ends
+            half = (0.0 if kind == _SPHERE else float(size[1]) if kind == _CAPSULE
+                    else max(float(size[1]) - float(size[0]), 0.0))
+            axis[k, side] = mat.reshape(3, 3)[:, 2] * half
+            radius[k, side] = float(model.geom_size[g, 0])
+    pairs = {"body": torch.as_tensor([r[0] for r in rows], dtype=torch.long).reshape(-1, 2),
+             "pos": pos, "axis": axis, "radius": radius,
+             "geoms": np.array([r[1] for r in rows], dtype=int).reshape(-1, 2)}
+    return tuple(names), pairs
+
+
 # ------------------------------------------------------------------------ state
 @dataclass
 class State:
@@ -272,6 +342,11 @@ class TemplateModel:
         collision_bodies: robot bodies that are no contact partner but whose collision shapes
             must stay out of the object (the ``overlap`` residual); bodies without a box,
             capsule or sphere geom are skipped.
+        self_collision_bodies: robot bodies whose capsule, cylinder and sphere collision geoms
+            must stay apart (:meth:`self_distances`): every pair of them on two bodies that
+            MuJoCo lets collide (not parent and child, not excluded, contype/conaffinity
+            matching), each cylinder taken as the capsule of its radius that reaches its flat
+            ends (its rims lie outside it).
     """
 
     def __init__(self, model: mujoco.MjModel, robot_joints: Sequence[str], links: Sequence[str],
@@ -279,7 +354,8 @@ class TemplateModel:
                  dtype: torch.dtype = torch.float64,
                  couplings: Sequence[tuple[str, str, float]] = (),
                  extra_bodies: Sequence[str] = (),
-                 collision_bodies: Sequence[str] = ()) -> None:
+                 collision_bodies: Sequence[str] = (),
+                 self_collision_bodies: Sequence[str] = ()) -> None:
         self.dtype = dtype
         self.dt = float(model.opt.timestep)  # overwritten by the trainer to the control dt
         #: (n,) s: the joints' first-order lag behind their targets, or None (no lag; set by
@@ -301,9 +377,14 @@ class TemplateModel:
         self.collision_names = tuple(b for b in collision_bodies
                                      if b not in links and _shapes(model, model.body(b).id))
         self.collision_shapes = [_shapes(model, model.body(b).id) for b in self.collision_names]
+        self.self_names, pairs = _self_pairs(model, self_collision_bodies)
+        #: the self-collision geom pairs (:func:`_self_pairs`), as tensors
+        self.self_pairs = {k: v if k in ("body", "geoms") else torch.as_tensor(v, dtype=dtype)
+                           for k, v in pairs.items()}
         self.kin = TorchKinematics(model, bodies=list(links) + list(extra_bodies)
-                                   + list(self.collision_names), sites=[],
-                                   dtype=dtype)
+                                   + list(self.collision_names) + list(self.self_names),
+                                   sites=[], dtype=dtype)
+        self._self_first = len(links) + len(extra_bodies) + len(self.collision_names)
         self.link_names = tuple(links)
         self.extra_names = tuple(extra_bodies)
         self.link_shapes = [_shapes(model, model.body(b).id) for b in links]
@@ -453,6 +534,24 @@ class TemplateModel:
         a = torch.exp(-dt / self.servo_tau)
         new_lag = a * lag + qdot * self.servo_tau * (1.0 - a)
         return q + lag + dt * qdot - new_lag, new_lag
+
+    def self_distances(self, pos: torch.Tensor, mat: torch.Tensor) -> torch.Tensor:
+        """(B, P) the surface distance (m; negative: overlap) of each self-collision pair
+        (``self_pairs``) at the body poses ``pos`` (B, N, 3), ``mat`` (B, N, 3, 3) of
+        :meth:`body_poses`."""
+        pairs = self.self_pairs
+        pos = pos[:, self._self_first:]
+        mat = mat[:, self._self_first:]
+
+        def ends(side):
+            body = pairs["body"][:, side]
+            centre = pos[:, body] + rotate(mat[:, body], pairs["pos"][:, side])
+            half = rotate(mat[:, body], pairs["axis"][:, side])
+            return centre - half, centre + half
+
+        p1, q1 = ends(0)
+        p2, q2 = ends(1)
+        return segment_distance(p1, q1, p2, q2) - pairs["radius"].sum(-1)
 
     # ------------------------------------------------------------------ dynamics
     def step(self, state: State, qdot: torch.Tensor, points: torch.Tensor,

@@ -226,6 +226,14 @@ class ContactGNConfig:
     penalises: with ``balance=true`` and ``task_scale=30`` the template threw CubeGrasp's cube
     7 cm up in two steps from reset (README, contact_gn section). No effect on the tasks
     without a table pair (the in-hand flips, WheelTurn)."""
+    self_collision: bool = False
+    """The arm's collision geoms (the UR arm's capsules and cylinders, each cylinder as the
+    capsule of its size) must keep :data:`~trainers.contact_gn.residuals.SELF_MARGIN` apart,
+    pair by pair as MuJoCo would collide them (``Weights.self_collision``, per metre, not
+    ramped). The template's kinematic arm otherwise folds through itself: a CubeGrasp policy
+    trained from reset folded the UR5e's elbow until its wrist hit the upper arm in MuJoCo,
+    where the elbow then pushed at its 150 N m limit and the hand drifted 10 cm off the cube
+    (README, contact_gn section). Needs an arm (not the floating hand)."""
     gap_gate: float = 0.0
     """If > 0 (m): a link pair's force and moment reach the object only near it, scaled by
     ``exp(-(gap / gap_gate)^2)`` of the gap between the link's and the object's nearest points
@@ -345,6 +353,9 @@ class ContactGNConfig:
         if self.gap_gate > 0 and self.contact_model != "proposed":
             raise ValueError("gap_gate scales proposed forces; contact_model='penalty' "
                              "proposes none")
+        if self.self_collision and self.contact_model != "proposed":
+            raise ValueError("self_collision is a residual of the proposed-contact template; "
+                             "contact_model='penalty' proposes none of its terms")
         if self.servo_lag and self.contact_model != "proposed":
             raise ValueError("servo_lag models the joints of the proposed-contact template; "
                              "contact_model='penalty' steps its robot on its own")
@@ -374,7 +385,7 @@ class ContactGNConfig:
 def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int = 1,
                  table_corners: bool = False, table_torsion: bool = False,
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
-                 servo_lag: bool = False):
+                 servo_lag: bool = False, self_collision: bool = False):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
@@ -384,7 +395,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     propose a torsional moment; ``link_torsion``: so do the link pairs, about their contact
     normals; ``command_margin``: the fraction of the harness's joint speed and acceleration
     limits the commands may use; ``servo_lag``: the joints lag their targets as MuJoCo's
-    servos do (see :class:`ContactGNConfig`)."""
+    servos do; ``self_collision``: the arm's links must keep apart (see
+    :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -429,10 +441,18 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
         collide = list(dict.fromkeys(b for b in bodies if b not in links))
     else:
         collide = []
+    arm = ([m.body(int(m.jnt_bodyid[m.joint(j).id])).name for j in env.mount_info.joints]
+           if self_collision else [])
     t = TemplateModel(m, act_joint, list(links), obj, table_z,
                       qpos0=env.data.qpos.copy(),
                       dtype=torch.float64 if dtype == "float64" else torch.float32,
-                      couplings=couplings, extra_bodies=[palm], collision_bodies=collide)
+                      couplings=couplings, extra_bodies=[palm], collision_bodies=collide,
+                      self_collision_bodies=arm)
+    if self_collision and not len(t.self_pairs["body"]):
+        raise ValueError(f"self_collision keeps an arm's links apart; the "
+                         f"{env.mount_info.name!r} mount of "
+                         f"{env.spec.id if env.spec else env!r} has no pair of capsule, "
+                         f"cylinder or sphere geoms that could collide")
     t.table_pairs = int(table_pairs)
     t.table_corners = bool(table_corners) and table_z is not None
     if t.table_corners and (t.table_pairs != 4 or t.object_half is None):
@@ -999,7 +1019,7 @@ def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, wei
     (:mod:`trainers.contact_gn.openloop`) share it."""
     import torch
 
-    from trainers.contact_gn.residuals import step_residuals
+    from trainers.contact_gn.residuals import self_collision_residual, step_residuals
     from trainers.contact_gn.template import quat_to_mat
 
     t = template
@@ -1019,6 +1039,8 @@ def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, wei
         poses=(poses[0][:, :n_links], poses[1][:, :n_links]),
         poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links]),
         collision_poses=(poses[0][:, n_first:], poses[1][:, n_first:]))
+    if len(t.self_pairs["body"]):
+        terms["self_collision"] = self_collision_residual(t, *poses_next, weights)
     return nxt, poses_next, terms, contacts
 
 
@@ -1379,7 +1401,8 @@ class ContactGNTrainer(Trainer):
             self.template = template_for(base, self.links, cfg.dtype, cfg.collisions,
                                          cfg.table_pairs, cfg.table_corners,
                                          cfg.table_torsion, cfg.link_torsion,
-                                         cfg.command_margin, cfg.servo_lag)
+                                         cfg.command_margin, cfg.servo_lag,
+                                         cfg.self_collision)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
