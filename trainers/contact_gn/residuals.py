@@ -63,11 +63,12 @@ from trainers.contact_gn.template import (
 )
 
 PHYSICAL = ("gap_force", "force", "overlap", "table", "cone", "outside", "slip")
-SELF_MARGIN = 0.02
+SELF_MARGIN = 0.03
 """m: the clearance between the robot's own collision geoms below which ``self_collision``
 counts. MuJoCo's contacts between them start at zero distance; the template takes a cylinder
-for the capsule inside it, whose distances to the UR5e's other geoms run up to 3.7 cm above
-MuJoCo's (1.8 cm on average, pairs within 10 cm, ``tests/test_contact_gn_self.py``)."""
+for the largest capsule inside it, so its distances between the UR5e's geoms are never below
+MuJoCo's and up to 4.7 cm above (2.7 cm on average over the pairs within 10 cm, random arm
+poses, ``tests/test_contact_gn_self.py``)."""
 
 
 @dataclass(frozen=True)

@@ -299,12 +299,11 @@ def _self_pairs(model: mujoco.MjModel, bodies: Sequence[str]):
             mat = np.zeros(9)
             mujoco.mju_quat2Mat(mat, model.geom_quat[g])
             pos[k, side] = model.geom_pos[g]
-            kind, size = int(model.geom_type[g]), model.geom_size[g]
-            # a cylinder as the capsule inside it that reaches its flat ends
-            half = (0.0 if kind == _SPHERE else float(size[1]) if kind == _CAPSULE
-                    else max(float(size[1]) - float(size[0]), 0.0))
-            axis[k, side] = mat.reshape(3, 3)[:, 2] * half
-            radius[k, side] = float(model.geom_size[g, 0])
+            kind, (r, h) = int(model.geom_type[g]), model.geom_size[g, :2]
+            if kind == _CYLINDER:  # the largest capsule inside it along its axis
+                r, h = min(r, h), max(h - r, 0.0)
+            axis[k, side] = mat.reshape(3, 3)[:, 2] * (0.0 if kind == _SPHERE else float(h))
+            radius[k, side] = float(r)
     pairs = {"body": torch.as_tensor([r[0] for r in rows], dtype=torch.long).reshape(-1, 2),
              "pos": pos, "axis": axis, "radius": radius,
              "geoms": np.array([r[1] for r in rows], dtype=int).reshape(-1, 2)}
@@ -345,8 +344,8 @@ class TemplateModel:
         self_collision_bodies: robot bodies whose capsule, cylinder and sphere collision geoms
             must stay apart (:meth:`self_distances`): every pair of them on two bodies that
             MuJoCo lets collide (not parent and child, not excluded, contype/conaffinity
-            matching), each cylinder taken as the capsule of its radius that reaches its flat
-            ends (its rims lie outside it).
+            matching), each cylinder taken as the largest capsule inside it along its axis
+            (its rims lie outside it).
     """
 
     def __init__(self, model: mujoco.MjModel, robot_joints: Sequence[str], links: Sequence[str],

@@ -228,7 +228,7 @@ class ContactGNConfig:
     without a table pair (the in-hand flips, WheelTurn)."""
     self_collision: bool = False
     """The arm's collision geoms (the UR arm's capsules and cylinders, each cylinder as the
-    capsule of its size) must keep :data:`~trainers.contact_gn.residuals.SELF_MARGIN` apart,
+    largest capsule inside it) must keep :data:`~trainers.contact_gn.residuals.SELF_MARGIN` apart,
     pair by pair as MuJoCo would collide them (``Weights.self_collision``, per metre, not
     ramped). The template's kinematic arm otherwise folds through itself: a CubeGrasp policy
     trained from reset folded the UR5e's elbow until its wrist hit the upper arm in MuJoCo,
