@@ -252,3 +252,31 @@ def test_a_gated_balance_puts_the_wrench_on_the_table_not_the_far_links(scene):
         links[gate] = float(c.forces[0, :n, 2].sum())
     assert links[0.0] > 0.1  # newtons up, from links 10-17 cm away
     assert abs(links[0.005]) < 0.1 * links[0.0]
+
+
+def test_the_gap_gate_ramp_narrows_with_the_consistency_weight(monkeypatch):
+    """``gap_gate_ramp``: a training rollout at consistency ``c`` gates at ``gap_gate / c``; the
+    held-out loss (full consistency) at ``gap_gate``; without the ramp, always ``gap_gate``."""
+    import trainers.contact_gn.trainer as T
+
+    seen = []
+    real = T.decode
+
+    def spy(*args, **kw):
+        seen.append(kw.get("gap_gate"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(T, "decode", spy)
+    for ramp, expect in ((True, (1.0, 0.04, 0.01)), (False, (0.01, 0.01, 0.01))):
+        tr = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=1,
+                           hidden=(8,), test_rollouts=2, gap_gate=0.01, gap_gate_ramp=ramp)
+        tr.fit(ENV, trainers.Budget(seconds=1), seed=0, progress=False)
+        for c, want in zip((0.01, 0.25, 1.0), expect, strict=True):
+            seen.clear()
+            tr.residual_fn(np.arange(2), c)()
+            assert seen == [pytest.approx(want)]
+        seen.clear()
+        tr.test_loss()
+        assert seen == [pytest.approx(0.01)]
+    with pytest.raises(ValueError, match="gap_gate_ramp narrows the gap gate"):
+        trainers.make("contact_gn", gap_gate_ramp=True)

@@ -244,6 +244,14 @@ class ContactGNConfig:
     template lifted CubeGrasp's cube with the palm and thumb from 8 and 7.5 cm away (README,
     contact_gn section). Gated, a far link transmits next to nothing, in training and at
     deployment alike. Off by default."""
+    gap_gate_ramp: bool = False
+    """With ``gap_gate``: in training the gate is ``gap_gate / c``, ``c`` the consistency
+    weight of the continuation (``consistency_start`` ramping to 1), so it starts wide (1 m at
+    the default start 0.01 and a 1 cm gate) and narrows to ``gap_gate`` as the consistency
+    terms reach full weight. Early on, links still move the object from afar, and the task's
+    gradient draws them to it; by the end only near ones do. A fixed 1 cm gate left a
+    from-reset CubeGrasp policy's fingers 1-5 cm from the cube (README, contact_gn
+    section). The held-out loss and the deployed policy use ``gap_gate`` itself."""
     start_velocity_noise: float = 0.0
     """Standard deviation (m/s) of Gaussian noise added to the object's linear velocity, per
     axis, in every training rollout's start state (not the held-out ones), so the network
@@ -350,6 +358,9 @@ class ContactGNConfig:
                 and self.gap_gate >= 0):
             raise ValueError(f"gap_gate must be a finite number >= 0 (m), got "
                              f"{self.gap_gate!r}")
+        if self.gap_gate_ramp and self.gap_gate <= 0:
+            raise ValueError("gap_gate_ramp narrows the gap gate over training: set "
+                             "gap_gate > 0 (m) too")
         if self.gap_gate > 0 and self.contact_model != "proposed":
             raise ValueError("gap_gate scales proposed forces; contact_model='penalty' "
                              "proposes none")
@@ -1597,7 +1608,8 @@ class ContactGNTrainer(Trainer):
                     output_scale=cfg.output_scale, velocity_scale=cfg.velocity_scale,
                     force_model=cfg.force_model, friction_model=cfg.friction_model,
                     balance=cfg.balance, passive_table=cfg.passive_table,
-                    gap_gate=cfg.gap_gate)
+                    gap_gate=(cfg.gap_gate / max(consistency, 1e-6) if cfg.gap_gate_ramp
+                              else cfg.gap_gate))
                 terms.append(step_terms)
             if terms_out is not None:
                 terms_out[:] = terms
