@@ -79,3 +79,27 @@ def refused():
                        progress=False)
 
     return check
+
+
+@pytest.fixture
+def deployed():
+    """A context manager ``(policy, env_id, steps=3)``: bind a contact_gn ``policy`` to a fresh
+    env reset with seed 0, act and step ``steps`` times, and yield the unwrapped env (closed
+    on exit)."""
+    import contextlib
+
+    import gymnasium as gym
+
+    @contextlib.contextmanager
+    def run(policy, env_id, steps: int = 3):
+        env = gym.make(env_id)
+        try:
+            env.reset(seed=0)
+            policy.bind(env.unwrapped)
+            for _ in range(steps):
+                env.step(policy.act(None))
+            yield env.unwrapped
+        finally:
+            env.close()
+
+    return run

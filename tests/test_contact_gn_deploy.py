@@ -21,7 +21,7 @@ def _tiny(**kw):
                                           "hidden": (8,), "test_rollouts": 2, **kw})
 
 
-def test_a_commanded_robot_is_the_integral_of_the_commands(reloaded):
+def test_a_commanded_robot_is_the_integral_of_the_commands(reloaded, deployed):
     """With ``robot_state="commanded"`` the network sees the measured joints at the first step
     and after that the template's kinematic robot (the commands integrated, within the joint
     limits), not MuJoCo's lagging ``qpos``; the option survives a save and load, and the
@@ -50,17 +50,10 @@ def test_a_commanded_robot_is_the_integral_of_the_commands(reloaded):
     assert loaded.robot_state == "commanded"
 
     measured = _tiny().fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
-    env = gym.make(ENV)
-    try:
-        env.reset(seed=0)
-        measured.bind(env.unwrapped)
-        for _ in range(3):
-            env.step(measured.act(None))
-        t = measured.template
+    with deployed(measured, ENV) as env:
         seen = measured._observe(measured._command)[0].q
-        np.testing.assert_array_equal(seen[0].numpy(), env.unwrapped.data.qpos[t.qpos_index])
-    finally:
-        env.close()
+        np.testing.assert_array_equal(seen[0].numpy(),
+                                      env.data.qpos[measured.template.qpos_index])
     with pytest.raises(ValueError, match="robot_state must be one of measured, commanded"):
         trainers.make("contact_gn", robot_state="target")
 

@@ -37,6 +37,16 @@ def _net(t, force_model):
     return net
 
 
+def _spread_outputs(t, state):
+    """``(outputs, anchors)`` at ``state`` of a free-force network whose output biases are
+    spread over [-3, 3]: large forces of every sign on every pair."""
+    net = _net(t, "free")
+    with torch.no_grad():
+        net[-1].bias.add_(torch.linspace(-3.0, 3.0, net[-1].bias.numel(), dtype=F64))
+    x, anchors = encode(t, state, state.pos, state.quat)
+    return net(x).detach(), anchors
+
+
 def test_cone_forces_push_inside_the_cone_for_any_output():
     """Whatever the network outputs (large ones included), the force's normal part is >= 0
     and its tangential part below ``mu`` times it; the map has a gradient everywhere."""
@@ -106,11 +116,7 @@ def test_free_forces_may_pull_and_cone_forces_may_not(scene):
     """The same network output, decoded both ways: the free forces leave the cone (the
     ``cone`` residual is positive), the cone forces never do (it is zero)."""
     env, t, state = scene
-    net = _net(t, "free")
-    with torch.no_grad():
-        net[-1].bias.add_(torch.linspace(-3.0, 3.0, net[-1].bias.numel(), dtype=F64))
-    x, anchors = encode(t, state, state.pos, state.quat)
-    out = net(x).detach()
+    out, anchors = _spread_outputs(t, state)
     cone = {}
     for model in ("free", "cone"):
         qdot, c = decode(t, out, state, 0.1, 2.0, anchors, force_model=model)
@@ -176,11 +182,7 @@ def test_the_gap_gate_keeps_far_links_from_pushing(scene):
     from trainers.contact_gn.trainer import pair_gaps
 
     env, t, state = scene
-    net = _net(t, "free")
-    with torch.no_grad():
-        net[-1].bias.add_(torch.linspace(-3.0, 3.0, net[-1].bias.numel(), dtype=F64))
-    x, anchors = encode(t, state, state.pos, state.quat)
-    out = net(x).detach()
+    out, anchors = _spread_outputs(t, state)
     _, free = decode(t, out, state, 0.1, 2.0, anchors)
     _, gated = decode(t, out, state, 0.1, 2.0, anchors, gap_gate=0.005)
     n = len(t.link_names)
@@ -198,7 +200,7 @@ def test_the_gap_gate_keeps_far_links_from_pushing(scene):
          - t.link_poses(state.q)[0][:, 0] - rotate(t.link_poses(state.q)[1][:, 0],
                                                     anchors[1][:, 0]))
     moved = dataclasses.replace(state, pos=state.pos - d * (1.0 - 0.001 / first))
-    x, near_anchors = encode(t, moved, moved.pos, moved.quat)
+    _, near_anchors = encode(t, moved, moved.pos, moved.quat)
     near_gap = pair_gaps(t, moved, near_anchors, t.link_poses(moved.q))[0, 0]
     assert 0.0005 < float(near_gap) < 0.002
     _, free = decode(t, out, moved, 0.1, 2.0, near_anchors)

@@ -97,7 +97,7 @@ def test_the_lag_model_predicts_mujocos_joints_better_than_the_targets(env):
     assert np.all(model_err < 0.5 * target_err)
 
 
-def test_a_servo_lag_policy_sees_its_joints_lag(reloaded):
+def test_a_servo_lag_policy_sees_its_joints_lag(reloaded, deployed):
     """The network gets one more input per joint (its lag); deployed ``commanded``, the robot it
     sees is the lag model driven by its commands from the measured joints and lag of the first
     step; deployed ``measured``, its lag is its own
@@ -133,18 +133,10 @@ def test_a_servo_lag_policy_sees_its_joints_lag(reloaded):
 
     measured = trainers.make("contact_gn", **tiny).fit(ENV, trainers.Budget(seconds=2), seed=0,
                                                        progress=False)
-    e = gym.make(ENV)
-    try:
-        e.reset(seed=0)
-        measured.bind(e.unwrapped)
-        for _ in range(3):
-            e.step(measured.act(None))
-        mt = measured.template
+    with deployed(measured, ENV) as e:
         seen = measured._observe(measured._command)[0]
-        qpos = e.unwrapped.data.qpos[mt.qpos_index]
+        qpos = e.data.qpos[measured.template.qpos_index]
         np.testing.assert_allclose(seen.lag[0].numpy(), measured._targets - qpos, atol=1e-12)
-    finally:
-        e.close()
     with pytest.raises(ValueError, match="servo_lag models the joints"):
         trainers.make("contact_gn", contact_model="penalty", servo_lag=True)
 

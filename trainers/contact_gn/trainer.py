@@ -361,21 +361,17 @@ class ContactGNConfig:
         if self.gap_gate_ramp and self.gap_gate <= 0:
             raise ValueError("gap_gate_ramp narrows the gap gate over training: set "
                              "gap_gate > 0 (m) too")
-        if self.gap_gate > 0 and self.contact_model != "proposed":
-            raise ValueError("gap_gate scales proposed forces; contact_model='penalty' "
-                             "proposes none")
-        if self.self_collision and self.contact_model != "proposed":
-            raise ValueError("self_collision is a residual of the proposed-contact template; "
-                             "contact_model='penalty' proposes none of its terms")
-        if self.servo_lag and self.contact_model != "proposed":
-            raise ValueError("servo_lag models the joints of the proposed-contact template; "
-                             "contact_model='penalty' steps its robot on its own")
-        if self.link_torsion and self.contact_model != "proposed":
-            raise ValueError("link_torsion adds proposed moments; contact_model='penalty' "
-                             "proposes none")
-        if self.balance and self.contact_model != "proposed":
-            raise ValueError("balance corrects proposed forces; contact_model='penalty' "
-                             "proposes none")
+        if self.contact_model != "proposed":  # the options of the proposed-contact template
+            for on, why in ((self.gap_gate > 0, "gap_gate scales proposed forces"),
+                            (self.self_collision, "self_collision is a residual of the "
+                             "proposed-contact template"),
+                            (self.servo_lag, "servo_lag models the joints of the "
+                             "proposed-contact template"),
+                            (self.link_torsion, "link_torsion adds proposed moments"),
+                            (self.balance, "balance corrects proposed forces")):
+                if on:
+                    raise ValueError(f"{why}; contact_model={self.contact_model!r} proposes "
+                                     "none")
         if not self.hidden or any(h < 1 for h in self.hidden):
             raise ValueError(f"hidden must be positive layer sizes, got {self.hidden!r}")
         if not 0 <= self.continue_fraction < 1:
