@@ -904,9 +904,9 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
     with the contact links' ``link_poses`` (positions, rotations) when already computed;
     ``gap_gate``: scale the link pairs' forces and moments by their gaps (see
     :class:`ContactGNConfig`); ``passive_table``: then limit the table's push
-    (:func:`passive_support`). With the
-    template's ``link_torsion`` the contacts also carry each link's moment about its contact
-    normal (``Contacts.link_torsion``, ``link_axes``), which ``balance`` corrects too."""
+    (:func:`passive_support`). With the template's ``link_torsion`` the contacts also carry
+    each link's moment about its contact normal (``Contacts.link_torsion``, ``link_axes``),
+    which ``balance`` corrects too."""
     import torch
 
     from trainers.contact_gn.residuals import Contacts
