@@ -11,7 +11,11 @@ points, the terms are (each a tensor ``(B, ...)``, already multiplied by its wei
 * ``overlap``    depth (less ``Weights.overlap_margin`` for the contact links) by which link
   shapes (and the template's collision bodies, e.g. the rest of the hand above WheelTurn's
   wheel) sink into the object (a box, or a union of shapes for a hinged wheel), and the
-  object box into the table (the overlap ``o`` of Eq. (1));
+  object box into the table (the overlap ``o`` of Eq. (1)); with the template's
+  ``dense_overlap``, also the object's surface points into the links' and collision bodies'
+  boxes;
+  (``Weights.collision`` > 0: the collision bodies' part is a term of its own, ``collision``,
+  not ramped);
 * ``table``      depth by which link shapes sink below the table top;
 * ``cone``       ``relu(|f_t| - mu f_n)``: deviation from the friction cone around the inward
   surface normal (pulling forces included: ``f_n < 0`` is outside the cone); with the table's
@@ -99,6 +103,14 @@ class Weights:
     """Joint-limit violation (per radian)."""
     command: float = 0.01
     """Commanded joint velocity (per rad/s)."""
+    collision: float = 0.0
+    """If > 0: the collision bodies' penetration of the object (the hand bodies that are no
+    contact partner, trainer option ``collisions``) is a term of its own, ``collision``, with
+    this weight (per metre) and not ramped by the continuation, rather than part of
+    ``overlap``. Such a body proposes no force, so the template's object never feels it: any
+    depth is a plan MuJoCo cannot follow. At ``overlap``'s 300, a from-reset CubeGrasp plan
+    kept the index finger's proximal phalanx 1-1.4 cm inside the cube for the task's gain
+    (README, contact_gn section)."""
     self_collision: float = 300.0
     """Robot collision geoms closer than :data:`SELF_MARGIN` to each other (per metre; only
     with the trainer's ``self_collision``)."""
@@ -160,7 +172,10 @@ class _LinkGeometry:
     ``kind_*``: per shape kind, the link index, pose in the link frame and sizes;
     ``gather``: (L, S) indices into the concatenation [capsules, spheres, boxes, padding] so
     that ``min`` over its last axis is each link's nearest shape; ``sample_*``: points on the
-    shapes (link frame) with their radii and link index, for penetration."""
+    shapes (link frame) with their radii and link index, for penetration; ``object_grid``:
+    with the template's ``dense_overlap`` and a box object, points on the box's surface
+    (object frame: its corners, edge midpoints and face centres) that must stay out of the
+    links' and the collision bodies' boxes, else (0, 3)."""
 
     capsule: tuple
     sphere: tuple
@@ -172,14 +187,20 @@ class _LinkGeometry:
     corners: torch.Tensor
     up: torch.Tensor
     primary: tuple  # each link's first shape: pos (L, 3), mat (L, 3, 3), size (L, 3), kind (L,)
+    object_grid: torch.Tensor
 
 
-def _shape_samples(shape, box_grid: tuple[int, ...]) -> tuple[np.ndarray, float]:
+def _shape_samples(shape, box_grid: tuple[int, ...],
+                   dense: bool = False) -> tuple[np.ndarray, float]:
     """Sample points of a collision shape in its body's frame and the radius around them: a
-    capsule's axis ends and centre, a sphere's centre, or the grid ``box_grid`` (fractions of
-    the half extents per axis, e.g. ``(-1, 1)`` for the corners) over a box (radius 0)."""
+    capsule's axis ends and centre (``dense``: points along its axis at most half its radius
+    apart, so that no edge of the object can reach more than 3 % of the radius into it between
+    two of them), a sphere's centre, or the grid ``box_grid`` (fractions of the half extents
+    per axis, e.g. ``(-1, 1)`` for the corners) over a box (radius 0)."""
     if shape.kind == "capsule":
-        local, r = [[0, 0, -shape.size[1]], [0, 0, 0], [0, 0, shape.size[1]]], shape.size[0]
+        half, r = float(shape.size[1]), float(shape.size[0])
+        n = max(3, int(np.ceil(2 * half / (0.5 * r))) + 1) if dense else 3
+        local = [[0, 0, z] for z in np.linspace(-half, half, n)]
     elif shape.kind == "sphere":
         local, r = [[0, 0, 0]], shape.size[0]
     else:
@@ -195,6 +216,7 @@ def _geometry(template: TemplateModel) -> _LinkGeometry:
     if cache is not None:
         return cache
     dt = template.dtype
+    dense = bool(getattr(template, "dense_overlap", False))
 
     def t(x):
         return torch.as_tensor(np.asarray(x, dtype=float), dtype=dt)
@@ -207,7 +229,8 @@ def _geometry(template: TemplateModel) -> _LinkGeometry:
         for s in shapes:
             slots[-1].append((s.kind, len(by_kind[s.kind])))
             by_kind[s.kind].append((link, s))
-            local, r = _shape_samples(s, (-1, 1))  # a box: its corners
+            # a box: its corners (dense: a 3 x 3 x 3 grid over it)
+            local, r = _shape_samples(s, (-1, 0, 1) if dense else (-1, 1), dense)
             pts.append(local)
             radii += [r] * len(local)
             owner += [link] * len(local)
@@ -232,9 +255,14 @@ def _geometry(template: TemplateModel) -> _LinkGeometry:
     first = [shapes[0] for shapes in template.link_shapes]
     primary = (t([s.pos for s in first]), t([s.mat for s in first]), t([s.size for s in first]),
                torch.as_tensor([("capsule", "sphere", "box").index(s.kind) for s in first]))
+    grid = t(np.zeros((0, 3)))
+    if dense and h is not None:
+        grid = torch.stack([torch.stack([x * h[0], y * h[1], z * h[2]])
+                            for x in (-1, 0, 1) for y in (-1, 0, 1) for z in (-1, 0, 1)
+                            if (x, y, z) != (0, 0, 0)])
     geo = _LinkGeometry(table("capsule"), table("sphere"), table("box"), gather,
                         torch.as_tensor(owner, dtype=torch.long), t(np.concatenate(pts)),
-                        t(radii), corners, t([[[0.0, 0.0, 1.0]]]), primary)
+                        t(radii), corners, t([[[0.0, 0.0, 1.0]]]), primary, grid)
     template._geometry = geo
     return geo
 
@@ -244,14 +272,16 @@ def _collision_samples(template: TemplateModel) -> tuple[torch.Tensor, torch.Ten
     """Sample points of the collision bodies' shapes (body frames): ``(owner (N,), points
     (N, 3), radii (N,))``. A capsule gives its axis ends and centre with its radius; a box a
     3 x 3 x 3 grid of points over its volume (radius 0), so a thin rim cannot slip between
-    the corners of a palm-sized box; a sphere its centre."""
+    the corners of a palm-sized box; a sphere its centre. With the template's
+    ``dense_overlap``, a capsule gives points along its whole axis (:func:`_shape_samples`)."""
     cache = getattr(template, "_collision_samples", None)
     if cache is not None:
         return cache
+    dense = bool(getattr(template, "dense_overlap", False))
     pts, radii, owner = [], [], []
     for body, shapes in enumerate(template.collision_shapes):
         for sh in shapes:
-            local, r = _shape_samples(sh, (-1, 0, 1))
+            local, r = _shape_samples(sh, (-1, 0, 1), dense)
             pts.append(local)
             radii += [r] * len(local)
             owner += [body] * len(local)
@@ -261,6 +291,37 @@ def _collision_samples(template: TemplateModel) -> tuple[torch.Tensor, torch.Ten
            torch.as_tensor(radii, dtype=dt))
     template._collision_samples = out
     return out
+
+
+def _collision_boxes(template: TemplateModel) -> tuple[torch.Tensor, ...]:
+    """The collision bodies' boxes in their body frames: ``(owner (N,), pos (N, 3), rotation
+    (N, 3, 3), half extents (N, 3))``, for the object's points to stay out of
+    (``dense_overlap``)."""
+    cache = getattr(template, "_collision_boxes", None)
+    if cache is not None:
+        return cache
+    rows = [(body, sh) for body, shapes in enumerate(template.collision_shapes)
+            for sh in shapes if sh.kind == "box"]
+    dt = template.dtype
+    out = (torch.as_tensor([b for b, _ in rows], dtype=torch.long),
+           torch.as_tensor(np.array([sh.pos for _, sh in rows]).reshape(-1, 3), dtype=dt),
+           torch.as_tensor(np.array([sh.mat for _, sh in rows]).reshape(-1, 3, 3), dtype=dt),
+           torch.as_tensor(np.array([sh.size for _, sh in rows]).reshape(-1, 3), dtype=dt))
+    template._collision_boxes = out
+    return out
+
+
+def _object_in_boxes(points: torch.Tensor, body_pos: torch.Tensor, body_mat: torch.Tensor,
+                     boxes: tuple, margin: float) -> torch.Tensor:
+    """(B, N * G) depth (less ``margin``) by which world points (B, G, 3) lie inside N boxes
+    ``(owner, pos, rotation, half)`` of bodies at ``body_pos`` (B, M, 3), ``body_mat``."""
+    owner, pos, mat, half = boxes
+    frame = body_mat[:, owner]
+    centre = body_pos[:, owner] + rotate(frame, pos)
+    frame = frame @ mat
+    local = rotate(frame.transpose(-1, -2).unsqueeze(2), points.unsqueeze(1)
+                   - centre.unsqueeze(2))
+    return torch.relu(-margin - box_sdf(local, half.unsqueeze(1))).flatten(1)
 
 
 def _link_point_distance(template: TemplateModel, points: torch.Tensor) -> torch.Tensor:
@@ -364,6 +425,7 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     in_obj = rotate(rot.transpose(-1, -2).unsqueeze(1), world - state.pos.unsqueeze(1))
     overlap = [torch.relu(geo.sample_radii - w.overlap_margin
                           - template.object_shape.sdf(in_obj))]
+    coll = []  # the collision bodies' (no contact partners) penetration of the object
     if template.collision_names:
         if collision_poses is None:
             pos_all, mat_all = template.body_poses(state.q)
@@ -373,12 +435,27 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
         cpos, cmat = collision_poses
         cworld = cpos[:, owner] + rotate(cmat[:, owner], pts)
         c_obj = rotate(rot.transpose(-1, -2).unsqueeze(1), cworld - state.pos.unsqueeze(1))
-        overlap.append(torch.relu(radii - template.object_shape.sdf(c_obj)))
+        coll.append(torch.relu(radii - template.object_shape.sdf(c_obj)))
+    if len(geo.object_grid):
+        # dense_overlap: the object's surface points inside the links' and collision bodies'
+        # boxes (the box samples above are the other way round, and let an edge of the
+        # object reach into a palm-sized face between them)
+        grid = state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), geo.object_grid)
+        if len(geo.box[0]):
+            overlap.append(_object_in_boxes(grid, link_pos, link_mat, geo.box,
+                                            w.overlap_margin))
+        if template.collision_names and len(_collision_boxes(template)[0]):
+            coll.append(_object_in_boxes(grid, *collision_poses, _collision_boxes(template),
+                                         0.0))
     if has_table:
         cz = state.pos[:, 2:3] + rotate(rot.unsqueeze(1), geo.corners)[..., 2]
         overlap.append(torch.relu(template.table_z - cz))
         out["table"] = (w.table * c) * torch.relu(template.table_z + geo.sample_radii
                                                   - world[..., 2])
+    if coll and w.collision > 0:
+        out["collision"] = w.collision * torch.cat(coll, -1)
+    else:
+        overlap += coll
     out["overlap"] = (w.overlap * c) * torch.cat(overlap, -1)
 
     # friction cone around the inward normal (object surface for links, +z for the table)

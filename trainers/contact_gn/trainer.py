@@ -234,6 +234,15 @@ class ContactGNConfig:
     trained from reset folded the UR5e's elbow until its wrist hit the upper arm in MuJoCo,
     where the elbow then pushed at its 150 N m limit and the hand drifted 10 cm off the cube
     (README, contact_gn section). Needs an arm (not the floating hand)."""
+    dense_overlap: bool = False
+    """The ``overlap`` residual samples every capsule along its whole axis, at most half its
+    radius apart (not only its ends and centre), a contact link's box on a 3 x 3 x 3 grid (not
+    only its corners), and also keeps the object's corners, edge midpoints and face centres
+    out of the links' and collision bodies' boxes. With the sparse samples, a from-reset
+    CubeGrasp plan pushed the index finger's proximal phalanx 1-1.3 cm into the cube with
+    ``collisions=all`` (its capsule's samples 2.25 cm apart, radius 1 cm), and MuJoCo's
+    hand then struck the cube with it (README, contact_gn section). Off by default (the
+    committed rows were measured without)."""
     gap_gate: float = 0.0
     """If > 0 (m): a link pair's force and moment reach the object only near it, scaled by
     ``exp(-(gap / gap_gate)^2)`` of the gap between the link's and the object's nearest points
@@ -365,6 +374,8 @@ class ContactGNConfig:
             for on, why in ((self.gap_gate > 0, "gap_gate scales proposed forces"),
                             (self.self_collision, "self_collision is a residual of the "
                              "proposed-contact template"),
+                            (self.dense_overlap, "dense_overlap samples the proposed-contact "
+                             "template's overlap residual"),
                             (self.servo_lag, "servo_lag models the joints of the "
                              "proposed-contact template"),
                             (self.link_torsion, "link_torsion adds proposed moments"),
@@ -392,7 +403,8 @@ class ContactGNConfig:
 def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int = 1,
                  table_corners: bool = False, table_torsion: bool = False,
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
-                 servo_lag: bool = False, self_collision: bool = False):
+                 servo_lag: bool = False, self_collision: bool = False,
+                 dense_overlap: bool = False):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
@@ -402,8 +414,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     propose a torsional moment; ``link_torsion``: so do the link pairs, about their contact
     normals; ``command_margin``: the fraction of the harness's joint speed and acceleration
     limits the commands may use; ``servo_lag``: the joints lag their targets as MuJoCo's
-    servos do; ``self_collision``: the arm's links must keep apart (see
-    :class:`ContactGNConfig`)."""
+    servos do; ``self_collision``: the arm's links must keep apart; ``dense_overlap``: the
+    overlap residual's denser samples (both: see :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -460,6 +472,7 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                          f"{env.mount_info.name!r} mount of "
                          f"{env.spec.id if env.spec else env!r} has no pair of capsule, "
                          f"cylinder or sphere geoms that could collide")
+    t.dense_overlap = bool(dense_overlap)
     t.table_pairs = int(table_pairs)
     t.table_corners = bool(table_corners) and table_z is not None
     if t.table_corners and (t.table_pairs != 4 or t.object_half is None):
@@ -1409,7 +1422,7 @@ class ContactGNTrainer(Trainer):
                                          cfg.table_pairs, cfg.table_corners,
                                          cfg.table_torsion, cfg.link_torsion,
                                          cfg.command_margin, cfg.servo_lag,
-                                         cfg.self_collision)
+                                         cfg.self_collision, cfg.dense_overlap)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
