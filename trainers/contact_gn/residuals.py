@@ -111,6 +111,13 @@ class Weights:
     depth is a plan MuJoCo cannot follow. At ``overlap``'s 300, a from-reset CubeGrasp plan
     kept the index finger's proximal phalanx 1-1.4 cm inside the cube for the task's gain
     (README, contact_gn section)."""
+    imitate: float = 0.0
+    """If > 0 (per rad/s; needs the trainer's ``demo_fraction``): the first command of each
+    rollout that starts along a demonstration against the expert's there, the rate of its
+    servo targets to the next step (with ``servo_lag``; else of its joints). A
+    behaviour-cloning prior: from reset, the task and consistency terms alone leave a local
+    optimiser to find the approach to the object by itself, and it drove CubeGrasp's hand
+    into the cube (README, contact_gn section)."""
     self_collision: float = 300.0
     """Robot collision geoms closer than :data:`SELF_MARGIN` to each other (per metre; only
     with the trainer's ``self_collision``)."""

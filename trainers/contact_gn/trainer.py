@@ -323,6 +323,11 @@ class ContactGNConfig:
                                  f"{', '.join(sorted(known))}")
             if not (isinstance(value, int | float) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"weight {name!r} must be a finite number >= 0, got {value!r}")
+        if self.weights.get("imitate", 0) > 0 and (self.demo_fraction == 0
+                                                   or self.contact_model != "proposed"):
+            raise ValueError("the imitate weight compares the commands with the expert's along "
+                             "the demonstrations: it needs demo_fraction > 0 and "
+                             "contact_model='proposed'")
         if self.force_model not in FORCE_MODELS:
             raise ValueError(f"force_model must be one of {', '.join(FORCE_MODELS)}, got "
                              f"{self.force_model!r}")
@@ -1437,6 +1442,7 @@ class ContactGNTrainer(Trainer):
             self._test_pool = self._draw_states(env, cfg.test_rollouts)
             self._demo_pool = (self._demo_states(env, env_id) if cfg.demo_fraction > 0
                                else None)
+            self._imitate = None  # the batch's demonstration rows for ``imitate``
             limit = env.spec.max_episode_steps if env.spec is not None else None
             self._episode_steps = int(limit) if limit else 100
         finally:
@@ -1465,6 +1471,7 @@ class ContactGNTrainer(Trainer):
         gp, gq = goal_of(base.task, base, self.template) if goal is None else goal
         rec["qpos"].append(base.data.qpos.copy())
         rec["qvel"].append(base.data.qvel.copy())
+        rec["ctrl"].append(base.data.ctrl[base.active_actuators].copy())
         rec["gpos"].append(gp)
         rec["gquat"].append(gq)
         pose = object_pose(self.template, base)
@@ -1474,13 +1481,13 @@ class ContactGNTrainer(Trainer):
 
     @staticmethod
     def _records() -> dict[str, list]:
-        return {k: [] for k in ("qpos", "qvel", "gpos", "gquat", "opos", "oquat")}
+        return {k: [] for k in ("qpos", "qvel", "ctrl", "gpos", "gquat", "opos", "oquat")}
 
     @staticmethod
     def _pool_arrays(rec: dict) -> dict:
         """The pool format (:meth:`_initial`) of the lists of :meth:`_snapshot`."""
         return {"qpos": np.array(rec["qpos"]), "qvel": np.array(rec["qvel"]),
-                "gpos": np.array(rec["gpos"]),
+                "ctrl": np.array(rec["ctrl"]), "gpos": np.array(rec["gpos"]),
                 "gquat": None if rec["gquat"][0] is None else np.array(rec["gquat"]),
                 "opos": np.array(rec["opos"]) if rec["opos"] else None,
                 "oquat": np.array(rec["oquat"]) if rec["oquat"] else None}
@@ -1505,30 +1512,47 @@ class ContactGNTrainer(Trainer):
             raise ValueError(f"the demonstration dataset {cfg.demo_dataset!r} of {env_id} has no "
                              "training episodes")
         want = json.loads(json.dumps(self.env_kwargs, sort_keys=True))
-        rec, ages = self._records(), []
+        rec, ages, rates, valid = self._records(), [], [], []
+        lagging = self.template.servo_tau is not None
+        qidx = self.template.qpos_index.numpy()
         for d in demos:
             if d.env_kwargs != want:
                 raise ValueError(f"demonstration seed {d.seed} of {cfg.demo_dataset!r} was "
                                  f"recorded with env kwargs {d.env_kwargs}, training uses {want}: "
                                  "make a dataset with the same kwargs (dexenvs demos generate "
                                  "--env-kwarg ... --name ...)")
-            goal = None
+            goal, path = None, []
             for k, _ in demo_io.replay(env, d):
                 if goal is None:  # the episode's goal, drawn at its reset
                     goal = goal_of(base.task, base, self.template)
+                # what the template's command integrates: the servo targets, or the joints
+                path.append(base.data.ctrl[base.active_actuators].copy() if lagging
+                            else base.data.qpos[qidx].copy())
                 if k >= cfg.demo_min_step:
                     self._snapshot(base, rec, goal)
                     ages.append(k)
+            # the expert's command at each state: the rate to the next one (none at the last)
+            rate = np.diff(np.array(path), axis=0, append=np.array(path[-1:])) / base.control_dt
+            rates.append(rate[cfg.demo_min_step:])
+            valid.append(np.arange(len(path))[cfg.demo_min_step:] < len(path) - 1)
         if not ages:
             raise ValueError(f"demo_min_step={cfg.demo_min_step} leaves no state: the training "
                              f"episodes of {cfg.demo_dataset!r} have at most "
                              f"{max(len(d) for d in demos)} steps")
-        return {**self._pool_arrays(rec), "age": np.array(ages, dtype=int)}
+        pool = {**self._pool_arrays(rec), "age": np.array(ages, dtype=int),
+                "rate": np.concatenate(rates), "rate_valid": np.concatenate(valid)}
+        if lagging:  # a demonstration moves: its servos lag their targets
+            pool["lag"] = pool["ctrl"] - pool["qpos"][:, qidx]
+        return pool
 
     def _initial(self, pool: dict, idx):
-        """Template states of the pool entries ``idx``."""
+        """Template states of the pool entries ``idx`` (with the pool's servo ``lag`` where
+        it has one: the demonstrations')."""
         pose = None if pool["opos"] is None else (pool["opos"][idx], pool["oquat"][idx])
-        return self.template.initial_state(pool["qpos"][idx], pool["qvel"][idx], pose)
+        state = self.template.initial_state(pool["qpos"][idx], pool["qvel"][idx], pose)
+        if pool.get("lag") is not None and state.lag is not None:
+            state = dataclasses.replace(state, lag=self.template._t(pool["lag"][idx]))
+        return state
 
     def test_loss(self, terms: dict | None = None) -> float | None:
         """Loss of the held-out rollouts at full consistency (comparable across solvers and
@@ -1572,11 +1596,14 @@ class ContactGNTrainer(Trainer):
         return cfg.learning_rate * (0.01 + 0.99 * 0.5 * (1.0 + math.cos(math.pi * frac)))
 
     def residual_fn(self, idx: np.ndarray, consistency: float, pool: dict | None = None,
-                    terms_out: list | None = None, start=None, end_out: dict | None = None):
+                    terms_out: list | None = None, start=None, end_out: dict | None = None,
+                    imitate=None):
         """A closure computing the stacked residual of the rollouts starting at ``idx`` of the
         training pool (or of ``pool``), or at ``start`` = ``(State, goal_pos, goal_quat)``;
         ``terms_out`` (a list) receives the per-step term dicts of each call and ``end_out``
-        (a dict) the final state under ``"state"``."""
+        (a dict) the final state under ``"state"``; ``imitate`` = ``(rows, rates, valid)``
+        adds the ``imitate`` term to the first step: those rollouts' commands against the
+        expert's (``Weights.imitate``)."""
         import torch
 
         from trainers.contact_gn.penalty import PENALTY, penalty_step
@@ -1619,6 +1646,10 @@ class ContactGNTrainer(Trainer):
                     balance=cfg.balance, passive_table=cfg.passive_table,
                     gap_gate=(cfg.gap_gate / max(consistency, 1e-6) if cfg.gap_gate_ramp
                               else cfg.gap_gate))
+                if imitate is not None and not terms:
+                    rows, rate, valid = imitate
+                    step_terms["imitate"] = (self.weights.imitate * valid) * (
+                        state.qdot[rows] - rate)
                 terms.append(step_terms)
             if terms_out is not None:
                 terms_out[:] = terms
@@ -1665,8 +1696,13 @@ class ContactGNTrainer(Trainer):
                 gquat = torch.cat([gquat, more_gquat])
             ages = np.concatenate([ages, more_ages])
 
+        self._imitate = None
         if n_demo:
             j = self.rng.integers(len(demo["qpos"]), size=n_demo)
+            if self.weights.imitate > 0:  # the demonstration rows and the expert's commands
+                rows = torch.arange(len(idx), len(idx) + n_demo)
+                self._imitate = (rows, t._t(demo["rate"][j]),
+                                 t._t(demo["rate_valid"][j].astype(float)).unsqueeze(-1))
             join(self._initial(demo, j), torch.as_tensor(demo["gpos"][j], dtype=t.dtype),
                  None if gquat is None else torch.as_tensor(demo["gquat"][j], dtype=t.dtype),
                  demo["age"][j])
@@ -1716,7 +1752,7 @@ class ContactGNTrainer(Trainer):
         c = self.consistency()
         start, ages = self._batch_start()
         end: dict = {}
-        residual = self.residual_fn(None, c, start=start, end_out=end)
+        residual = self.residual_fn(None, c, start=start, end_out=end, imitate=self._imitate)
         extra = {}
         if cfg.solver == "gn":
             info = self.opt.step(residual)
