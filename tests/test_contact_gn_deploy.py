@@ -136,3 +136,46 @@ def test_command_margin_scales_the_command_limits_in_training_and_deployment(rel
     for bad in (0.0, 1.5):
         with pytest.raises(ValueError, match=r"command_margin must be in \(0, 1\]"):
             trainers.make("contact_gn", command_margin=bad)
+
+
+def test_the_plan_clearance_script_measures_plan_and_mujoco_alike(tmp_path, capsys):
+    """``leaderboards.plan_clearance``: per hand body and step, MuJoCo's side is the geom
+    distance to the cube after that step of the same policy; at the first step the plan's
+    distances are within a centimetre of MuJoCo's (the hand has barely moved); a hinged
+    object and bad sizes are refused."""
+    import json
+
+    import mujoco
+
+    from leaderboards import plan_clearance
+
+    policy = _tiny().fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    folder = tmp_path / "policy"
+    policy.save(folder)
+    out = tmp_path / "clear.json"
+    assert plan_clearance.main(["--policy", str(folder), "--env", "CubeGrasp-v2", "--steps",
+                                "2", "--within", "0.3", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())["0"]
+    assert "rh_palm" in res and "rh_thdistal" in res
+    assert all(len(r["plan"]) == len(r["mujoco"]) == 2 for r in res.values())
+    env = gym.make(ENV)
+    try:
+        env.reset(seed=0)
+        m, d = env.unwrapped.model, env.unwrapped.data
+        again = trainers.load_policy(folder)
+        again.bind(env.unwrapped)
+        again.reset()
+        env.step(again.act(None))
+        mujoco.mj_kinematics(m, d)  # the geoms where the step left the joints
+        cube = next(g for g in range(m.ngeom) if m.geom_bodyid[g] == m.body("cube").id)
+        palm = [g for g in range(m.ngeom) if m.geom_bodyid[g] == m.body("rh_palm").id
+                and (m.geom_contype[g] or m.geom_conaffinity[g])]
+        want = min(mujoco.mj_geomDistance(m, d, g, cube, 0.3, None) for g in palm)
+    finally:
+        env.close()
+    assert res["rh_palm"]["mujoco"][0] == pytest.approx(want, abs=1e-9)
+    for body, r in res.items():
+        assert abs(r["plan"][0] - r["mujoco"][0]) < 0.01, body
+    assert "plan | MuJoCo" in capsys.readouterr().out
+    assert plan_clearance.main(["--policy", str(folder), "--steps", "0"]) == 2
+    assert plan_clearance.main(["--policy", str(folder), "--within", "-1"]) == 2

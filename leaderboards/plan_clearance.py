@@ -1,0 +1,150 @@
+"""Where a ``contact_gn`` policy's hand meets the object: in its template plan and in MuJoCo.
+
+    python -m leaderboards.plan_clearance --policy DIR [--env CubeGrasp-v2] [--seeds 0 1 2] \\
+        [--steps 12] [--within 0.01] [--json OUT.json]
+
+For each seed the script resets the env, binds the policy, and
+
+* rolls the policy's template plan forward ``--steps`` steps from that state
+  (:meth:`~trainers.contact_gn.trainer.ContactGNPolicy.template_rollout`), placing each
+  planned joint configuration and object pose in a copy of MuJoCo's data;
+* then runs the policy in MuJoCo for the same steps.
+
+At every step it measures, with MuJoCo's own ``mj_geomDistance``, the signed distance of each
+hand body's collision geoms to the object's (negative: overlap), and reports per body the
+least distance over the steps, plan and MuJoCo side by side, for the bodies that came within
+``--within`` of the object in either. A plan whose hand passes through the object (a body the
+template's ``overlap`` residual does not cover, or covers too weakly) shows negative plan
+distances; a plan MuJoCo does not follow shows MuJoCo's distances apart from the plan's."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+
+def _geoms(model, body_ids):
+    return [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) in body_ids
+            and (model.geom_contype[g] or model.geom_conaffinity[g])]
+
+
+def _distances(m, d, hand, obj_geoms, within: float) -> dict[str, float]:
+    """The least signed distance of each hand body's geoms (``hand``) to the object's at the
+    joint positions of ``d`` (beyond ``within``: ``within``)."""
+    import mujoco
+
+    mujoco.mj_kinematics(m, d)
+    best: dict[str, float] = {}
+    for g in hand:
+        name = m.body(int(m.geom_bodyid[g])).name
+        dist = min(mujoco.mj_geomDistance(m, d, g, o, within, None) for o in obj_geoms)
+        best[name] = min(best.get(name, within), dist)
+    return best
+
+
+def measure(policy_dir: str, env_id: str = "CubeGrasp-v2", seeds=(0,), steps: int = 12,
+            within: float = 0.01) -> dict:
+    """``{seed: {body: {"plan": [d per step], "mujoco": [d per step]}}}`` (metres; ``None``
+    beyond ``within``) for the hand bodies within ``within`` of the object in either."""
+    import gymnasium as gym
+    import mujoco
+
+    import dexenvs  # noqa: F401
+    import trainers
+
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+    if not within > 0:
+        raise ValueError(f"within must be > 0 (m), got {within}")
+    policy = trainers.load_policy(policy_dir)
+    if getattr(policy, "template_rollout", None) is None:
+        raise ValueError(f"{policy_dir} is not a contact_gn policy (it has no template plan)")
+    env = gym.make(env_id if env_id.startswith("dexenvs/") else f"dexenvs/{env_id}")
+    out: dict = {}
+    try:
+        base = env.unwrapped
+        m = base.model
+        for seed in seeds:
+            env.reset(seed=int(seed))
+            policy.bind(base)
+            policy.reset()
+            t = policy.template
+            if t.hinge:
+                raise ValueError(f"{env_id}'s object turns on a hinge; the plan's object pose "
+                                 "cannot be set in MuJoCo's data (a free object only: the "
+                                 "cube tasks)")
+            obj = m.body(t.object_body).id
+            obj_geoms = _geoms(m, {obj})
+            robot = {int(m.geom_bodyid[g]) for g in range(m.ngeom)
+                     if m.body(int(m.geom_bodyid[g])).name.startswith("rh_")}
+            hand = _geoms(m, robot - {obj})
+
+            plan_data = mujoco.MjData(m)
+            plan_data.qpos[:] = base.data.qpos
+            a = t.object_qpos
+            plan = []
+            state, gp, gq = policy._rollout_start("imagine", steps)
+            for _, _, _, nxt in policy.template_rollout(state, gp, gq, steps):
+                plan_data.qpos[:] = t.full_qpos(nxt.q)[0].numpy()
+                plan_data.qpos[a:a + 3] = nxt.pos[0].numpy()
+                plan_data.qpos[a + 3:a + 7] = nxt.quat[0].numpy()
+                plan.append(_distances(m, plan_data, hand, obj_geoms, within))
+            real, scratch = [], mujoco.MjData(m)
+            for _ in range(steps):
+                env.step(policy.act(None))
+                scratch.qpos[:] = base.data.qpos  # the env's own data stays as the step left it
+                real.append(_distances(m, scratch, hand, obj_geoms, within))
+            rows = plan + real
+            bodies = sorted({b for row in rows for b, v in row.items() if v < within},
+                            key=lambda b: min(r.get(b, within) for r in rows))
+
+            def col(rows, b):
+                return [None if r.get(b, within) >= within else float(r[b]) for r in rows]
+
+            out[int(seed)] = {b: {"plan": col(plan, b), "mujoco": col(real, b)} for b in bodies}
+    finally:
+        env.close()
+    return out
+
+
+def _least(values):
+    vals = [v for v in values if v is not None]
+    return (min(vals), int(np.argmin([np.inf if v is None else v for v in values])) + 1) \
+        if vals else (None, None)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--policy", required=True, help="a saved contact_gn policy folder")
+    p.add_argument("--env", default="CubeGrasp-v2")
+    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    p.add_argument("--steps", type=int, default=12)
+    p.add_argument("--within", type=float, default=0.01, help="m; bodies farther are left out")
+    p.add_argument("--json", default=None, help="also write the per-step distances here")
+    a = p.parse_args(argv)
+    try:
+        res = measure(a.policy, a.env, a.seeds, a.steps, a.within)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"{a.env}: least signed distance (mm; negative: overlap) of each hand body to the "
+          f"object over {a.steps} steps, and its step: plan | MuJoCo")
+    for seed, bodies in res.items():
+        print(f"seed {seed}:")
+        for body, r in bodies.items():
+            cells = []
+            for side in ("plan", "mujoco"):
+                d, k = _least(r[side])
+                cells.append("    —      " if d is None else f"{1000 * d:6.1f} @{k:<3d}")
+            print(f"  {body:16s} {cells[0]} | {cells[1]}")
+    if a.json:
+        from dexenvs.io import write_json
+
+        write_json(a.json, {str(k): v for k, v in res.items()})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
