@@ -279,7 +279,8 @@ class ContactGNConfig:
     (thumb) nearer the lag model than the targets, RMS; joints stopped by a limit or by
     another finger follow neither. Without it a plan that reaches at the speed limit leaves
     MuJoCo's fingers 0.1-0.2 rad behind and short of the cube (README, contact_gn section).
-    In training every start state's robot is at rest on its targets (zero lag); deployed with
+    In training a reset start's robot is at rest on its targets (zero lag), a demonstration
+    start (``demo_fraction``) lags them as the expert's servos did there; deployed with
     ``robot_state=measured`` the network sees the policy's own targets minus MuJoCo's
     positions, with ``commanded`` the lag model's (from the measured lag at the first step).
     Not for ``contact_model=penalty``."""
