@@ -8,6 +8,21 @@ import pytest  # noqa: E402
 
 
 @pytest.fixture(scope="module")
+def hand_model():
+    """``(model, joints)``: CubeTwoFinger-v1's MjModel (reset with seed 0) and the Shadow
+    hand's joint names, for template models built by hand."""
+    import gymnasium as gym
+
+    import dexenvs  # noqa: F401
+
+    env = gym.make("dexenvs/CubeTwoFinger-v1")
+    env.reset(seed=0)
+    m = env.unwrapped.model
+    yield m, [m.joint(j).name for j in range(m.njnt) if m.joint(j).name.startswith("rh_")]
+    env.close()
+
+
+@pytest.fixture(scope="module")
 def scene(request):
     """``(env, template, state)`` for the contact_gn tests: the requesting module's ``ENV``
     reset with seed 3, its contact_gn template model (the task's contact links) and the

@@ -4,7 +4,6 @@ sparse samples is caught by the dense ones, to the depth MuJoCo measures."""
 
 from __future__ import annotations
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
@@ -22,16 +21,6 @@ from trainers.contact_gn.template import State, TemplateModel  # noqa: E402
 
 F64 = torch.float64
 LINKS = ["rh_ffdistal", "rh_thdistal"]
-
-
-@pytest.fixture(scope="module")
-def scene():
-    env = gym.make("dexenvs/CubeTwoFinger-v1")
-    env.reset(seed=0)
-    m = env.unwrapped.model
-    joints = [m.joint(j).name for j in range(m.njnt) if m.joint(j).name.startswith("rh_")]
-    yield m, joints
-    env.close()
 
 
 def _template(m, joints, body, dense):
@@ -103,11 +92,11 @@ def test_dense_capsule_samples_cover_the_axis_at_half_the_radius():
 
 
 @pytest.mark.parametrize("dense", [False, True])
-def test_a_cube_corner_between_a_capsules_sparse_samples(scene, dense):
+def test_a_cube_corner_between_a_capsules_sparse_samples(hand_model, dense):
     """The cube's corner 0.4 radius from the proximal phalanx's axis, midway between its
     centre and end sample: MuJoCo measures 0.6 radius of depth; the sparse samples see none,
     the dense ones that depth to within 3 % of the radius."""
-    m, joints = scene
+    m, joints = hand_model
     t = _template(m, joints, "rh_ffproximal", dense)
     q = (0.5 * (t.q_low + t.q_high)).clone()
     d, g, pos, mat = _world_geom(m, t, q, "rh_ffproximal")
@@ -123,10 +112,10 @@ def test_a_cube_corner_between_a_capsules_sparse_samples(scene, dense):
 
 
 @pytest.mark.parametrize("dense", [False, True])
-def test_a_cube_corner_into_a_palm_face_between_its_grid(scene, dense):
+def test_a_cube_corner_into_a_palm_face_between_its_grid(hand_model, dense):
     """The cube's corner 5 mm into the palm's broad face, off its 3 x 3 x 3 sample grid: only
     the dense check (the object's points in the body's boxes) sees it."""
-    m, joints = scene
+    m, joints = hand_model
     t = _template(m, joints, "rh_palm", dense)
     q = (0.5 * (t.q_low + t.q_high)).clone()
     d, g, pos, mat = _world_geom(m, t, q, "rh_palm")
@@ -139,8 +128,8 @@ def test_a_cube_corner_into_a_palm_face_between_its_grid(scene, dense):
     assert depth == (pytest.approx(0.005, abs=1e-9) if dense else 0.0)
 
 
-def test_the_collision_weight_takes_the_bodies_out_of_overlap_unramped(scene):
-    m, joints = scene
+def test_the_collision_weight_takes_the_bodies_out_of_overlap_unramped(hand_model):
+    m, joints = hand_model
     t = _template(m, joints, "rh_ffproximal", True)
     q = (0.5 * (t.q_low + t.q_high)).clone()
     d, g, pos, mat = _world_geom(m, t, q, "rh_ffproximal")

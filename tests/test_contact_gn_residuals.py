@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -25,18 +24,14 @@ F64 = torch.float64
 
 
 @pytest.fixture(scope="module")
-def parts():
-    env = gym.make("dexenvs/CubeTwoFinger-v1")
-    env.reset(seed=0)
-    m = env.unwrapped.model
-    joints = [m.joint(j).name for j in range(m.njnt) if m.joint(j).name.startswith("rh_")]
+def parts(hand_model):
+    m, joints = hand_model
     probe = TemplateModel(m, joints, LINKS, "cube", table_z=None)
     q0 = 0.5 * (probe.q_low + probe.q_high)
     link_pos, _ = probe.link_poses(q0[None])
     table_z = float(link_pos[0, :, 2].min()) - 0.2  # well below every link
     t = TemplateModel(m, joints, LINKS, "cube", table_z=table_z)
     t.dt = 0.04
-    env.close()
     return t, q0, link_pos[0]
 
 
