@@ -13,9 +13,8 @@ points, the terms are (each a tensor ``(B, ...)``, already multiplied by its wei
   wheel) sink into the object (a box, or a union of shapes for a hinged wheel), and the
   object box into the table (the overlap ``o`` of Eq. (1)); with the template's
   ``dense_overlap``, also the object's surface points into the links' and collision bodies'
-  boxes;
-  (``Weights.collision`` > 0: the collision bodies' part is a term of its own, ``collision``,
-  not ramped);
+  boxes. With ``Weights.collision`` > 0 the collision bodies' part is a term of its own,
+  ``collision``, not ramped;
 * ``table``      depth by which link shapes sink below the table top;
 * ``cone``       ``relu(|f_t| - mu f_n)``: deviation from the friction cone around the inward
   surface normal (pulling forces included: ``f_n < 0`` is outside the cone); with the table's
@@ -116,8 +115,8 @@ class Weights:
     rollout that starts along a demonstration against the expert's there, the rate of its
     servo targets to the next step (with ``servo_lag``; else of its joints). A
     behaviour-cloning prior: from reset, the task and consistency terms alone leave a local
-    optimiser to find the approach to the object by itself, and it drove CubeGrasp's hand
-    into the cube (README, contact_gn section)."""
+    optimiser to find the approach and the grasp by itself, and with the whole hand kept
+    out of CubeGrasp's cube it found none (README, contact_gn section)."""
     self_collision: float = 300.0
     """Robot collision geoms closer than :data:`SELF_MARGIN` to each other (per metre; only
     with the trainer's ``self_collision``)."""
@@ -451,9 +450,9 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
         if len(geo.box[0]):
             overlap.append(_object_in_boxes(grid, link_pos, link_mat, geo.box,
                                             w.overlap_margin))
-        if template.collision_names and len(_collision_boxes(template)[0]):
-            coll.append(_object_in_boxes(grid, *collision_poses, _collision_boxes(template),
-                                         0.0))
+        boxes = _collision_boxes(template)
+        if template.collision_names and len(boxes[0]):
+            coll.append(_object_in_boxes(grid, *collision_poses, boxes, 0.0))
     if has_table:
         cz = state.pos[:, 2:3] + rotate(rot.unsqueeze(1), geo.corners)[..., 2]
         overlap.append(torch.relu(template.table_z - cz))

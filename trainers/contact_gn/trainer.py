@@ -238,11 +238,11 @@ class ContactGNConfig:
     """The ``overlap`` residual samples every capsule along its whole axis, at most half its
     radius apart (not only its ends and centre), a contact link's box on a 3 x 3 x 3 grid (not
     only its corners), and also keeps the object's corners, edge midpoints and face centres
-    out of the links' and collision bodies' boxes. With the sparse samples, a from-reset
-    CubeGrasp plan pushed the index finger's proximal phalanx 1-1.3 cm into the cube with
-    ``collisions=all`` (its capsule's samples 2.25 cm apart, radius 1 cm), and MuJoCo's
-    hand then struck the cube with it (README, contact_gn section). Off by default (the
-    committed rows were measured without)."""
+    out of the links' and collision bodies' boxes. The sparse samples leave gaps: a cube
+    corner 4 mm from a proximal phalanx's axis (radius 1 cm) midway between two of its
+    samples (2.25 cm apart), or 5 mm into the palm's broad face between its grid points, is
+    not seen (``tests/test_contact_gn_overlap.py``). Off by default (the committed rows were
+    measured without)."""
     gap_gate: float = 0.0
     """If > 0 (m): a link pair's force and moment reach the object only near it, scaled by
     ``exp(-(gap / gap_gate)^2)`` of the gap between the link's and the object's nearest points
