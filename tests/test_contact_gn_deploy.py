@@ -179,3 +179,21 @@ def test_the_plan_clearance_script_measures_plan_and_mujoco_alike(tmp_path, caps
     assert "plan | MuJoCo" in capsys.readouterr().out
     assert plan_clearance.main(["--policy", str(folder), "--steps", "0"]) == 2
     assert plan_clearance.main(["--policy", str(folder), "--within", "-1"]) == 2
+
+
+def test_chosen_contact_links_train_deploy_and_leave_the_collision_bodies(reloaded):
+    """``links``: the chosen bodies propose the pairs (the rest, with ``collisions=all``, are
+    collision bodies), the policy saves them and deploys with them; unknown or repeated names
+    are refused with the valid ones."""
+    links = ("rh_ffdistal", "rh_thdistal", "rh_palm", "rh_ffmiddle")
+    trainer = _tiny(links=links, collisions="all")
+    policy = trainer.fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    t = trainer.template
+    assert t.link_names == links and "rh_ffmiddle" not in t.collision_names
+    assert "rh_mfmiddle" in t.collision_names and t.n_pairs == len(links) + 1  # and the table
+    loaded, _ = reloaded(policy, ENV)
+    assert tuple(loaded.links) == links and loaded.template.link_names == links
+    for bad, why in ((("rh_ffdistal", "cube"), "unknown: 'cube'"),
+                     (("rh_ffdistal", "rh_ffdistal"), "repeated")):
+        with pytest.raises(ValueError, match=f"links must name.*{why}.*valid: .*rh_ffmiddle"):
+            _tiny(links=bad).fit(ENV, trainers.Budget(seconds=1), seed=0, progress=False)

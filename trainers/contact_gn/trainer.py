@@ -234,6 +234,13 @@ class ContactGNConfig:
     trained from reset folded the UR5e's elbow until its wrist hit the upper arm in MuJoCo,
     where the elbow then pushed at its 150 N m limit and the hand drifted 10 cm off the cube
     (README, contact_gn section). Needs an arm (not the floating hand)."""
+    links: tuple[str, ...] = ()
+    """The contact links: the robot bodies that propose a contact pair with the object (saved
+    with the policy). Empty: the task's (:data:`LINKS`; each fingertip and the palm on
+    CubeGrasp). The bodies left out are collision bodies (``collisions``) and must stay out
+    of the object: CubeGrasp's expert holds the lifted cube with the first finger's middle
+    phalanx as well as the first and middle fingertips and the thumb's (0.3-1 N each), a
+    grasp that the default links with ``collisions=all`` forbid."""
     dense_overlap: bool = False
     """The ``overlap`` residual samples every capsule along its whole axis, at most half its
     radius apart (not only its ends and centre), a contact link's box on a 3 x 3 x 3 grid (not
@@ -507,6 +514,23 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     t.acc_limit = t._t([margin * (ARM_ACCELERATION_LIMIT if j in mount
                                           else HAND_ACCELERATION_LIMIT) for j in act_joint])
     return t
+
+
+def _check_links(env, links) -> tuple[str, ...]:
+    """``links`` if each names a distinct robot body with a collision geom of ``env`` (an
+    unwrapped DexEnv), else a ValueError that lists the valid names."""
+    from dexenvs.control.robot import build_robot_model
+
+    m = env.model
+    geoms = set(build_robot_model(env).collision_geoms)
+    valid = list(dict.fromkeys(m.body(int(m.geom_bodyid[g])).name for g in range(m.ngeom)
+                               if m.geom(g).name in geoms))
+    bad = [name for name in links if name not in valid]
+    if bad or len(set(links)) != len(links):
+        raise ValueError(f"links must name distinct robot bodies with a collision geom; "
+                         f"{'unknown: ' + ', '.join(map(repr, bad)) if bad else 'repeated'}; "
+                         f"valid: {', '.join(valid)}")
+    return tuple(links)
 
 
 def servo_time_constants(env) -> np.ndarray:
@@ -1423,7 +1447,8 @@ class ContactGNTrainer(Trainer):
         try:
             base = env.unwrapped
             env.reset(seed=self.draw_env_seed())
-            self.links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
+            self.links = (_check_links(base, cfg.links) if cfg.links
+                          else LINKS.get(_task_name(env_id), DEFAULT_LINKS))
             self.template = template_for(base, self.links, cfg.dtype, cfg.collisions,
                                          cfg.table_pairs, cfg.table_corners,
                                          cfg.table_torsion, cfg.link_torsion,
