@@ -1538,7 +1538,7 @@ class ContactGNTrainer(Trainer):
             raise ValueError(f"the demonstration dataset {cfg.demo_dataset!r} of {env_id} has no "
                              "training episodes")
         want = json.loads(json.dumps(self.env_kwargs, sort_keys=True))
-        rec, ages, rates, valid = self._records(), [], [], []
+        rec, ages = self._records(), []
         lagging = self.template.servo_tau is not None
         qidx = self.template.qpos_index.numpy()
         for d in demos:
@@ -1547,26 +1547,26 @@ class ContactGNTrainer(Trainer):
                                  f"recorded with env kwargs {d.env_kwargs}, training uses {want}: "
                                  "make a dataset with the same kwargs (dexenvs demos generate "
                                  "--env-kwarg ... --name ...)")
-            goal, path = None, []
+            goal = None
             for k, _ in demo_io.replay(env, d):
                 if goal is None:  # the episode's goal, drawn at its reset
                     goal = goal_of(base.task, base, self.template)
-                # what the template's command integrates: the servo targets, or the joints
-                path.append(base.data.ctrl[base.active_actuators].copy() if lagging
-                            else base.data.qpos[qidx].copy())
                 if k >= cfg.demo_min_step:
                     self._snapshot(base, rec, goal)
                     ages.append(k)
-            # the expert's command at each state: the rate to the next one (none at the last)
-            rate = np.diff(np.array(path), axis=0, append=np.array(path[-1:])) / base.control_dt
-            rates.append(rate[cfg.demo_min_step:])
-            valid.append(np.arange(len(path))[cfg.demo_min_step:] < len(path) - 1)
         if not ages:
             raise ValueError(f"demo_min_step={cfg.demo_min_step} leaves no state: the training "
                              f"episodes of {cfg.demo_dataset!r} have at most "
                              f"{max(len(d) for d in demos)} steps")
-        pool = {**self._pool_arrays(rec), "age": np.array(ages, dtype=int),
-                "rate": np.concatenate(rates), "rate_valid": np.concatenate(valid)}
+        pool = {**self._pool_arrays(rec), "age": np.array(ages, dtype=int)}
+        # the expert's command at each state: the rate, to the next state of its episode, of
+        # what the template's command integrates (the servo targets, or the joints); none at
+        # an episode's last state
+        path = pool["ctrl"] if lagging else pool["qpos"][:, qidx]
+        age = pool["age"]
+        pool["rate_valid"] = np.append(age[1:] == age[:-1] + 1, False)
+        pool["rate"] = np.where(pool["rate_valid"][:, None],
+                                np.diff(path, axis=0, append=path[-1:]), 0.0) / base.control_dt
         if lagging:  # a demonstration moves: its servos lag their targets
             pool["lag"] = pool["ctrl"] - pool["qpos"][:, qidx]
         return pool
