@@ -90,3 +90,54 @@ def test_a_rejected_step_restores_the_parameters():
     for p, q in zip(net.parameters(), before, strict=True):
         assert torch.equal(p.detach(), q)
     assert info.damping == 2e-6  # raised by the increase factor
+
+
+def test_preconditioned_cg_solves_an_ill_conditioned_system_in_fewer_iterations():
+    """A diagonal-dominant SPD system with a 1e6 spread of scales: Jacobi-preconditioned CG
+    reaches the solution in far fewer iterations than plain CG; a bad preconditioner is
+    refused."""
+    torch.manual_seed(4)
+    n = 40
+    scales = torch.logspace(0, 6, n, dtype=torch.float64)
+    m = torch.randn(n, n, dtype=torch.float64) * 0.01
+    a = torch.diag(scales) + m @ m.T
+    b = torch.randn(n, dtype=torch.float64)
+    want = torch.linalg.solve(a, b)
+    plain = conjugate_gradient(lambda v: [a @ v[0]], [b], max_iter=500, tol=1e-12)
+    pre = conjugate_gradient(lambda v: [a @ v[0]], [b], max_iter=500, tol=1e-12,
+                             inverse_diagonal=[1.0 / a.diagonal()])
+    assert torch.allclose(pre.x[0], want, rtol=1e-6, atol=1e-12)
+    assert pre.iterations < plain.iterations / 2, (pre.iterations, plain.iterations)
+    with pytest.raises(ValueError, match="positive and finite"):
+        conjugate_gradient(lambda v: [a @ v[0]], [b], inverse_diagonal=[-a.diagonal()])
+    with pytest.raises(ValueError, match="shaped like"):
+        conjugate_gradient(lambda v: [a @ v[0]], [b], inverse_diagonal=[a.diagonal()[:3]])
+
+
+def test_hutchinson_diagonal_estimates_the_gauss_newton_diagonal():
+    """The running estimate of diag(J^T J) over many sign vectors at fixed parameters comes
+    within a few per cent of the explicit Jacobian's diagonal (its expectation is exact)."""
+    net, x, y = _tiny(5)
+    params = list(net.parameters())
+    J, _ = _explicit_jacobian(net, x, y)
+    want = (J * J).sum(0)
+    lm = LevenbergMarquardt(params, precondition=True, precondition_decay=0.999, seed=3)
+    op = GaussNewtonProduct(lambda: (net(x) - y).reshape(-1), params)
+    for _ in range(3000):
+        got = torch.cat([d.reshape(-1) for d in lm.diagonal_estimate(op)])
+    assert float((got - want).abs().max() / want.max()) < 0.05
+    with pytest.raises(ValueError, match="precondition_power"):
+        LevenbergMarquardt(params, precondition=True, precondition_power=0.0)
+
+
+def test_preconditioned_levenberg_marquardt_lowers_the_loss():
+    net, x, y = _tiny(2)
+    lm = LevenbergMarquardt(list(net.parameters()), damping=1.0, cg_iterations=20,
+                            precondition=True)
+    first = last = None
+    for _ in range(15):
+        info = lm.step(lambda: (net(x) - y).reshape(-1))
+        first = info.loss if first is None else first
+        last = info.new_loss
+        assert info.new_loss <= info.loss
+    assert last < 0.5 * first

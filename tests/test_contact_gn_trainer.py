@@ -45,6 +45,21 @@ def test_gauss_newton_steps_lower_the_loss():
     assert lm.min_damping <= lm.damping <= lm.max_damping
 
 
+def test_preconditioned_gauss_newton_trains_and_needs_gn():
+    """``cg_precondition`` reaches the solver (its diagonal estimate is live after the steps)
+    and lowers the loss; with Adam it is refused."""
+    trainer = trainers.make("contact_gn", solver="gn", pool=8, batch=4, horizon=4,
+                            cg_iterations=4, hidden=(16,), consistency_ramp=0.0,
+                            cg_precondition=True, updates=3)
+    trainer.fit(ENV, trainers.Budget(seconds=60), seed=1, progress=False)
+    assert trainer.opt.precondition and trainer.opt._estimates == 3
+    curve = trainer._curve
+    assert all(p["loss"] <= p["loss_before"] for p in curve)
+    assert any(p["loss"] < p["loss_before"] for p in curve)
+    with pytest.raises(ValueError, match="cg_precondition .* needs solver='gn'"):
+        trainers.make("contact_gn", solver="adam", cg_precondition=True)
+
+
 def test_the_saved_policy_loads_and_runs_in_the_env(trained, tmp_path):
     from dexenvs.harness import evaluate
 

@@ -90,31 +90,50 @@ class CGResult:
 
 def conjugate_gradient(matvec: Callable[[Tensors], Tensors], b: Sequence[torch.Tensor],
                        x0: Sequence[torch.Tensor] | None = None, max_iter: int = 20,
-                       tol: float = 1e-10) -> CGResult:
+                       tol: float = 1e-10,
+                       inverse_diagonal: Sequence[torch.Tensor] | None = None) -> CGResult:
     """Solve ``A x = b`` for a symmetric positive (semi)definite ``A`` given as ``matvec``.
 
     Stops after ``max_iter`` iterations or when ``|r| <= tol * |b|``; a direction of
-    non-positive curvature ends the iteration (the iterate so far is returned)."""
+    non-positive curvature ends the iteration (the iterate so far is returned).
+    ``inverse_diagonal``: a positive elementwise preconditioner ``M^-1`` (tensors shaped like
+    ``b``), for preconditioned CG; ``None`` is plain CG."""
     b = [bi.detach() for bi in b]
+    if inverse_diagonal is not None:
+        inverse_diagonal = [m.detach() for m in inverse_diagonal]
+        if len(inverse_diagonal) != len(b) or any(
+                m.shape != bi.shape for m, bi in zip(inverse_diagonal, b, strict=True)):
+            raise ValueError("inverse_diagonal must hold one tensor shaped like each of b's")
+        if any(bool((m <= 0).any()) or not bool(torch.isfinite(m).all())
+               for m in inverse_diagonal):
+            raise ValueError("inverse_diagonal must be positive and finite")
+
+    def precondition(v: Tensors) -> Tensors:
+        if inverse_diagonal is None:
+            return list(v)
+        return [m * vi for m, vi in zip(inverse_diagonal, v, strict=True)]
+
     x = [torch.zeros_like(bi) for bi in b] if x0 is None else [xi.detach().clone() for xi in x0]
     r = list(b) if x0 is None else _axpy(-1.0, matvec(x), b)
-    p = list(r)
-    rs = _dot(r, r)
+    z = precondition(r)
+    p = list(z)
+    rz = _dot(r, z)
     bnorm = float(torch.sqrt(_dot(b, b)))
     it = 0
-    while it < max_iter and float(torch.sqrt(rs)) > tol * max(bnorm, 1e-300):
+    while it < max_iter and float(torch.sqrt(_dot(r, r))) > tol * max(bnorm, 1e-300):
         ap = matvec(p)
         curvature = _dot(p, ap)
         if float(curvature) <= 0:
             break
-        alpha = rs / curvature
+        alpha = rz / curvature
         x = _axpy(alpha, p, x)
         r = _axpy(-alpha, ap, r)
-        rs_new = _dot(r, r)
-        p = _axpy(rs_new / rs, p, r)
-        rs = rs_new
+        z = precondition(r)
+        rz_new = _dot(r, z)
+        p = _axpy(rz_new / rz, p, z)
+        rz = rz_new
         it += 1
-    return CGResult(x=x, iterations=it, residual_norm=float(torch.sqrt(rs)))
+    return CGResult(x=x, iterations=it, residual_norm=float(torch.sqrt(_dot(r, r))))
 
 
 @dataclass
@@ -135,12 +154,22 @@ class LevenbergMarquardt:
     solves for the step with ``cg_iterations`` CG iterations (warm-started from the previous
     step when ``warm_start``), tries it, and keeps it if the loss fell; the damping then moves
     by the actual/predicted reduction ratio: divided by ``decrease`` when the ratio is above
-    0.75, multiplied by ``increase`` when it is below 0.25 (or the step was rejected)."""
+    0.75, multiplied by ``increase`` when it is below 0.25 (or the step was rejected).
+
+    ``precondition=True``: preconditioned CG with the diagonal ``M = (diag(J^T J) + lambda)^p``
+    (``p`` = ``precondition_power``, 0.75 as in Martens' Hessian-free optimisation). The
+    diagonal is estimated without forming ``J``: for a random sign vector ``z``,
+    ``E[(J^T z)^2] = diag(J^T J)`` (Hutchinson's estimator), one backward product per step,
+    averaged over the steps with decay ``precondition_decay`` (bias-corrected, as Adam's
+    moments are). The signs come from the optimiser's own generator (``seed``), so the global
+    torch random stream is untouched."""
 
     def __init__(self, params: Sequence[torch.Tensor], damping: float = 0.1,
                  cg_iterations: int = 10, warm_start: bool = True, step_scale: float = 1.0,
                  min_damping: float = 1e-6, max_damping: float = 1e6, decrease: float = 3.0,
-                 increase: float = 2.0) -> None:
+                 increase: float = 2.0, precondition: bool = False,
+                 precondition_power: float = 0.75, precondition_decay: float = 0.95,
+                 seed: int = 0) -> None:
         if not damping > 0 or not 0 < min_damping <= damping <= max_damping:
             raise ValueError(f"need 0 < min_damping <= damping <= max_damping, got "
                              f"{min_damping}, {damping}, {max_damping}")
@@ -153,14 +182,43 @@ class LevenbergMarquardt:
         self.step_scale = float(step_scale)
         self.min_damping, self.max_damping = float(min_damping), float(max_damping)
         self.decrease, self.increase = float(decrease), float(increase)
+        if not 0 < precondition_power <= 1 or not 0 <= precondition_decay < 1:
+            raise ValueError(f"need 0 < precondition_power <= 1 and 0 <= precondition_decay < 1, "
+                             f"got {precondition_power}, {precondition_decay}")
+        self.precondition = bool(precondition)
+        self.precondition_power = float(precondition_power)
+        self.precondition_decay = float(precondition_decay)
+        self._generator = torch.Generator().manual_seed(int(seed))
+        self._diagonal: Tensors | None = None  # running estimate of diag(J^T J)
+        self._estimates = 0
         self._previous: Tensors | None = None
+
+    def diagonal_estimate(self, op: GaussNewtonProduct) -> Tensors:
+        """Update and return the running, bias-corrected estimate of ``diag(J^T J)``: one
+        Hutchinson sample ``(J^T z)^2``, ``z`` random signs, folded in with decay
+        ``precondition_decay``."""
+        z = torch.randint(0, 2, op.r.shape, generator=self._generator).to(op.r.dtype) * 2 - 1
+        sample = [g.detach() ** 2 for g in op.vjp(z)]
+        beta = self.precondition_decay
+        if self._diagonal is None:
+            self._diagonal = [torch.zeros_like(s) for s in sample]
+        self._diagonal = [beta * d + (1 - beta) * s
+                          for d, s in zip(self._diagonal, sample, strict=True)]
+        self._estimates += 1
+        correction = 1 - beta ** self._estimates
+        return [d / correction for d in self._diagonal]
 
     def step(self, residual: Callable[[], torch.Tensor]) -> StepInfo:
         op = GaussNewtonProduct(residual, self.params, self.damping)
         loss = 0.5 * float((op.r.detach() ** 2).sum())
         neg_grad = [-g.detach() for g in op.gradient]
         x0 = self._previous if (self.warm_start and self._previous is not None) else None
-        cg = conjugate_gradient(op, neg_grad, x0=x0, max_iter=self.cg_iterations)
+        inverse = None
+        if self.precondition:
+            inverse = [(d + self.damping) ** -self.precondition_power
+                       for d in self.diagonal_estimate(op)]
+        cg = conjugate_gradient(op, neg_grad, x0=x0, max_iter=self.cg_iterations,
+                                inverse_diagonal=inverse)
         delta = [self.step_scale * d for d in cg.x]
         # predicted reduction of the quadratic model (undamped J^T J)
         jd = op.jvp(delta).detach()

@@ -98,6 +98,11 @@ class ContactGNConfig:
     """Initial Levenberg-Marquardt damping (gn)."""
     cg_iterations: int = 10
     """Conjugate-gradient iterations per Gauss-Newton step (gn)."""
+    cg_precondition: bool = False
+    """gn: precondition CG with a running Hutchinson estimate of ``diag(J^T J)``, raised to
+    the power 0.75 with the damping added (:class:`~trainers.contact_gn.solver.
+    LevenbergMarquardt`); one more backward product per step. Off by default (the committed
+    rows were measured without)."""
     batch: int = 16
     """Randomised rollouts per optimisation step."""
     horizon: int = 20
@@ -367,6 +372,9 @@ class ContactGNConfig:
             raise ValueError("lr_decay lowers the adam / gd step size over a known number of "
                              f"steps: it needs updates=N and solver adam or gd (got updates="
                              f"{self.updates}, solver={self.solver!r})")
+        if self.cg_precondition and self.solver != "gn":
+            raise ValueError(f"cg_precondition preconditions Gauss-Newton's CG solve: it needs "
+                             f"solver='gn', got solver={self.solver!r}")
         if self.test_every <= 0:
             raise ValueError(f"test_every must be > 0 seconds, got {self.test_every!r}")
         if self.table_corners and self.table_pairs != 4:
@@ -1479,7 +1487,8 @@ class ContactGNTrainer(Trainer):
         self.weights = residual_weights(cfg)
         if cfg.solver == "gn":
             self.opt = LevenbergMarquardt(self.params, damping=cfg.damping,
-                                          cg_iterations=cfg.cg_iterations)
+                                          cg_iterations=cfg.cg_iterations,
+                                          precondition=cfg.cg_precondition, seed=seed)
         elif cfg.solver == "adam":
             self.opt = torch.optim.Adam(self.params, lr=cfg.learning_rate)
         else:
