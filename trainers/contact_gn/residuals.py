@@ -152,13 +152,18 @@ class Contacts:
     link_torsion: torch.Tensor | None = None
     #: (B, L, 3) those normals: unit, world, into the object at its proposed point
     link_axes: torch.Tensor | None = None
+    #: (B, 3) the table face's passive tipping moment on the object (horizontal, world;
+    #: ``passive_face``), or None
+    support_moment: torch.Tensor | None = None
 
     def table_torque(self) -> torch.Tensor | None:
-        """The table pairs' torsion as one world moment (B, 3) on the object, or None."""
+        """The table pairs' torsion (and the face's tipping moment, where there is one) as one
+        world moment (B, 3) on the object, or None."""
         if self.torsion is None:
             return None
         spin = self.torsion.sum(-1, keepdim=True)
-        return torch.cat([torch.zeros_like(spin), torch.zeros_like(spin), spin], -1)
+        out = torch.cat([torch.zeros_like(spin), torch.zeros_like(spin), spin], -1)
+        return out if self.support_moment is None else out + self.support_moment
 
     def torque(self) -> torch.Tensor | None:
         """All proposed torsion (the table's and the links') as one world moment (B, 3) on

@@ -189,6 +189,26 @@ class ContactGNConfig:
     with ``friction_model=coulomb``, at that bound against the object's turn when it turns. One
     point otherwise resists no spin at all (see ``table_pairs``); this models the face's
     resistance with one smooth bound instead of four corner pairs."""
+    passive_face: bool = False
+    """With ``table_torsion``: the table face's moments are not proposed but passive, the
+    static moment that stops the object's turn over the step given the other contacts'
+    (:func:`face_support`; the network's torsion outputs are unused). Its vertical part, the
+    torsional friction, is clipped to ``mu r f_n``; its horizontal part, the tipping moment of
+    the face's pressure, to ``f_n`` times the object's half-width. A proposed torsion is free
+    to *drive* the turn: with ``friction_model=stick`` only ``slip`` penalises it, which the
+    task's gain outweighs, and on CubeTwoFinger the template then spun the cube 0.25 rad per
+    step under fingertip pushes of 0.01-0.02 N, where MuJoCo's cube did not move. With the
+    torsion passive but no tipping moment, the table pair's friction at the bottom face
+    tumbled the cube about a horizontal axis at up to 20 rad/s, its corners through the
+    table (README, contact_gn section). Passive, the face resists as far as friction and
+    pressure can and never turns the object; with ``friction_model=coulomb`` a sliding turn
+    meets the ``slip`` term's Coulomb rule by construction. Saved with the policy."""
+    passive_face_ramp: bool = False
+    """With ``passive_face``: in training the torsion's bound is ``c mu r f_n``, ``c`` the
+    consistency weight of the continuation, so early on a light push turns the object and its
+    gradient tells the network that pushing turns it; by the end the table resists with its
+    full friction. Without it, a push below the bound moves nothing and has no gradient. The
+    held-out loss and the deployed policy use the full bound."""
     force_model: str = "free"
     """How a link or table pair's proposed force is parametrised: ``free`` (the method as
     published: any 3-vector, the ``cone`` residual penalising what leaves the friction cone) or
@@ -380,6 +400,12 @@ class ContactGNConfig:
         if self.table_corners and self.table_pairs != 4:
             raise ValueError(f"table_corners needs table_pairs=4 (one per corner of the "
                              f"bottom face), got table_pairs={self.table_pairs}")
+        if self.passive_face_ramp and not self.passive_face:
+            raise ValueError("passive_face_ramp ramps the passive face's torsion: set "
+                             "passive_face=true too")
+        if self.passive_face and not self.table_torsion:
+            raise ValueError("passive_face makes the table's torsion (table_torsion) passive: "
+                             "set table_torsion=true too")
         if self.table_torsion and self.table_corners:
             raise ValueError("table_torsion models the face's torsional friction at one bound; "
                              "table_corners already resists spin with four corner pairs: "
@@ -425,7 +451,7 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                  table_corners: bool = False, table_torsion: bool = False,
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
                  servo_lag: bool = False, self_collision: bool = False,
-                 dense_overlap: bool = False):
+                 dense_overlap: bool = False, passive_face: bool = False):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
@@ -436,7 +462,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     normals; ``command_margin``: the fraction of the harness's joint speed and acceleration
     limits the commands may use; ``servo_lag``: the joints lag their targets as MuJoCo's
     servos do; ``self_collision``: the arm's links must keep apart; ``dense_overlap``: the
-    overlap residual's denser samples (both: see :class:`ContactGNConfig`)."""
+    overlap residual's denser samples; ``passive_face``: the table face's moments are
+    passive (all three: see :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -499,6 +526,10 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     if t.table_corners and (t.table_pairs != 4 or t.object_half is None):
         raise ValueError("table_corners needs table_pairs=4 and a box object")
     t.table_torsion = bool(table_torsion) and table_z is not None
+    if passive_face and not t.table_torsion:
+        raise ValueError("passive_face needs table_torsion and an object resting on the "
+                         "table")
+    t.passive_face = bool(passive_face)
     t.link_torsion = bool(link_torsion)
     t.link_torsion_mu = None
     if t.link_torsion:
@@ -945,9 +976,47 @@ def passive_support(template, state, forces):
     return torch.cat([forces[:, :n_links], table * scale[:, None, None]], 1)
 
 
+def face_support(template, state, points, contacts, friction: float,
+                 torsion_scale: float = 1.0):
+    """The table face's passive moments on the object: ``(torsion (B, P), tipping (B, 3))``.
+
+    The moment that brings the object's turn to rest over one step, given the moments of all
+    the pairs' forces (at their world ``points`` (B, K, 3)) and of the links' torsion, is
+    split into its vertical part, the torsional friction, clipped to ``+- friction x
+    torsion_radius x`` the table pairs' summed normal force ``f_n`` and shared evenly among
+    them, and its horizontal part, the tipping moment of the face's pressure, whose length is
+    clipped to ``f_n x`` the object's least half-width (the centre of pressure stays within
+    the face). Exact for an object whose inertia is the same about every axis (the cube),
+    whose gyroscopic moment is then zero. ``torsion_scale`` multiplies the torsion's bound
+    (``passive_face_ramp``)."""
+    import torch
+
+    from trainers.contact_gn.template import quat_to_mat
+
+    n_links = len(template.link_names)
+    forces = contacts.forces
+    moment = torch.linalg.cross(points - state.pos.unsqueeze(1), forces, dim=-1).sum(1)
+    if contacts.link_torsion is not None:
+        moment = moment + (contacts.link_torsion.unsqueeze(-1) * contacts.link_axes).sum(1)
+    rot = quat_to_mat(state.quat)
+    inertia = rot @ template.inertia @ rot.transpose(-1, -2)
+    need = -(torch.einsum("bij,bj->bi", inertia, state.omega) / template.dt + moment)
+    fn = torch.relu(forces[:, n_links:, 2].sum(-1))
+    spin_bound = (torsion_scale * friction * template.torsion_radius) * fn
+    tau = torch.minimum(torch.maximum(need[:, 2], -spin_bound), spin_bound)
+    tip = need[:, :2]
+    tip_bound = float(template.object_half.min()) * fn
+    length = tip.pow(2).sum(-1).add(1e-30).sqrt()
+    tip = tip * (tip_bound / torch.maximum(length, tip_bound.clamp_min(1e-30))).unsqueeze(-1)
+    tipping = torch.cat([tip, torch.zeros_like(tip[:, :1])], -1)
+    pairs = forces.shape[1] - n_links
+    return (tau / pairs).unsqueeze(-1).expand(-1, pairs).clone(), tipping
+
+
 def decode(template, out, state, output_scale, velocity_scale, anchors, *,
            force_model: str = "free", friction: float = 0.8, balance: bool = False,
-           link_poses=None, passive_table: bool = False, gap_gate: float = 0.0):
+           link_poses=None, passive_table: bool = False, gap_gate: float = 0.0,
+           face_scale: float = 1.0):
     """Network output -> (joint velocities, Contacts). Link pairs' points are offsets from the
     nearest points of link and object (``anchors``, from :func:`encode`). ``force_model``: as
     :class:`ContactGNConfig` has it; ``friction``: the cone's ``mu`` (``Weights.friction``);
@@ -955,7 +1024,8 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
     with the contact links' ``link_poses`` (positions, rotations) when already computed;
     ``gap_gate``: scale the link pairs' forces and moments by their gaps (see
     :class:`ContactGNConfig`); ``passive_table``: then limit the table's push
-    (:func:`passive_support`). With the template's ``link_torsion`` the contacts also carry
+    (:func:`passive_support`); ``face_scale``: the passive face's torsion bound factor
+    (:func:`face_support`). With the template's ``link_torsion`` the contacts also carry
     each link's moment about its contact normal (``Contacts.link_torsion``, ``link_axes``),
     which ``balance`` corrects too."""
     import torch
@@ -1039,6 +1109,11 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
                 twists=(contacts.link_axes, contacts.link_torsion), gate=gate)
     if passive_table and template.table_z is not None:
         contacts.forces = passive_support(template, state, contacts.forces)
+    if getattr(template, "passive_face", False):
+        world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), obj)
+        contacts.torsion, contacts.support_moment = face_support(template, state, world,
+                                                                 contacts, friction,
+                                                                 face_scale)
     return qdot, contacts
 
 
@@ -1068,7 +1143,7 @@ def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, wei
                   consistency: float, *, output_scale: float, velocity_scale: float,
                   force_model: str = "free", friction_model: str = "stick",
                   balance: bool = False, passive_table: bool = False,
-                  gap_gate: float = 0.0):
+                  gap_gate: float = 0.0, face_scale: float = 1.0):
     """One step of a contact-proposal rollout from the outputs ``out`` (B, n_outputs) at
     ``state`` (its :meth:`~trainers.contact_gn.template.TemplateModel.body_poses` ``poses``
     and :func:`encode` ``anchors``): decode them, step the template, and weigh the step's
@@ -1086,6 +1161,7 @@ def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, wei
     qdot, contacts = decode(t, out, state, output_scale, velocity_scale, anchors,
                             force_model=force_model, friction=weights.friction,
                             balance=balance, passive_table=passive_table, gap_gate=gap_gate,
+                            face_scale=face_scale,
                             link_poses=(poses[0][:, :n_links], poses[1][:, :n_links]))
     world = state.pos.unsqueeze(1) + torch.einsum(
         "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
@@ -1113,8 +1189,10 @@ class ContactGNPolicy(BasePolicy):
                  force_model: str = "free", friction: float = 0.8, balance: bool = False,
                  passive_table: bool = False, robot_state: str = "measured",
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
-                 servo_lag: bool = False, gap_gate: float = 0.0, **info) -> None:
+                 servo_lag: bool = False, gap_gate: float = 0.0,
+                 passive_face: bool = False, **info) -> None:
         super().__init__(**info)
+        self.passive_face = bool(passive_face)
         if not (isinstance(gap_gate, int | float) and math.isfinite(gap_gate) and gap_gate >= 0):
             raise CheckpointError(f"gap_gate must be a finite number >= 0, got {gap_gate!r}")
         self.gap_gate = float(gap_gate)
@@ -1170,7 +1248,8 @@ class ContactGNPolicy(BasePolicy):
                                          table_torsion=self.table_torsion,
                                          link_torsion=self.link_torsion,
                                          command_margin=self.command_margin,
-                                         servo_lag=self.servo_lag)
+                                         servo_lag=self.servo_lag,
+                                         passive_face=self.passive_face)
         except ValueError as e:
             raise CheckpointError(f"this contact_gn policy does not fit "
                                   f"{env.spec.id if env.spec else env}: {e}") from None
@@ -1383,7 +1462,7 @@ class ContactGNPolicy(BasePolicy):
                 "balance": self.balance, "passive_table": self.passive_table,
                 "robot_state": self.robot_state, "link_torsion": self.link_torsion,
                 "command_margin": self.command_margin, "servo_lag": self.servo_lag,
-                "gap_gate": self.gap_gate}
+                "gap_gate": self.gap_gate, "passive_face": self.passive_face}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1414,7 +1493,8 @@ class ContactGNPolicy(BasePolicy):
                    link_torsion=bool(extra.get("link_torsion", False)),
                    command_margin=extra.get("command_margin", COMMAND_MARGIN),
                    servo_lag=bool(extra.get("servo_lag", False)),
-                   gap_gate=extra.get("gap_gate", 0.0), **kw,
+                   gap_gate=extra.get("gap_gate", 0.0),
+                   passive_face=bool(extra.get("passive_face", False)), **kw,
                    **cls._common(manifest))
 
 
@@ -1461,7 +1541,8 @@ class ContactGNTrainer(Trainer):
                                          cfg.table_pairs, cfg.table_corners,
                                          cfg.table_torsion, cfg.link_torsion,
                                          cfg.command_margin, cfg.servo_lag,
-                                         cfg.self_collision, cfg.dense_overlap)
+                                         cfg.self_collision, cfg.dense_overlap,
+                                         cfg.passive_face)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -1680,7 +1761,8 @@ class ContactGNTrainer(Trainer):
                     force_model=cfg.force_model, friction_model=cfg.friction_model,
                     balance=cfg.balance, passive_table=cfg.passive_table,
                     gap_gate=(cfg.gap_gate / max(consistency, 1e-6) if cfg.gap_gate_ramp
-                              else cfg.gap_gate))
+                              else cfg.gap_gate),
+                    face_scale=consistency if cfg.passive_face_ramp else 1.0)
                 if imitate is not None and not terms:
                     rows, rate, valid = imitate
                     step_terms["imitate"] = (self.weights.imitate * valid) * (
@@ -1859,7 +1941,7 @@ class ContactGNTrainer(Trainer):
                                balance=cfg.balance, passive_table=cfg.passive_table,
                                robot_state=cfg.robot_state, link_torsion=cfg.link_torsion,
                                command_margin=cfg.command_margin, servo_lag=cfg.servo_lag,
-                               gap_gate=cfg.gap_gate,
+                               gap_gate=cfg.gap_gate, passive_face=cfg.passive_face,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())

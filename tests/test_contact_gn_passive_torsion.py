@@ -1,0 +1,197 @@
+"""The passive table face of the contact-proposal template (``passive_face``): the table's
+torsional friction and tipping moment are the static moments that stop the cube's turn, up
+to their bounds, and never drive it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import gymnasium as gym  # noqa: E402
+
+import dexenvs  # noqa: E402,F401
+import trainers  # noqa: E402
+from trainers.contact_gn.residuals import Contacts, Weights, step_residuals  # noqa: E402
+from trainers.contact_gn.template import quat_to_mat, rotate  # noqa: E402
+from trainers.contact_gn.trainer import (  # noqa: E402
+    LINKS,
+    face_support,
+    template_for,
+)
+
+ENV = "dexenvs/CubeTwoFinger-v1"
+F64 = torch.float64
+MU = Weights().friction
+
+
+@pytest.fixture(scope="module")
+def table_scene():
+    env = gym.make(ENV)
+    env.reset(seed=3)
+    u = env.unwrapped
+    t = template_for(u, LINKS["CubeTwoFinger"], "float64", table_torsion=True,
+                     passive_face=True)
+    state = t.initial_state(u.data.qpos[None], u.data.qvel[None])
+    yield u, t, state
+    env.close()
+
+
+def _push(t, state, tangential: float, support: float | None = None):
+    """Contacts and their world points: the first link pushes at the centre of one side face
+    of the cube, horizontally and across the lever (a moment of ``half x tangential`` about
+    the vertical); the table pair, under the bottom face's centre, carries the weight (or
+    ``support``)."""
+    n_links = len(t.link_names)
+    k = n_links + 1
+    half = float(t.object_half[0])
+    obj = torch.zeros(1, k, 3, dtype=F64)
+    obj[0, 0] = torch.tensor([half, 0.0, 0.0])
+    obj[0, -1] = torch.tensor([0.0, 0.0, -half])
+    world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), obj)
+    lever = world[0, 0] - state.pos[0]
+    assert abs(float(lever[2])) < 1e-6  # the cube rests on a face
+    forces = torch.zeros(1, k, 3, dtype=F64)
+    forces[0, 0] = tangential * torch.linalg.cross(torch.tensor([0.0, 0.0, 1.0], dtype=F64),
+                                                   lever / lever.norm(), dim=-1)
+    forces[0, -1, 2] = float(t.mass * -t.gravity[2]) if support is None else support
+    return Contacts(obj, obj.clone(), forces, torch.zeros(1, 1, dtype=F64)), world
+
+
+def test_within_its_bound_the_table_stops_the_turn(table_scene):
+    _, t, state = table_scene
+    bound = MU * t.torsion_radius * float(t.mass * -t.gravity[2])
+    half = float(t.object_half[0])
+    for push in (0.2 * bound / half, -0.7 * bound / half):  # moments of 0.2 and 0.7 bound
+        c, world = _push(t, state, push)
+        c.torsion, c.support_moment = face_support(t, state, world, c, MU)
+        assert abs(float(c.torsion[0, 0])) < bound
+        nxt = t.step(state, torch.zeros(1, t.n_joints, dtype=F64), world, c.forces,
+                     torque=c.table_torque())
+        assert abs(float(nxt.omega[0, 2])) < 1e-9
+        # spinning already: the table also stops a slow turn within its bound
+        spinning = dataclasses.replace(state, omega=torch.tensor([[0.0, 0.0, 0.05]], dtype=F64))
+        c.torsion, c.support_moment = face_support(t, spinning, world, c, MU)
+        nxt = t.step(spinning, torch.zeros(1, t.n_joints, dtype=F64), world, c.forces,
+                     torque=c.table_torque())
+        assert abs(float(nxt.omega[0, 2])) < 1e-9
+
+
+def test_beyond_its_bound_the_cube_turns_against_the_full_friction(table_scene):
+    """A push whose moment is twice the bound turns the cube, the table resisting with the
+    whole bound; the Coulomb ``slip`` term of that turn is then zero, and a lifted cube (no
+    table force) gets no torsion at all."""
+    _, t, state = table_scene
+    weight = float(t.mass * -t.gravity[2])
+    bound = MU * t.torsion_radius * weight
+    half = float(t.object_half[0])
+    c, world = _push(t, state, 2.0 * bound / half)
+    c.torsion, c.support_moment = face_support(t, state, world, c, MU)
+    assert float(c.torsion[0, 0]) == pytest.approx(-bound, rel=1e-9)
+    nxt = t.step(state, torch.zeros(1, t.n_joints, dtype=F64), world, c.forces,
+                 torque=c.table_torque())
+    assert float(nxt.omega[0, 2]) > 0.0
+    w = Weights()
+    res = step_residuals(t, state, nxt, torch.zeros(1, t.n_joints, dtype=F64), c, None, None,
+                         w, 1.0, friction_model="coulomb")
+    spin = float(res["slip"][0, -1])
+    # each of its two parts is w.slip x bound x turn; they cancel up to the smooth |s|
+    part = w.slip * bound * float(nxt.omega[0, 2]) * t.dt
+    assert abs(spin) < 1e-5 * part
+    c0, world0 = _push(t, state, 2.0 * bound / half, support=0.0)
+    tors0, tip0 = face_support(t, state, world0, c0, MU)
+    assert float(tors0.abs().max()) == 0.0 and float(tip0.abs().max()) == 0.0
+
+
+def test_the_face_holds_a_tipping_push_up_to_its_edge(table_scene):
+    """A horizontal push at the top face's centre tips the cube about a horizontal axis
+    (a moment of ``half x`` the push): the face's pressure holds it still while that is below
+    ``f_n x half``, and resists with exactly that moment beyond (the cube then tips). A
+    downward push on a side face's centre never tips it: the table's pressure grows with it."""
+    _, t, state = table_scene
+    half = float(t.object_half[0])
+    weight = float(t.mass * -t.gravity[2])
+    zero = torch.zeros(1, t.n_joints, dtype=F64)
+    for push, tips in ((0.3 * weight, False), (3.0 * weight, True)):
+        c, world = _push(t, state, 0.0)
+        c.obj_points[0, 0] = torch.tensor([0.0, 0.0, half], dtype=F64)  # top face centre
+        world[0, 0] = state.pos[0] + torch.tensor([0.0, 0.0, half], dtype=F64)
+        c.forces[0, 0] = torch.tensor([push, 0.0, 0.0], dtype=F64)
+        c.forces[0, -1, :2] = 0.0
+        c.torsion, c.support_moment = face_support(t, state, world, c, MU)
+        nxt = t.step(state, zero, world, c.forces, torque=c.table_torque())
+        tilt = float(nxt.omega[0, :2].norm())
+        if tips:
+            assert tilt > 1e-3
+            assert float(c.support_moment[0, :2].norm()) == pytest.approx(half * weight,
+                                                                         rel=1e-9)
+        else:
+            assert tilt < 1e-9
+        assert float(c.support_moment[0, 2]) == 0.0
+    c, world = _push(t, state, 0.0)
+    c.forces[0, 0, 2] = -3.0 * weight
+    c.forces[0, -1, 2] = 4.0 * weight
+    c.torsion, c.support_moment = face_support(t, state, world, c, MU)
+    nxt = t.step(state, zero, world, c.forces, torque=c.table_torque())
+    assert float(nxt.omega[0, :2].norm()) < 1e-9
+
+
+def test_the_ramp_scales_the_torsion_bound(table_scene, monkeypatch):
+    """``passive_face_ramp``: the torsion's bound is scaled (``torsion_scale``), and training
+    passes the consistency weight as that scale while the held-out loss uses the full bound."""
+    import trainers.contact_gn.trainer as module
+
+    _, t, state = table_scene
+    bound = MU * t.torsion_radius * float(t.mass * -t.gravity[2])
+    half = float(t.object_half[0])
+    c, world = _push(t, state, 2.0 * bound / half)
+    tors, _ = face_support(t, state, world, c, MU, torsion_scale=0.25)
+    assert float(tors[0, 0]) == pytest.approx(-0.25 * bound, rel=1e-9)
+    seen = []
+    real = module.face_support
+
+    def spy(*args, **kw):
+        seen.append(args[5] if len(args) > 5 else kw.get("torsion_scale", 1.0))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(module, "face_support", spy)
+    tr = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2, hidden=(8,),
+                       test_rollouts=2, table_torsion=True, passive_face=True,
+                       passive_face_ramp=True, consistency_start=0.1, updates=1,
+                       test_every_updates=1)
+    tr.fit(ENV, trainers.Budget(seconds=60), seed=0, progress=False)
+    assert seen and min(seen) == pytest.approx(0.1) and max(seen) == 1.0
+    with pytest.raises(ValueError, match="set passive_face=true too"):
+        trainers.make("contact_gn", table_torsion=True, passive_face_ramp=True)
+
+
+def test_passive_face_is_refused_without_the_table_torsion(tmp_path):
+    with pytest.raises(ValueError, match="set table_torsion=true too"):
+        trainers.make("contact_gn", passive_face=True)
+    env = gym.make("dexenvs/CubeFlipZ-v1")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="resting on the table"):
+        template_for(env.unwrapped, LINKS.get("CubeFlipZ", ("rh_ffdistal",)), "float64",
+                     table_torsion=True, passive_face=True)
+    env.close()
+
+
+def test_a_passive_face_policy_trains_saves_and_acts(tmp_path):
+    tr = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=3, hidden=(8,),
+                       test_rollouts=2, table_torsion=True, passive_face=True,
+                       friction_model="coulomb", updates=2)
+    policy = tr.fit(ENV, trainers.Budget(seconds=60), seed=0, progress=False)
+    loaded = trainers.load_policy(policy.save(tmp_path / "p"))
+    assert loaded.passive_face
+    env = gym.make(ENV)
+    obs, _ = env.reset(seed=1)
+    loaded.bind(env.unwrapped)
+    loaded.reset()
+    assert loaded.template.passive_face
+    for _ in range(2):
+        obs, *_ = env.step(loaded.act(obs))
+    assert np.all(np.isfinite(obs))
+    env.close()
