@@ -61,23 +61,47 @@ def _push(t, state, tangential: float, support: float | None = None):
     return Contacts(obj, obj.clone(), forces, torch.zeros(1, 1, dtype=F64)), world
 
 
+def _support(t, state, c, scale: float = 1.0):
+    """Apply the passive face to contacts ``c`` in place; returns their world points."""
+    world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), c.obj_points)
+    (c.obj_points, c.partner_points, c.forces, c.torsion,
+     c.support_moment) = face_support(t, state, world, c, MU, scale)
+    return state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), c.obj_points)
+
+
 def test_within_its_bound_the_table_stops_the_turn(table_scene):
     _, t, state = table_scene
     bound = MU * t.torsion_radius * float(t.mass * -t.gravity[2])
     half = float(t.object_half[0])
     for push in (0.2 * bound / half, -0.7 * bound / half):  # moments of 0.2 and 0.7 bound
         c, world = _push(t, state, push)
-        c.torsion, c.support_moment = face_support(t, state, world, c, MU)
+        world = _support(t, state, c)
         assert abs(float(c.torsion[0, 0])) < bound
         nxt = t.step(state, torch.zeros(1, t.n_joints, dtype=F64), world, c.forces,
                      torque=c.table_torque())
         assert abs(float(nxt.omega[0, 2])) < 1e-9
         # spinning already: the table also stops a slow turn within its bound
         spinning = dataclasses.replace(state, omega=torch.tensor([[0.0, 0.0, 0.05]], dtype=F64))
-        c.torsion, c.support_moment = face_support(t, spinning, world, c, MU)
+        world = _support(t, spinning, c)
         nxt = t.step(spinning, torch.zeros(1, t.n_joints, dtype=F64), world, c.forces,
                      torque=c.table_torque())
         assert abs(float(nxt.omega[0, 2])) < 1e-9
+
+
+def test_a_proposed_table_friction_off_the_centre_turns_nothing(table_scene):
+    """The table pair's own tangential force, proposed at a bottom corner, is replaced by the
+    passive friction (none: nothing else pushes), so the cube neither slides nor turns."""
+    _, t, state = table_scene
+    c, _ = _push(t, state, 0.0)
+    half = float(t.object_half[0])
+    c.obj_points[0, -1] = torch.tensor([half, half, -half], dtype=F64)
+    world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), c.obj_points)
+    c.forces[0, -1, :2] = torch.tensor([0.1, -0.1], dtype=F64)
+    world = _support(t, state, c)
+    assert float(c.forces[0, -1, :2].abs().max()) < 1e-4  # what stops the settled drift
+    nxt = t.step(state, torch.zeros(1, t.n_joints, dtype=F64), world, c.forces,
+                 torque=c.table_torque())
+    assert float(nxt.omega[0].norm()) < 1e-9 and float(nxt.vel[0, :2].norm()) < 1e-9
 
 
 def test_beyond_its_bound_the_cube_turns_against_the_full_friction(table_scene):
@@ -89,7 +113,7 @@ def test_beyond_its_bound_the_cube_turns_against_the_full_friction(table_scene):
     bound = MU * t.torsion_radius * weight
     half = float(t.object_half[0])
     c, world = _push(t, state, 2.0 * bound / half)
-    c.torsion, c.support_moment = face_support(t, state, world, c, MU)
+    world = _support(t, state, c)
     assert float(c.torsion[0, 0]) == pytest.approx(-bound, rel=1e-9)
     nxt = t.step(state, torch.zeros(1, t.n_joints, dtype=F64), world, c.forces,
                  torque=c.table_torque())
@@ -102,7 +126,7 @@ def test_beyond_its_bound_the_cube_turns_against_the_full_friction(table_scene):
     part = w.slip * bound * float(nxt.omega[0, 2]) * t.dt
     assert abs(spin) < 1e-5 * part
     c0, world0 = _push(t, state, 2.0 * bound / half, support=0.0)
-    tors0, tip0 = face_support(t, state, world0, c0, MU)
+    _, _, _, tors0, tip0 = face_support(t, state, world0, c0, MU)
     assert float(tors0.abs().max()) == 0.0 and float(tip0.abs().max()) == 0.0
 
 
@@ -121,7 +145,7 @@ def test_the_face_holds_a_tipping_push_up_to_its_edge(table_scene):
         world[0, 0] = state.pos[0] + torch.tensor([0.0, 0.0, half], dtype=F64)
         c.forces[0, 0] = torch.tensor([push, 0.0, 0.0], dtype=F64)
         c.forces[0, -1, :2] = 0.0
-        c.torsion, c.support_moment = face_support(t, state, world, c, MU)
+        world = _support(t, state, c)
         nxt = t.step(state, zero, world, c.forces, torque=c.table_torque())
         tilt = float(nxt.omega[0, :2].norm())
         if tips:
@@ -134,7 +158,7 @@ def test_the_face_holds_a_tipping_push_up_to_its_edge(table_scene):
     c, world = _push(t, state, 0.0)
     c.forces[0, 0, 2] = -3.0 * weight
     c.forces[0, -1, 2] = 4.0 * weight
-    c.torsion, c.support_moment = face_support(t, state, world, c, MU)
+    world = _support(t, state, c)
     nxt = t.step(state, zero, world, c.forces, torque=c.table_torque())
     assert float(nxt.omega[0, :2].norm()) < 1e-9
 
@@ -148,7 +172,7 @@ def test_the_ramp_scales_the_torsion_bound(table_scene, monkeypatch):
     bound = MU * t.torsion_radius * float(t.mass * -t.gravity[2])
     half = float(t.object_half[0])
     c, world = _push(t, state, 2.0 * bound / half)
-    tors, _ = face_support(t, state, world, c, MU, torsion_scale=0.25)
+    _, _, _, tors, _ = face_support(t, state, world, c, MU, torsion_scale=0.25)
     assert float(tors[0, 0]) == pytest.approx(-0.25 * bound, rel=1e-9)
     seen = []
     real = module.face_support

@@ -978,30 +978,56 @@ def passive_support(template, state, forces):
 
 def face_support(template, state, points, contacts, friction: float,
                  torsion_scale: float = 1.0):
-    """The table face's passive moments on the object: ``(torsion (B, P), tipping (B, 3))``.
+    """The table face's passive friction and moments on the object: ``(obj_points (B, K, 3),
+    partner_points (B, K, 3), forces (B, K, 3), torsion (B, P), tipping (B, 3))``.
 
-    The moment that brings the object's turn to rest over one step, given the moments of all
-    the pairs' forces (at their world ``points`` (B, K, 3)) and of the links' torsion, is
-    split into its vertical part, the torsional friction, clipped to ``+- friction x
-    torsion_radius x`` the table pairs' summed normal force ``f_n`` and shared evenly among
-    them, and its horizontal part, the tipping moment of the face's pressure, whose length is
-    clipped to ``f_n x`` the object's least half-width (the centre of pressure stays within
-    the face). Exact for an object whose inertia is the same about every axis (the cube),
-    whose gyroscopic moment is then zero. ``torsion_scale`` multiplies the torsion's bound
-    (``passive_face_ramp``)."""
+    The table pairs act at the point of the face below the object's centre (its centre for
+    a box resting on a face; on the table plane for their partners): where the face's
+    pressure acts is passive, and the tipping moment below stands for it. First the table
+    pairs' horizontal forces are replaced by the friction that stops the
+    object sliding over the step, given the links' horizontal forces, its length clipped to
+    ``friction x f_n`` (``f_n`` the table pairs' summed normal force) and shared evenly: a
+    proposed tangential table force at a point off the face's centre would otherwise turn
+    the object by itself. Then the moment that brings the object's turn to rest over the
+    step, given the moments of all the pairs' forces (at their world ``points`` (B, K, 3))
+    and of the links' torsion, is split in two. Its vertical part, the torsional friction,
+    is clipped to ``+- torsion_scale x friction x torsion_radius x f_n`` and shared evenly
+    among the table pairs (``torsion_scale``: ``passive_face_ramp``). Its horizontal part,
+    the tipping moment of the face's pressure, has its length clipped to ``f_n x`` the
+    object's least half-width (the centre of pressure stays within the face). Exact for an
+    object whose inertia is the same about every axis (the cube), whose gyroscopic moment is
+    then zero."""
     import torch
 
     from trainers.contact_gn.template import quat_to_mat
 
     n_links = len(template.link_names)
     forces = contacts.forces
+    pairs = forces.shape[1] - n_links
+    rot = quat_to_mat(state.quat)
+    below = state.pos.clone()
+    below[:, 2] = below[:, 2] - float(template.object_half.min())
+    obj_table = torch.einsum("bji,bj->bi", rot, below - state.pos)  # object frame
+    obj_points = torch.cat([contacts.obj_points[:, :n_links],
+                            obj_table.unsqueeze(1).expand(-1, pairs, 3)], 1)
+    on_table = torch.cat([below[:, :2], torch.full_like(below[:, 2:], template.table_z)], -1)
+    partner_points = torch.cat([contacts.partner_points[:, :n_links],
+                                on_table.unsqueeze(1).expand(-1, pairs, 3)], 1)
+    points = torch.cat([points[:, :n_links], below.unsqueeze(1).expand(-1, pairs, 3)], 1)
+    fn = torch.relu(forces[:, n_links:, 2].sum(-1))
+    slide = -(template.mass * state.vel[:, :2] / template.dt + forces[:, :n_links, :2].sum(1))
+    length = slide.pow(2).sum(-1).add(1e-30).sqrt()
+    slide_bound = friction * fn
+    slide = slide * (slide_bound / torch.maximum(length, slide_bound.clamp_min(1e-30))
+                     ).unsqueeze(-1)
+    table = torch.cat([(slide / pairs).unsqueeze(1).expand(-1, pairs, 2),
+                       forces[:, n_links:, 2:]], -1)
+    forces = torch.cat([forces[:, :n_links], table], 1)
     moment = torch.linalg.cross(points - state.pos.unsqueeze(1), forces, dim=-1).sum(1)
     if contacts.link_torsion is not None:
         moment = moment + (contacts.link_torsion.unsqueeze(-1) * contacts.link_axes).sum(1)
-    rot = quat_to_mat(state.quat)
     inertia = rot @ template.inertia @ rot.transpose(-1, -2)
     need = -(torch.einsum("bij,bj->bi", inertia, state.omega) / template.dt + moment)
-    fn = torch.relu(forces[:, n_links:, 2].sum(-1))
     spin_bound = (torsion_scale * friction * template.torsion_radius) * fn
     tau = torch.minimum(torch.maximum(need[:, 2], -spin_bound), spin_bound)
     tip = need[:, :2]
@@ -1009,8 +1035,8 @@ def face_support(template, state, points, contacts, friction: float,
     length = tip.pow(2).sum(-1).add(1e-30).sqrt()
     tip = tip * (tip_bound / torch.maximum(length, tip_bound.clamp_min(1e-30))).unsqueeze(-1)
     tipping = torch.cat([tip, torch.zeros_like(tip[:, :1])], -1)
-    pairs = forces.shape[1] - n_links
-    return (tau / pairs).unsqueeze(-1).expand(-1, pairs).clone(), tipping
+    return (obj_points, partner_points, forces,
+            (tau / pairs).unsqueeze(-1).expand(-1, pairs).clone(), tipping)
 
 
 def decode(template, out, state, output_scale, velocity_scale, anchors, *,
@@ -1111,9 +1137,9 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
         contacts.forces = passive_support(template, state, contacts.forces)
     if getattr(template, "passive_face", False):
         world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), obj)
-        contacts.torsion, contacts.support_moment = face_support(template, state, world,
-                                                                 contacts, friction,
-                                                                 face_scale)
+        (contacts.obj_points, contacts.partner_points, contacts.forces, contacts.torsion,
+         contacts.support_moment) = face_support(template, state, world, contacts, friction,
+                                                 face_scale)
     return qdot, contacts
 
 
