@@ -190,19 +190,20 @@ class ContactGNConfig:
     point otherwise resists no spin at all (see ``table_pairs``); this models the face's
     resistance with one smooth bound instead of four corner pairs."""
     passive_face: bool = False
-    """With ``table_torsion``: the table face's moments are not proposed but passive, the
-    static moment that stops the object's turn over the step given the other contacts'
-    (:func:`face_support`; the network's torsion outputs are unused). Its vertical part, the
-    torsional friction, is clipped to ``mu r f_n``; its horizontal part, the tipping moment of
-    the face's pressure, to ``f_n`` times the object's half-width. A proposed torsion is free
-    to *drive* the turn: with ``friction_model=stick`` only ``slip`` penalises it, which the
-    task's gain outweighs, and on CubeTwoFinger the template then spun the cube 0.25 rad per
-    step under fingertip pushes of 0.01-0.02 N, where MuJoCo's cube did not move. With the
-    torsion passive but no tipping moment, the table pair's friction at the bottom face
-    tumbled the cube about a horizontal axis at up to 20 rad/s, its corners through the
-    table (README, contact_gn section). Passive, the face resists as far as friction and
-    pressure can and never turns the object; with ``friction_model=coulomb`` a sliding turn
-    meets the ``slip`` term's Coulomb rule by construction. Saved with the policy."""
+    """With ``table_torsion``: the table face is passive, not proposed (:func:`face_support`;
+    the network's table torsion outputs are unused and its table points are replaced). The
+    table pairs act below the object's centre. Their horizontal force is the friction that
+    stops the object sliding over the step, up to ``mu f_n``. Their torsion is the static
+    moment that stops its turn about the vertical, up to ``mu r f_n``. The face's pressure
+    adds the tipping moment that stops it tipping, up to ``f_n`` times its half-width. The
+    proposed versions each turned CubeTwoFinger's cube in the template where MuJoCo's did not
+    move (README, contact_gn section): a proposed torsion drives the turn, paying only
+    ``slip``; without the tipping moment the table pair's friction tumbled the cube at up to
+    20 rad/s, corners through the table; a proposed tangential table force at a corner turned
+    it 1.3 rad in one step. Passive, the face resists as far as friction and pressure can and
+    never moves the object; with ``friction_model=coulomb`` a sliding turn meets the ``slip``
+    term's Coulomb rule by construction. The normal force stays proposed (``passive_table``
+    limits it). Saved with the policy."""
     passive_face_ramp: bool = False
     """With ``passive_face``: in training the torsion's bound is ``c mu r f_n``, ``c`` the
     consistency weight of the continuation, so early on a light push turns the object and its
