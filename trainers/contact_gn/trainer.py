@@ -463,8 +463,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     normals; ``command_margin``: the fraction of the harness's joint speed and acceleration
     limits the commands may use; ``servo_lag``: the joints lag their targets as MuJoCo's
     servos do; ``self_collision``: the arm's links must keep apart; ``dense_overlap``: the
-    overlap residual's denser samples; ``passive_face``: the table face's moments are
-    passive (all three: see :class:`ContactGNConfig`)."""
+    overlap residual's denser samples; ``passive_face``: the table face's friction and
+    moments are passive (all three: see :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -985,13 +985,13 @@ def face_support(template, state, points, contacts, friction: float,
     The table pairs act at the point of the face below the object's centre (its centre for
     a box resting on a face; on the table plane for their partners): where the face's
     pressure acts is passive, and the tipping moment below stands for it. First the table
-    pairs' horizontal forces are replaced by the friction that stops the
-    object sliding over the step, given the links' horizontal forces, its length clipped to
-    ``friction x f_n`` (``f_n`` the table pairs' summed normal force) and shared evenly: a
-    proposed tangential table force at a point off the face's centre would otherwise turn
-    the object by itself. Then the moment that brings the object's turn to rest over the
-    step, given the moments of all the pairs' forces (at their world ``points`` (B, K, 3))
-    and of the links' torsion, is split in two. Its vertical part, the torsional friction,
+    pairs' horizontal forces are replaced by the friction that stops the object sliding over
+    the step, given the links' horizontal forces, its length clipped to ``friction x f_n``
+    (``f_n`` the table pairs' summed normal force) and shared evenly: a proposed tangential
+    table force at a point off the face's centre would otherwise turn the object by itself.
+    Then the moment that brings the object's turn to rest over the step, given the moments
+    of all the pairs' forces (at their world ``points`` (B, K, 3)) and of the links'
+    torsion, is split in two. Its vertical part, the torsional friction,
     is clipped to ``+- torsion_scale x friction x torsion_radius x f_n`` and shared evenly
     among the table pairs (``torsion_scale``: ``passive_face_ramp``). Its horizontal part,
     the tipping moment of the face's pressure, has its length clipped to ``f_n x`` the
