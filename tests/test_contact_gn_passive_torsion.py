@@ -41,7 +41,7 @@ def table_scene():
 
 
 def _push(t, state, tangential: float, support: float | None = None):
-    """Contacts and their world points: the first link pushes at the centre of one side face
+    """Contacts: the first link pushes at the centre of one side face
     of the cube, horizontally and across the lever (a moment of ``half x tangential`` about
     the vertical); the table pair, under the bottom face's centre, carries the weight (or
     ``support``)."""
@@ -58,14 +58,13 @@ def _push(t, state, tangential: float, support: float | None = None):
     forces[0, 0] = tangential * torch.linalg.cross(torch.tensor([0.0, 0.0, 1.0], dtype=F64),
                                                    lever / lever.norm(), dim=-1)
     forces[0, -1, 2] = float(t.mass * -t.gravity[2]) if support is None else support
-    return Contacts(obj, obj.clone(), forces, torch.zeros(1, 1, dtype=F64)), world
+    return Contacts(obj, obj.clone(), forces, torch.zeros(1, 1, dtype=F64))
 
 
 def _support(t, state, c, scale: float = 1.0):
     """Apply the passive face to contacts ``c`` in place; returns their world points."""
-    world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), c.obj_points)
     (c.obj_points, c.partner_points, c.forces, c.torsion,
-     c.support_moment) = face_support(t, state, world, c, MU, scale)
+     c.support_moment) = face_support(t, state, c, MU, scale)
     return state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), c.obj_points)
 
 
@@ -74,7 +73,7 @@ def test_within_its_bound_the_table_stops_the_turn(table_scene):
     bound = MU * t.torsion_radius * float(t.mass * -t.gravity[2])
     half = float(t.object_half[0])
     for push in (0.2 * bound / half, -0.7 * bound / half):  # moments of 0.2 and 0.7 bound
-        c, world = _push(t, state, push)
+        c = _push(t, state, push)
         world = _support(t, state, c)
         assert abs(float(c.torsion[0, 0])) < bound
         nxt = t.step(state, torch.zeros(1, t.n_joints, dtype=F64), world, c.forces,
@@ -92,10 +91,9 @@ def test_a_proposed_table_friction_off_the_centre_turns_nothing(table_scene):
     """The table pair's own tangential force, proposed at a bottom corner, is replaced by the
     passive friction (none: nothing else pushes), so the cube neither slides nor turns."""
     _, t, state = table_scene
-    c, _ = _push(t, state, 0.0)
+    c = _push(t, state, 0.0)
     half = float(t.object_half[0])
     c.obj_points[0, -1] = torch.tensor([half, half, -half], dtype=F64)
-    world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), c.obj_points)
     c.forces[0, -1, :2] = torch.tensor([0.1, -0.1], dtype=F64)
     world = _support(t, state, c)
     assert float(c.forces[0, -1, :2].abs().max()) < 1e-4  # what stops the settled drift
@@ -112,7 +110,7 @@ def test_beyond_its_bound_the_cube_turns_against_the_full_friction(table_scene):
     weight = float(t.mass * -t.gravity[2])
     bound = MU * t.torsion_radius * weight
     half = float(t.object_half[0])
-    c, world = _push(t, state, 2.0 * bound / half)
+    c = _push(t, state, 2.0 * bound / half)
     world = _support(t, state, c)
     assert float(c.torsion[0, 0]) == pytest.approx(-bound, rel=1e-9)
     nxt = t.step(state, torch.zeros(1, t.n_joints, dtype=F64), world, c.forces,
@@ -125,8 +123,8 @@ def test_beyond_its_bound_the_cube_turns_against_the_full_friction(table_scene):
     # each of its two parts is w.slip x bound x turn; they cancel up to the smooth |s|
     part = w.slip * bound * float(nxt.omega[0, 2]) * t.dt
     assert abs(spin) < 1e-5 * part
-    c0, world0 = _push(t, state, 2.0 * bound / half, support=0.0)
-    _, _, _, tors0, tip0 = face_support(t, state, world0, c0, MU)
+    c0 = _push(t, state, 2.0 * bound / half, support=0.0)
+    _, _, _, tors0, tip0 = face_support(t, state, c0, MU)
     assert float(tors0.abs().max()) == 0.0 and float(tip0.abs().max()) == 0.0
 
 
@@ -140,9 +138,8 @@ def test_the_face_holds_a_tipping_push_up_to_its_edge(table_scene):
     weight = float(t.mass * -t.gravity[2])
     zero = torch.zeros(1, t.n_joints, dtype=F64)
     for push, tips in ((0.3 * weight, False), (3.0 * weight, True)):
-        c, world = _push(t, state, 0.0)
+        c = _push(t, state, 0.0)
         c.obj_points[0, 0] = torch.tensor([0.0, 0.0, half], dtype=F64)  # top face centre
-        world[0, 0] = state.pos[0] + torch.tensor([0.0, 0.0, half], dtype=F64)
         c.forces[0, 0] = torch.tensor([push, 0.0, 0.0], dtype=F64)
         c.forces[0, -1, :2] = 0.0
         world = _support(t, state, c)
@@ -155,7 +152,7 @@ def test_the_face_holds_a_tipping_push_up_to_its_edge(table_scene):
         else:
             assert tilt < 1e-9
         assert float(c.support_moment[0, 2]) == 0.0
-    c, world = _push(t, state, 0.0)
+    c = _push(t, state, 0.0)
     c.forces[0, 0, 2] = -3.0 * weight
     c.forces[0, -1, 2] = 4.0 * weight
     world = _support(t, state, c)
@@ -171,14 +168,14 @@ def test_the_ramp_scales_the_torsion_bound(table_scene, monkeypatch):
     _, t, state = table_scene
     bound = MU * t.torsion_radius * float(t.mass * -t.gravity[2])
     half = float(t.object_half[0])
-    c, world = _push(t, state, 2.0 * bound / half)
-    _, _, _, tors, _ = face_support(t, state, world, c, MU, torsion_scale=0.25)
+    c = _push(t, state, 2.0 * bound / half)
+    _, _, _, tors, _ = face_support(t, state, c, MU, torsion_scale=0.25)
     assert float(tors[0, 0]) == pytest.approx(-0.25 * bound, rel=1e-9)
     seen = []
     real = module.face_support
 
     def spy(*args, **kw):
-        seen.append(args[5] if len(args) > 5 else kw.get("torsion_scale", 1.0))
+        seen.append(args[4] if len(args) > 4 else kw.get("torsion_scale", 1.0))
         return real(*args, **kw)
 
     monkeypatch.setattr(module, "face_support", spy)

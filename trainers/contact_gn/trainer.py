@@ -977,8 +977,7 @@ def passive_support(template, state, forces):
     return torch.cat([forces[:, :n_links], table * scale[:, None, None]], 1)
 
 
-def face_support(template, state, points, contacts, friction: float,
-                 torsion_scale: float = 1.0):
+def face_support(template, state, contacts, friction: float, torsion_scale: float = 1.0):
     """The table face's passive friction and moments on the object: ``(obj_points (B, K, 3),
     partner_points (B, K, 3), forces (B, K, 3), torsion (B, P), tipping (B, 3))``.
 
@@ -990,7 +989,7 @@ def face_support(template, state, points, contacts, friction: float,
     (``f_n`` the table pairs' summed normal force) and shared evenly: a proposed tangential
     table force at a point off the face's centre would otherwise turn the object by itself.
     Then the moment that brings the object's turn to rest over the step, given the moments
-    of all the pairs' forces (at their world ``points`` (B, K, 3)) and of the links'
+    of all the pairs' forces (at their points) and of the links'
     torsion, is split in two. Its vertical part, the torsional friction,
     is clipped to ``+- torsion_scale x friction x torsion_radius x f_n`` and shared evenly
     among the table pairs (``torsion_scale``: ``passive_face_ramp``). Its horizontal part,
@@ -1000,7 +999,7 @@ def face_support(template, state, points, contacts, friction: float,
     then zero."""
     import torch
 
-    from trainers.contact_gn.template import quat_to_mat
+    from trainers.contact_gn.template import quat_to_mat, rotate
 
     n_links = len(template.link_names)
     forces = contacts.forces
@@ -1014,7 +1013,7 @@ def face_support(template, state, points, contacts, friction: float,
     on_table = torch.cat([below[:, :2], torch.full_like(below[:, 2:], template.table_z)], -1)
     partner_points = torch.cat([contacts.partner_points[:, :n_links],
                                 on_table.unsqueeze(1).expand(-1, pairs, 3)], 1)
-    points = torch.cat([points[:, :n_links], below.unsqueeze(1).expand(-1, pairs, 3)], 1)
+    points = state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), obj_points)
     fn = torch.relu(forces[:, n_links:, 2].sum(-1))
     slide = -(template.mass * state.vel[:, :2] / template.dt + forces[:, :n_links, :2].sum(1))
     length = slide.pow(2).sum(-1).add(1e-30).sqrt()
@@ -1137,9 +1136,8 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
     if passive_table and template.table_z is not None:
         contacts.forces = passive_support(template, state, contacts.forces)
     if getattr(template, "passive_face", False):
-        world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), obj)
         (contacts.obj_points, contacts.partner_points, contacts.forces, contacts.torsion,
-         contacts.support_moment) = face_support(template, state, world, contacts, friction,
+         contacts.support_moment) = face_support(template, state, contacts, friction,
                                                  face_scale)
     return qdot, contacts
 
