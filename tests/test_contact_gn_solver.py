@@ -10,6 +10,7 @@ torch = pytest.importorskip("torch")
 from trainers.contact_gn.solver import (  # noqa: E402
     GaussNewtonProduct,
     LevenbergMarquardt,
+    block_krylov_solve,
     conjugate_gradient,
 )
 
@@ -141,3 +142,68 @@ def test_preconditioned_levenberg_marquardt_lowers_the_loss():
         last = info.new_loss
         assert info.new_loss <= info.loss
     assert last < 0.5 * first
+
+
+def _model(J, r, damping, x):
+    """The damped Gauss-Newton model ``g^T x + 0.5 x^T (J^T J + lambda I) x``."""
+    g = J.T @ r
+    return float(g @ x + 0.5 * (x @ (J.T @ (J @ x)) + damping * x @ x))
+
+
+def test_batched_products_equal_the_explicit_jacobian():
+    net, x, y = _tiny(3)
+    params = list(net.parameters())
+    op = GaussNewtonProduct(lambda: (net(x) - y).reshape(-1), params)
+    J, _ = _explicit_jacobian(net, x, y)
+    torch.manual_seed(7)
+    v = [torch.randn((5,) + p.shape, dtype=p.dtype) for p in params]
+    flat = torch.cat([t.reshape(5, -1) for t in v], dim=1)
+    assert torch.allclose(op.jvp_block(v), flat @ J.T, atol=1e-10, rtol=0)
+    w = torch.randn(5, J.shape[0], dtype=torch.float64)
+    got = torch.cat([t.reshape(5, -1) for t in op.vjp_block(w)], dim=1)
+    assert torch.allclose(got, w @ J, atol=1e-10, rtol=0)
+
+
+def test_block_krylov_step_is_exact_on_the_whole_space_and_beats_cg_on_a_part():
+    """With as many pieces as parameters the subspace is everything, and the step is the
+    damped Gauss-Newton step itself; on a smaller subspace the step's model value is no worse
+    than that of as many CG iterations as there are rounds (the subspace contains theirs)."""
+    net, x, y = _tiny(4)
+    params = list(net.parameters())
+    damping = 0.2
+    op = GaussNewtonProduct(lambda: (net(x) - y).reshape(-1), params, damping=damping)
+    J, r = _explicit_jacobian(net, x, y)
+    n = J.shape[1]
+    neg_grad = [-g for g in op.gradient]
+    want = torch.linalg.solve(J.T @ J + damping * torch.eye(n, dtype=torch.float64), -(J.T @ r))
+    full = block_krylov_solve(op, neg_grad, block=n, rounds=1)
+    got = torch.cat([t.reshape(-1) for t in full.x])
+    assert full.dimension == n
+    assert torch.allclose(got, want, atol=1e-8, rtol=0), (got - want).abs().max()
+    assert full.curvature == pytest.approx(float((J @ got) @ (J @ got)), rel=1e-8)
+    for rounds in (1, 2, 3):
+        part = block_krylov_solve(op, neg_grad, block=4, rounds=rounds)
+        cg = conjugate_gradient(op, neg_grad, max_iter=rounds, tol=0.0)
+        xb = torch.cat([t.reshape(-1) for t in part.x])
+        xc = torch.cat([t.reshape(-1) for t in cg.x])
+        assert part.dimension <= 4 * rounds
+        assert _model(J, r, damping, xb) <= _model(J, r, damping, xc) + 1e-12
+        assert _model(J, r, damping, xb) < 0
+    with pytest.raises(ValueError, match="block and rounds"):
+        block_krylov_solve(op, neg_grad, block=0, rounds=2)
+
+
+def test_block_krylov_levenberg_marquardt_lowers_the_loss():
+    net, x, y = _tiny(2)
+    lm = LevenbergMarquardt(list(net.parameters()), damping=1.0, krylov_block=4,
+                            krylov_rounds=2)
+    first = last = None
+    for _ in range(15):
+        info = lm.step(lambda: (net(x) - y).reshape(-1))
+        first = info.loss if first is None else first
+        last = info.new_loss
+        assert info.new_loss <= info.loss
+        assert 1 <= info.cg_iterations <= 10  # 2 blocks of 4 pieces + the last step
+    assert last < 0.5 * first
+    with pytest.raises(ValueError, match="one or the other"):
+        LevenbergMarquardt(list(net.parameters()), krylov_block=4, precondition=True)

@@ -60,6 +60,28 @@ def test_preconditioned_gauss_newton_trains_and_needs_gn():
         trainers.make("contact_gn", solver="adam", cg_precondition=True)
 
 
+def test_block_krylov_gauss_newton_trains_and_needs_gn():
+    """``krylov_block`` reaches the solver (the logged subspace dimension is the block's, not
+    a CG iteration count) and lowers the loss; with Adam, or with ``cg_precondition``, it is
+    refused."""
+    trainer = trainers.make("contact_gn", solver="gn", pool=8, batch=4, horizon=4,
+                            hidden=(16,), consistency_ramp=0.0, krylov_block=6,
+                            krylov_rounds=2, updates=3)
+    trainer.fit(ENV, trainers.Budget(seconds=60), seed=1, progress=False)
+    assert trainer.opt.krylov_block == 6 and trainer.opt.krylov_rounds == 2
+    curve = trainer._curve
+    assert len(curve) == 3
+    assert all(p["loss"] <= p["loss_before"] for p in curve)
+    assert any(p["loss"] < p["loss_before"] for p in curve)
+    assert all(6 < p["cg_iterations"] <= 14 for p in curve)  # 2 rounds of 6 (+1), not CG's 10
+    with pytest.raises(ValueError, match="krylov_block .* needs solver='gn'"):
+        trainers.make("contact_gn", solver="adam", krylov_block=8)
+    with pytest.raises(ValueError, match="one or the other"):
+        trainers.make("contact_gn", solver="gn", krylov_block=8, cg_precondition=True)
+    with pytest.raises(ValueError, match="krylov_rounds >= 1"):
+        trainers.make("contact_gn", solver="gn", krylov_block=8, krylov_rounds=0)
+
+
 def test_the_saved_policy_loads_and_runs_in_the_env(trained, tmp_path):
     from dexenvs.harness import evaluate
 

@@ -74,6 +74,29 @@ class GaussNewtonProduct:
         return [torch.zeros_like(p) if g is None else g
                 for g, p in zip(out, self.params, strict=True)]
 
+    def jvp_block(self, v: Sequence[torch.Tensor]) -> torch.Tensor:
+        """``J V`` for ``K`` directions at once: ``v`` holds one tensor ``(K, *p.shape)`` per
+        parameter; returns ``(K, len(r))``. One batched double-backward pass (vmap over the
+        graph), which on CPU costs far less than ``K`` single products: the time of a
+        rollout of many small operations is per-operation overhead, paid once here."""
+        k = v[0].shape[0]
+        live = [(g, vi) for g, vi in zip(self._g, v, strict=True) if g.requires_grad]
+        if not live:
+            return self.r.new_zeros((k, self.r.numel()))
+        (jv,) = torch.autograd.grad([g for g, _ in live], [self._u],
+                                    grad_outputs=[vi for _, vi in live], retain_graph=True,
+                                    is_grads_batched=True)
+        return jv
+
+    def vjp_block(self, w: torch.Tensor) -> Tensors:
+        """``J^T W`` for ``K`` residual-space vectors ``w`` (``(K, len(r))``) at once: one
+        tensor ``(K, *p.shape)`` per parameter."""
+        out = torch.autograd.grad(self.r, self.params, grad_outputs=w, retain_graph=True,
+                                  allow_unused=True, is_grads_batched=True)
+        k = w.shape[0]
+        return [p.new_zeros((k,) + p.shape) if g is None else g
+                for g, p in zip(out, self.params, strict=True)]
+
     def __call__(self, v: Sequence[torch.Tensor]) -> Tensors:
         jtjv = self.vjp(self.jvp(v))
         if self.damping:
@@ -136,6 +159,103 @@ def conjugate_gradient(matvec: Callable[[Tensors], Tensors], b: Sequence[torch.T
     return CGResult(x=x, iterations=it, residual_norm=float(torch.sqrt(_dot(r, r))))
 
 
+def _flat(ts: Sequence[torch.Tensor], batched: bool = False) -> torch.Tensor:
+    """Concatenate tensors into one vector (``batched``: keep the leading block dimension)."""
+    if batched:
+        return torch.cat([t.reshape(t.shape[0], -1) for t in ts], dim=1)
+    return torch.cat([t.reshape(-1) for t in ts])
+
+
+def _unflat(flat: torch.Tensor, like: Sequence[torch.Tensor]) -> Tensors:
+    """Split ``flat`` (``(n,)`` or ``(K, n)``) into tensors shaped like ``like``."""
+    out, i = [], 0
+    for p in like:
+        n = p.numel()
+        piece = flat[..., i:i + n]
+        out.append(piece.reshape(flat.shape[:-1] + p.shape))
+        i += n
+    return out
+
+
+@dataclass
+class KrylovResult:
+    x: Tensors
+    dimension: int
+    """The dimension of the subspace the step was taken in."""
+    curvature: float
+    """``x^T J^T J x`` (undamped), from the projected system: no further product needed."""
+
+
+def block_krylov_solve(op: GaussNewtonProduct, b: Sequence[torch.Tensor], block: int,
+                       rounds: int, x0: Sequence[torch.Tensor] | None = None,
+                       rtol: float = 1e-7) -> KrylovResult:
+    """Minimise the damped Gauss-Newton model ``-b^T x + 0.5 x^T (J^T J + lambda I) x`` over an
+    *enlarged* block Krylov subspace, ``K = block`` directions at a time.
+
+    The right-hand side ``b`` is split into ``K`` pieces over contiguous runs of the flattened
+    parameters (as enlarged Krylov methods split it over subdomains; Grigori, Moufawad and
+    Nataf, SIAM J. Matrix Anal. Appl. 2016), plus ``x0`` (the previous step) as one more
+    direction when given. Each round applies ``A = J^T J + lambda I`` to the whole block with
+    one batched double-backward and one batched backward pass (:meth:`GaussNewtonProduct.
+    jvp_block`), orthonormalises the result against the basis so far, and the step is the
+    exact minimiser of the model over the ``rounds`` blocks (a Galerkin projection, solved by
+    an eigendecomposition of the small projected matrix). The subspace contains the ordinary
+    Krylov space of ``b`` of dimension ``rounds`` (the pieces sum to ``b``), so the step is at
+    least as good as that many CG iterations from zero, in exact arithmetic. Directions that
+    are (numerically) in the span already are dropped (``rtol``)."""
+    if block < 1 or rounds < 1:
+        raise ValueError(f"block and rounds must be >= 1, got {block}, {rounds}")
+    params = op.params
+    dtype = torch.float64
+    bf = _flat([bi.detach() for bi in b]).to(dtype)
+    n = bf.numel()
+    k = min(block, n)
+    edges = torch.linspace(0, n, k + 1).round().long().tolist()
+    start = bf.new_zeros((n, k))
+    for j in range(k):
+        start[edges[j]:edges[j + 1], j] = bf[edges[j]:edges[j + 1]]
+    if x0 is not None:
+        start = torch.cat([start, _flat([xi.detach() for xi in x0]).to(dtype)[:, None]], dim=1)
+    basis: list[torch.Tensor] = []   # orthonormal blocks Q_i, (n, k_i)
+    images: list[torch.Tensor] = []  # A Q_i
+    current = start
+    scale = float(torch.linalg.norm(start)) or 1.0
+    for _ in range(rounds):
+        for _ in range(2):  # project out the basis so far (twice: re-orthogonalisation)
+            for q in basis:
+                current = current - q @ (q.T @ current)
+        if current.shape[1] == 0:
+            break
+        u, s, _ = torch.linalg.svd(current, full_matrices=False)
+        keep = s > rtol * max(scale, float(s[0]) if s.numel() else 0.0)
+        if not bool(keep.any()):
+            break
+        q = u[:, keep]
+        scale = float(s[0])
+        v = _unflat(q.T.to(params[0].dtype), params)
+        jq = op.jvp_block(v)
+        aq = _flat(op.vjp_block(jq), batched=True).T.to(dtype)
+        if op.damping:
+            aq = aq + op.damping * q
+        basis.append(q)
+        images.append(aq)
+        current = aq
+    q_all = torch.cat(basis, dim=1)
+    aq_all = torch.cat(images, dim=1)
+    h = q_all.T @ aq_all
+    h = 0.5 * (h + h.T)
+    evals, evecs = torch.linalg.eigh(h)
+    floor = max(op.damping, 1e-12 * float(evals.abs().max()))
+    evals = evals.clamp(min=floor)  # A is at least lambda I; round-off must not flip a sign
+    rhs = q_all.T @ bf
+    a = evecs @ ((evecs.T @ rhs) / evals)
+    x = q_all @ a
+    curvature = float(a @ (h @ a)) - op.damping * float(a @ a)
+    like = [p.detach() for p in params]
+    return KrylovResult(x=[xi.to(p.dtype) for xi, p in zip(_unflat(x, like), like, strict=True)],
+                        dimension=int(q_all.shape[1]), curvature=max(curvature, 0.0))
+
+
 @dataclass
 class StepInfo:
     loss: float
@@ -145,6 +265,7 @@ class StepInfo:
     accepted: bool
     damping: float
     cg_iterations: int
+    """CG iterations taken, or with ``krylov_block`` the dimension of the step's subspace."""
 
 
 class LevenbergMarquardt:
@@ -162,14 +283,19 @@ class LevenbergMarquardt:
     ``E[(J^T z)^2] = diag(J^T J)`` (Hutchinson's estimator), one backward product per step,
     averaged over the steps with decay ``precondition_decay`` (bias-corrected, as Adam's
     moments are). The signs come from the optimiser's own generator (``seed``), so the global
-    torch random stream is untouched."""
+    torch random stream is untouched.
+
+    ``krylov_block=K`` (> 0): instead of CG, take the step that minimises the damped model
+    over an enlarged block Krylov subspace of ``krylov_rounds`` blocks of ``K`` directions
+    (:func:`block_krylov_solve`), each round one batched product pair; ``cg_iterations`` is
+    then unused. Not combined with ``precondition``."""
 
     def __init__(self, params: Sequence[torch.Tensor], damping: float = 0.1,
                  cg_iterations: int = 10, warm_start: bool = True, step_scale: float = 1.0,
                  min_damping: float = 1e-6, max_damping: float = 1e6, decrease: float = 3.0,
                  increase: float = 2.0, precondition: bool = False,
                  precondition_power: float = 0.75, precondition_decay: float = 0.95,
-                 seed: int = 0) -> None:
+                 seed: int = 0, krylov_block: int = 0, krylov_rounds: int = 2) -> None:
         if not damping > 0 or not 0 < min_damping <= damping <= max_damping:
             raise ValueError(f"need 0 < min_damping <= damping <= max_damping, got "
                              f"{min_damping}, {damping}, {max_damping}")
@@ -185,6 +311,13 @@ class LevenbergMarquardt:
         if not 0 < precondition_power <= 1 or not 0 <= precondition_decay < 1:
             raise ValueError(f"need 0 < precondition_power <= 1 and 0 <= precondition_decay < 1, "
                              f"got {precondition_power}, {precondition_decay}")
+        if krylov_block < 0 or krylov_rounds < 1:
+            raise ValueError(f"need krylov_block >= 0 (0: CG) and krylov_rounds >= 1, got "
+                             f"{krylov_block}, {krylov_rounds}")
+        if krylov_block and precondition:
+            raise ValueError("krylov_block replaces the CG solve that precondition "
+                             "preconditions: use one or the other")
+        self.krylov_block, self.krylov_rounds = int(krylov_block), int(krylov_rounds)
         self.precondition = bool(precondition)
         self.precondition_power = float(precondition_power)
         self.precondition_decay = float(precondition_decay)
@@ -217,12 +350,21 @@ class LevenbergMarquardt:
         if self.precondition:
             inverse = [(d + self.damping) ** -self.precondition_power
                        for d in self.diagonal_estimate(op)]
-        cg = conjugate_gradient(op, neg_grad, x0=x0, max_iter=self.cg_iterations,
-                                inverse_diagonal=inverse)
-        delta = [self.step_scale * d for d in cg.x]
-        # predicted reduction of the quadratic model (undamped J^T J)
-        jd = op.jvp(delta).detach()
-        predicted = -(float(_dot(op.gradient, delta)) + 0.5 * float((jd ** 2).sum()))
+        if self.krylov_block:
+            kr = block_krylov_solve(op, neg_grad, self.krylov_block, self.krylov_rounds, x0=x0)
+            delta = [self.step_scale * d for d in kr.x]
+            iterations = kr.dimension
+            # predicted reduction of the quadratic model (undamped J^T J), from the projection
+            predicted = -(float(_dot(op.gradient, delta))
+                          + 0.5 * self.step_scale ** 2 * kr.curvature)
+        else:
+            cg = conjugate_gradient(op, neg_grad, x0=x0, max_iter=self.cg_iterations,
+                                    inverse_diagonal=inverse)
+            delta = [self.step_scale * d for d in cg.x]
+            iterations = cg.iterations
+            # predicted reduction of the quadratic model (undamped J^T J)
+            jd = op.jvp(delta).detach()
+            predicted = -(float(_dot(op.gradient, delta)) + 0.5 * float((jd ** 2).sum()))
         del op
         with torch.no_grad():
             saved = [p.detach().clone() for p in self.params]
@@ -245,4 +387,4 @@ class LevenbergMarquardt:
         self.damping = min(max(self.damping, self.min_damping), self.max_damping)
         return StepInfo(loss=loss, new_loss=new_loss if accepted else loss,
                         predicted=predicted, ratio=ratio, accepted=accepted,
-                        damping=self.damping, cg_iterations=cg.iterations)
+                        damping=self.damping, cg_iterations=iterations)

@@ -103,6 +103,14 @@ class ContactGNConfig:
     the power 0.75 with the damping added (:class:`~trainers.contact_gn.solver.
     LevenbergMarquardt`); one more backward product per step. Off by default (the committed
     rows were measured without)."""
+    krylov_block: int = 0
+    """gn: with K > 0, replace CG by the exact minimiser of the damped Gauss-Newton model over
+    an enlarged block Krylov subspace, ``K`` directions a round (the gradient split over K
+    contiguous runs of the parameters, plus the previous step), ``krylov_rounds`` rounds of
+    one batched ``J V`` and one batched ``J^T W`` pass each (:func:`~trainers.contact_gn.
+    solver.block_krylov_solve`); ``cg_iterations`` is then unused. 0 (CG) by default."""
+    krylov_rounds: int = 2
+    """gn with ``krylov_block``: rounds of batched products per step."""
     batch: int = 16
     """Randomised rollouts per optimisation step."""
     horizon: int = 20
@@ -393,6 +401,15 @@ class ContactGNConfig:
             raise ValueError("lr_decay lowers the adam / gd step size over a known number of "
                              f"steps: it needs updates=N and solver adam or gd (got updates="
                              f"{self.updates}, solver={self.solver!r})")
+        if self.krylov_block < 0 or self.krylov_rounds < 1:
+            raise ValueError(f"krylov_block must be >= 0 (0: CG) and krylov_rounds >= 1, got "
+                             f"{self.krylov_block!r}, {self.krylov_rounds!r}")
+        if self.krylov_block and self.solver != "gn":
+            raise ValueError(f"krylov_block is a Gauss-Newton step's subspace: it needs "
+                             f"solver='gn', got solver={self.solver!r}")
+        if self.krylov_block and self.cg_precondition:
+            raise ValueError("krylov_block replaces the CG solve that cg_precondition "
+                             "preconditions: use one or the other")
         if self.cg_precondition and self.solver != "gn":
             raise ValueError(f"cg_precondition preconditions Gauss-Newton's CG solve: it needs "
                              f"solver='gn', got solver={self.solver!r}")
@@ -1594,7 +1611,9 @@ class ContactGNTrainer(Trainer):
         if cfg.solver == "gn":
             self.opt = LevenbergMarquardt(self.params, damping=cfg.damping,
                                           cg_iterations=cfg.cg_iterations,
-                                          precondition=cfg.cg_precondition, seed=seed)
+                                          precondition=cfg.cg_precondition, seed=seed,
+                                          krylov_block=cfg.krylov_block,
+                                          krylov_rounds=cfg.krylov_rounds)
         elif cfg.solver == "adam":
             self.opt = torch.optim.Adam(self.params, lr=cfg.learning_rate)
         else:
