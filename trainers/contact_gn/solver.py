@@ -219,19 +219,18 @@ def block_krylov_solve(op: GaussNewtonProduct, b: Sequence[torch.Tensor], block:
     basis: list[torch.Tensor] = []   # orthonormal blocks Q_i, (n, k_i)
     images: list[torch.Tensor] = []  # A Q_i
     current = start
-    scale = float(torch.linalg.norm(start)) or 1.0
     for _ in range(rounds):
+        # a direction counts as new if what is left of it after projecting out the basis so
+        # far is more than rtol of the block's largest column
+        reference = float(torch.linalg.vector_norm(current, dim=0).max())
         for _ in range(2):  # project out the basis so far (twice: re-orthogonalisation)
             for q in basis:
                 current = current - q @ (q.T @ current)
-        if current.shape[1] == 0:
-            break
         u, s, _ = torch.linalg.svd(current, full_matrices=False)
-        keep = s > rtol * max(scale, float(s[0]) if s.numel() else 0.0)
+        keep = s > rtol * reference
         if not bool(keep.any()):
             break
         q = u[:, keep]
-        scale = float(s[0])
         v = _unflat(q.T.to(params[0].dtype), params)
         jq = op.jvp_block(v)
         aq = _flat(op.vjp_block(jq), batched=True).T.to(dtype)
