@@ -189,6 +189,8 @@ def test_block_krylov_step_is_exact_on_the_whole_space_and_beats_cg_on_a_part():
         assert part.dimension <= 4 * rounds
         assert _model(J, r, damping, xb) <= _model(J, r, damping, xc) + 1e-12
         assert _model(J, r, damping, xb) < 0
+    zero = block_krylov_solve(op, [torch.zeros_like(g) for g in neg_grad], block=4, rounds=2)
+    assert zero.dimension == 0 and all(bool((t == 0).all()) for t in zero.x)
     with pytest.raises(ValueError, match="block and rounds"):
         block_krylov_solve(op, neg_grad, block=0, rounds=2)
 

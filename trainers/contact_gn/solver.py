@@ -239,6 +239,9 @@ def block_krylov_solve(op: GaussNewtonProduct, b: Sequence[torch.Tensor], block:
         basis.append(q)
         images.append(aq)
         current = aq
+    like = [p.detach() for p in params]
+    if not basis:  # b = 0 (and no previous step): the model's minimiser is 0
+        return KrylovResult(x=[torch.zeros_like(p) for p in like], dimension=0, curvature=0.0)
     q_all = torch.cat(basis, dim=1)
     aq_all = torch.cat(images, dim=1)
     h = q_all.T @ aq_all
@@ -250,7 +253,6 @@ def block_krylov_solve(op: GaussNewtonProduct, b: Sequence[torch.Tensor], block:
     a = evecs @ ((evecs.T @ rhs) / evals)
     x = q_all @ a
     curvature = float(a @ (h @ a)) - op.damping * float(a @ a)
-    like = [p.detach() for p in params]
     return KrylovResult(x=[xi.to(p.dtype) for xi, p in zip(_unflat(x, like), like, strict=True)],
                         dimension=int(q_all.shape[1]), curvature=max(curvature, 0.0))
 
