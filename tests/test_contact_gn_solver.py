@@ -131,17 +131,19 @@ def test_hutchinson_diagonal_estimates_the_gauss_newton_diagonal():
         LevenbergMarquardt(params, precondition=True, precondition_power=0.0)
 
 
+def _fit(lm, net, x, y, steps=15):
+    """``steps`` Levenberg-Marquardt steps on the tiny problem: each never raises the loss,
+    and together they halve it. Returns the steps' infos."""
+    infos = [lm.step(lambda: (net(x) - y).reshape(-1)) for _ in range(steps)]
+    assert all(info.new_loss <= info.loss for info in infos)
+    assert infos[-1].new_loss < 0.5 * infos[0].loss
+    return infos
+
+
 def test_preconditioned_levenberg_marquardt_lowers_the_loss():
     net, x, y = _tiny(2)
-    lm = LevenbergMarquardt(list(net.parameters()), damping=1.0, cg_iterations=20,
-                            precondition=True)
-    first = last = None
-    for _ in range(15):
-        info = lm.step(lambda: (net(x) - y).reshape(-1))
-        first = info.loss if first is None else first
-        last = info.new_loss
-        assert info.new_loss <= info.loss
-    assert last < 0.5 * first
+    _fit(LevenbergMarquardt(list(net.parameters()), damping=1.0, cg_iterations=20,
+                            precondition=True), net, x, y)
 
 
 def _model(J, r, damping, x):
@@ -197,15 +199,9 @@ def test_block_krylov_step_is_exact_on_the_whole_space_and_beats_cg_on_a_part():
 
 def test_block_krylov_levenberg_marquardt_lowers_the_loss():
     net, x, y = _tiny(2)
-    lm = LevenbergMarquardt(list(net.parameters()), damping=1.0, krylov_block=4,
-                            krylov_rounds=2)
-    first = last = None
-    for _ in range(15):
-        info = lm.step(lambda: (net(x) - y).reshape(-1))
-        first = info.loss if first is None else first
-        last = info.new_loss
-        assert info.new_loss <= info.loss
-        assert 1 <= info.cg_iterations <= 10  # 2 blocks of 4 pieces + the last step
-    assert last < 0.5 * first
+    infos = _fit(LevenbergMarquardt(list(net.parameters()), damping=1.0, krylov_block=4,
+                                    krylov_rounds=2), net, x, y)
+    # the subspace: 2 blocks of 4 pieces, + the last step
+    assert all(1 <= info.cg_iterations <= 10 for info in infos)
     with pytest.raises(ValueError, match="one or the other"):
         LevenbergMarquardt(list(net.parameters()), krylov_block=4, precondition=True)
