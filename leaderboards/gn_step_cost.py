@@ -50,7 +50,7 @@ def measure(env_id: str, settings=DEFAULT_SETTINGS, steps: int = 4, batch: int =
     full = env_id if "/" in env_id else f"dexenvs/{env_id}"
     tr, residual = _trainer(full, batch, "adam", common)
     times, losses = [], []
-    for _ in range(steps + 1):  # the first step warms the caches up and is not timed
+    for _ in range(steps):  # every step timed, as Gauss-Newton's below
         t = time.perf_counter()
         tr.opt.zero_grad()
         r = residual()
@@ -59,9 +59,9 @@ def measure(env_id: str, settings=DEFAULT_SETTINGS, steps: int = 4, batch: int =
         tr.opt.step()
         times.append(time.perf_counter() - t)
         losses.append(float(loss.detach()))
-    out = {"adam": {"seconds_per_step": sum(times[1:]) / steps, "loss_first": losses[0],
+    out = {"adam": {"seconds_per_step": sum(times) / steps, "loss_first": losses[0],
                     "loss_after": float(0.5 * (residual().detach() ** 2).sum()),
-                    "steps": steps + 1}}
+                    "steps": steps}}
     adam_step = out["adam"]["seconds_per_step"]
     for setting in settings:
         tr, residual = _trainer(full, batch, "gn", {**common, **_parse(setting)})
