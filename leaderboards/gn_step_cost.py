@@ -1,7 +1,10 @@
 """What one Gauss-Newton step of ``contact_gn`` costs, and what it buys, against Adam steps.
 
-    python -m leaderboards.gn_step_cost --env CubeTwoFinger-v1 [--steps 4] [--batch 16] \\
-        [--settings "cg_iterations=10" "krylov_block=16 krylov_rounds=3" ...] [--json OUT]
+    python -m leaderboards.gn_step_cost [KEY=VALUE ...] --env CubeTwoFinger-v1 [--steps 4] \\
+        [--batch 16] [--json OUT] [--settings "cg_iterations=10" "krylov_block=16 krylov_rounds=3"]
+
+``KEY=VALUE`` options (before ``--settings``, which takes the rest of the line) apply to every
+run, Adam's too.
 
 For each setting (``key=value`` options of the trainer's config, space-separated in one
 string) the script builds the trainer on the env (seed 0, one thread, the consistency weight
@@ -88,7 +91,10 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="also write the figures to this file")
     ap.add_argument("common", nargs="*", help="key=value config for every run (Adam's too)")
     args = ap.parse_args(argv)
-    res = measure(args.env, args.settings, args.steps, args.batch, _parse(" ".join(args.common)))
+    from dexenvs.cli import parse_kv
+
+    res = measure(args.env, args.settings, args.steps, args.batch,
+                  parse_kv(args.common, "a config option"))
     a = res["adam"]
     print(f"{args.env}, batch {args.batch}, one thread")
     print(f"  adam: {a['seconds_per_step']:.3f} s/step; loss {a['loss_first']:.4g} -> "
