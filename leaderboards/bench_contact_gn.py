@@ -1,14 +1,17 @@
 """Measures the contact-proposal trainer (``contact_gn``) against its targets, per task:
 
 1. trains it with each solver (Gauss-Newton, Adam, gradient descent at several learning rates)
-   for the same wall-clock budget on one CPU thread each (``threads=1``), seed 0, through
-   ``dexenvs train`` (so every run is a normal policy folder with its command recorded);
+   for the same wall-clock budget on one CPU thread each (``threads=1``), seed 0 (or every
+   seed of ``--seeds``), through ``dexenvs train`` (so every run is a normal policy folder
+   with its command recorded);
 2. prints the speed ratio: the time Adam takes to reach its best held-out loss divided by the
    time Gauss-Newton takes to reach that same loss (the target is >= 3; "never" when GN does not
    get there), and the same ratio at the best loss GN reaches (``ratio_at_gn_best``; "never"
    when Adam does not get there). The held-out loss is the same residual at full consistency
    on rollouts from reset states no update saw, logged every ``test_every`` seconds, so it is
-   comparable across solvers and along the continuation schedule;
+   comparable across solvers and along the continuation schedule. With several ``--seeds``
+   it prints the ratio of every seed and the pooled one (:func:`pooled_ratio`: medians over
+   the seeds, so that one lucky or unlucky run does not decide it);
 3. plots held-out loss against wall-clock minutes for all solvers, as the paper's Fig. 5 does
    (``leaderboards/plots/contact_gn_<env>.png``);
 4. evaluates the GN and Adam policies (and the ``penalty`` soft-contact baseline when listed)
@@ -23,6 +26,8 @@
     python -m leaderboards.bench_contact_gn --seconds 20 --solvers gn adam --eval 5  # quick look
     python -m leaderboards.bench_contact_gn --solvers gn adam --gn-overrides batch=256 \
         cg_iterations=30 --tag gn_b256_cg30  # GN with 256 rollouts and 30 CG iterations a step
+    python -m leaderboards.bench_contact_gn --envs CubeTwoFinger-v1 --solvers gn adam \
+        --seeds 0 1 2 --eval 0 --tag seeds3  # the ratio over three seeds, no harness scoring
 
 Runs go two at a time by default (``--parallel``), one per core, each on one thread.
 """
@@ -31,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import subprocess
 import sys
@@ -85,6 +91,85 @@ def speed_ratio(gn: list[dict], adam: list[dict]) -> dict:
                     "ratio_at_gn_best": (t_adam_gn / t_gn_own) if t_adam_gn and t_gn_own
                     else None})
     return out
+
+
+
+def best_loss(curve: list[dict]) -> float | None:
+    """The lowest held-out loss of a run (None: it logged none)."""
+    return min((p["test_loss"] for p in curve if p.get("test_loss") is not None), default=None)
+
+
+def median_time(times: list[float | None]) -> float | None:
+    """The median of times to reach a level, a run that never reaches it counting as
+    infinitely late (None: the median itself is never)."""
+    if not times:
+        raise ValueError("no runs")
+    xs = sorted(math.inf if t is None else float(t) for t in times)
+    n = len(xs)
+    m = xs[n // 2] if n % 2 else 0.5 * (xs[n // 2 - 1] + xs[n // 2])
+    return None if math.isinf(m) else m
+
+
+def pooled_ratio(gn: list[list[dict]], adam: list[list[dict]]) -> dict:
+    """The target's ratio over several seeds. The level is the median of Adam's per-seed best
+    held-out losses (the best loss a typical Adam run reaches); each solver's time is the
+    median over its runs of the time to reach that level, a run that never does counting as
+    infinitely late; the ratio is Adam's median time over GN's (None: GN's median run never
+    gets there). The same at the median of GN's per-seed bests (``ratio_at_gn_best``). Use an
+    odd number of seeds: with an even one the median of the times averages the two middle
+    runs, and one of them may never get there."""
+    if not gn or not adam:
+        raise ValueError("need at least one run of each solver")
+    adam_bests = [best_loss(c) for c in adam]
+    gn_bests = [best_loss(c) for c in gn]
+    if None in adam_bests or None in gn_bests:
+        raise ValueError("every run needs a held-out loss")
+    out: dict = {"runs": {"gn": len(gn), "adam": len(adam)},
+                 "adam_bests": adam_bests, "gn_bests": gn_bests}
+    for name, bests in (("", adam_bests), ("_at_gn_best", gn_bests)):
+        level = float(sorted(bests)[len(bests) // 2] if len(bests) % 2
+                      else 0.5 * sum(sorted(bests)[len(bests) // 2 - 1:len(bests) // 2 + 1]))
+        t_adam = median_time([time_to_reach(c, level) for c in adam])
+        t_gn = median_time([time_to_reach(c, level) for c in gn])
+        out.update({f"level{name}": level, f"adam_seconds{name}": t_adam,
+                    f"gn_seconds{name}": t_gn,
+                    f"ratio{name}": (t_adam / t_gn) if t_adam and t_gn else None})
+    return out
+
+
+
+def pool_summaries(summaries: list[dict]) -> dict:
+    """Pools summaries this script wrote (one seed or several each) of one task and one
+    configuration into a several-seed summary: the runs of every seed, their per-seed ratios
+    and :func:`pooled_ratio`. Refuses summaries of different tasks, budgets, overrides or env
+    kwargs, and a seed given twice."""
+    if not summaries:
+        raise ValueError("no summaries to pool")
+    keys = ("env_id", "seconds", "overrides", "gn_overrides", "env_kwargs")
+    first = summaries[0]
+    for d in summaries[1:]:
+        differ = [k for k in keys if d.get(k) != first.get(k)]
+        if differ:
+            raise ValueError(f"cannot pool runs that differ in {', '.join(differ)}: "
+                             + "; ".join(f"{k}={first.get(k)!r} vs {d.get(k)!r}"
+                                         for k in differ))
+    seeds, gn, adam = [], [], []
+    for d in summaries:
+        if "seeds" in d:
+            seeds += d["seeds"]
+            gn += d["curves"]["gn"]
+            adam += d["curves"]["adam"]
+        else:
+            seeds.append(d["seed"])
+            gn.append(d["curves"]["gn"])
+            adam.append(d["curves"]["adam"])
+    if len(set(seeds)) != len(seeds):
+        raise ValueError(f"a seed is pooled twice: {seeds}")
+    return {**{k: first.get(k) for k in keys}, "seeds": seeds,
+            "ratio": pooled_ratio(gn, adam),
+            "per_seed": [{"seed": s, "ratio": speed_ratio(g, a)}
+                         for s, g, a in zip(seeds, gn, adam, strict=True)],
+            "curves": {"gn": gn, "adam": adam}}
 
 
 def _train(env_id: str, label: str, overrides: dict, seconds: float, out: Path,
@@ -144,32 +229,42 @@ def _newest_result(results: Path, env_id: str, since: float, label: str,
             "safe_deploy_rate": d["safe_deploy_rate"], "episodes": len(d["episodes"])}
 
 
-def plot(env_id: str, curves: dict[str, list[dict]], path: Path, note: str = "",
-         gn_overrides: list[str] = ()) -> None:
+def plot(env_id: str, curves: dict[str, list[dict] | list[list[dict]]], path: Path,
+         note: str = "", gn_overrides: list[str] = (), level: float | None = None) -> None:
     """Held-out loss against wall-clock minutes per run; ``note`` (e.g. the env kwargs) goes
-    into the title, ``gn_overrides`` into the Gauss-Newton run's legend entry."""
+    into the title, ``gn_overrides`` into the Gauss-Newton run's legend entry. A label may map
+    to one curve or to a list of curves (one per seed, drawn thin in one colour); ``level``
+    (the pooled ratio's level) is drawn as a dashed line."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    runs = {label: (c if c and isinstance(c[0], list) else [c]) for label, c in curves.items()}
+    several = any(len(r) > 1 for r in runs.values())
     fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
-    for label, curve in curves.items():
-        pts = [(p["wall_seconds"] / 60, p["test_loss"]) for p in curve
-               if p.get("test_loss") is not None]
+    for i, (label, seeded) in enumerate(runs.items()):
         text = (f"{label} baseline (its task terms only)" if label.startswith("penalty")
                 else label)
         if label == "gn" and gn_overrides:
             text += f" ({', '.join(gn_overrides)})"
-        if any(p.get("diverged") for p in curve):
+        if several:
+            text += f" ({len(seeded)} seeds)"
+        if any(p.get("diverged") for curve in seeded for p in curve):
             text += " (diverged)"
-        if pts:
-            ax.plot(*zip(*pts, strict=True), marker=".", label=text)
+        for j, curve in enumerate(seeded):
+            pts = [(p["wall_seconds"] / 60, p["test_loss"]) for p in curve
+                   if p.get("test_loss") is not None]
+            if pts:
+                ax.plot(*zip(*pts, strict=True), color=f"C{i}", marker="" if several else ".",
+                        lw=1.0 if several else 1.5, label=None if j else text)
+    if level is not None:
+        ax.axhline(level, color="0.4", ls="--", lw=0.8, label=f"Adam's median best ({level:.3g})")
     ax.set_yscale("log")
     # a diverged run would stretch the axis over orders of magnitude: cut at 10x the largest
     # first held-out loss of the method's solvers
-    firsts = [p["test_loss"] for name in ("gn", "adam") for p in curves.get(name, [])[:1]
-              if p.get("test_loss") is not None]
+    firsts = [p["test_loss"] for name in ("gn", "adam") for curve in runs.get(name, [])
+              for p in curve[:1] if p.get("test_loss") is not None]
     if firsts:
         ax.set_ylim(top=10 * max(firsts))
     ax.set_xlabel("wall-clock minutes (one CPU thread)")
@@ -182,6 +277,25 @@ def plot(env_id: str, curves: dict[str, list[dict]], path: Path, note: str = "",
     fig.savefig(tmp)
     plt.close(fig)
     os.replace(tmp, path)
+
+
+def _fmt(x: float | None) -> str:
+    return "never" if x is None else f"{x:.2f}"
+
+
+def _pooled_line(env_id: str, seeds: list[int], r: dict) -> str:
+    """One line for :func:`pooled_ratio`'s result, with the median times behind each ratio
+    (a time of "never": the median run of that solver does not reach the level)."""
+    def seconds(t):
+        return "never" if t is None else f"{t:.0f} s"
+
+    def times(k):
+        return f"Adam {seconds(r['adam_seconds' + k])}, GN {seconds(r['gn_seconds' + k])}"
+
+    return (f"{env_id} pooled over seeds {seeds}: ratio={_fmt(r['ratio'])} (to Adam's median "
+            f"best {r['level']:.4g}: {times('')}) ratio_at_gn_best="
+            f"{_fmt(r['ratio_at_gn_best'])} (to GN's median best {r['level_at_gn_best']:.4g}: "
+            f"{times('_at_gn_best')})")
 
 
 def _write_json(path: Path, data: dict) -> None:
@@ -208,69 +322,131 @@ def main(argv: list[str] | None = None) -> int:
                     help="env keyword argument for training and evaluation (the policy records "
                          "it, so the agreement rollouts use it too), e.g. "
                          "'task_kwargs={\"pinch_gap\": 0.001}' (CubeTwoFinger's close start)")
-    ap.add_argument("--seed", type=int, default=0, help="training seed of every run")
+    seeds = ap.add_mutually_exclusive_group()
+    seeds.add_argument("--seed", type=int, default=None, help="training seed of every run (0)")
+    seeds.add_argument("--seeds", type=int, nargs="+", default=None,
+                       help="train every solver once per seed and print the ratio of each "
+                            "seed and the pooled one (medians over the seeds; use an odd "
+                            "number)")
     ap.add_argument("--gn-overrides", nargs="*", default=[], metavar="KEY=VALUE",
                     help="extra config for the Gauss-Newton run only, e.g. batch=256 "
                          "cg_iterations=30 (each solver at its own best setting)")
+    ap.add_argument("--pool", type=Path, nargs="+", default=None, metavar="SUMMARY",
+                    help="train nothing: pool the summary JSONs of earlier calls (one task "
+                         "and configuration, different seeds) and print the per-seed and "
+                         "pooled ratios; with --tag also write their plot and summary")
     ap.add_argument("--tag", default="", help="suffix of the plot and summary file names")
     ap.add_argument("overrides", nargs="*", help="extra key=value config for every run")
     args = ap.parse_args(argv)
+    if args.pool:
+        return _pool_main(args)
     from dexenvs.cli import parse_kv
 
     env_kwargs = parse_kv(args.env_kwarg, "--env-kwarg")
     suffix = f"_{args.tag}" if args.tag else ""
-    if "adam" not in [s.partition(":")[0] for s in args.solvers] or "gn" not in args.solvers:
+    if "adam" not in args.solvers or "gn" not in args.solvers:
         raise SystemExit("--solvers must include gn and adam (the ratio compares them)")
+    seed_list = args.seeds or [0 if args.seed is None else args.seed]
+    if len(set(seed_list)) != len(seed_list):
+        raise SystemExit(f"--seeds must differ, got {seed_list}")
+    several = len(seed_list) > 1
     args.plots.mkdir(parents=True, exist_ok=True)
     lines = []
     for env_id in args.envs:
-        out = args.reuse or args.out / env_id / time.strftime("%Y%m%dT%H%M%S")
-        out.mkdir(parents=True, exist_ok=True)
-        started = 0.0 if args.reuse else time.time()
+        base = args.reuse or args.out / env_id / time.strftime("%Y%m%dT%H%M%S")
         specs = [(s, *_spec(s)) for s in args.solvers]
-        pending = [sp for sp in specs if not (out / sp[1] / "policy").is_dir()]
-        while pending:
-            batch, pending = pending[:args.parallel], pending[args.parallel:]
-            _wait_all([_train(env_id, label, ov, args.seconds, out,
-                              args.eval if s in SCORED else 0, args.results,
-                              args.overrides + (args.gn_overrides if s == "gn" else []),
-                              args.env_kwarg, args.seed)
-                       for s, label, ov in batch])
         from trainers.api import load_policy
 
-        curves = {label: load_policy(out / label / "policy").loss_curve
-                  for _, label, _ in specs}
-        ratio = speed_ratio(curves["gn"], curves["adam"])
-        plot(env_id, curves, args.plots / f"contact_gn_{env_id}{suffix}.png",
-             ", ".join(f"{k}={v}" for k, v in env_kwargs.items()), args.gn_overrides)
-        rows = {s: _newest_result(args.results, env_id, started, s, env_kwargs) for s in SCORED
-                if s in args.solvers}
-        summary = {"env_id": env_id, "seconds": args.seconds, "threads": 1, "seed": args.seed,
+        curves: dict[str, list[list[dict]]] = {label: [] for _, label, _ in specs}
+        rows: dict[str, list[dict | None]] = {s: [] for s in SCORED if s in args.solvers}
+        folders = []
+        for seed in seed_list:
+            # one seed: the runs sit in the run folder itself (as before --seeds existed)
+            out = base / f"seed{seed}" if several else base
+            out.mkdir(parents=True, exist_ok=True)
+            folders.append(out)
+            started = 0.0 if args.reuse else time.time()
+            pending = [sp for sp in specs if not (out / sp[1] / "policy").is_dir()]
+            while pending:
+                batch, pending = pending[:args.parallel], pending[args.parallel:]
+                _wait_all([_train(env_id, label, ov, args.seconds, out,
+                                  args.eval if s in SCORED else 0, args.results,
+                                  args.overrides + (args.gn_overrides if s == "gn" else []),
+                                  args.env_kwarg, seed)
+                           for s, label, ov in batch])
+            for _, label, _ in specs:
+                curves[label].append(load_policy(out / label / "policy").loss_curve)
+            for s, found in rows.items():
+                found.append(_newest_result(args.results, env_id, started, s, env_kwargs))
+        per_seed = [{"seed": seed, "ratio": speed_ratio(curves["gn"][k], curves["adam"][k]),
+                     "updates": {label: (c[k][-1]["updates"] if c[k] else 0)
+                                 for label, c in curves.items()}}
+                    for k, seed in enumerate(seed_list)]
+        pooled = pooled_ratio(curves["gn"], curves["adam"]) if several else None
+        plot(env_id, curves if several else {k: v[0] for k, v in curves.items()},
+             args.plots / f"contact_gn_{env_id}{suffix}.png",
+             ", ".join(f"{k}={v}" for k, v in env_kwargs.items()), args.gn_overrides,
+             level=pooled["level"] if pooled else None)
+        summary = {"env_id": env_id, "seconds": args.seconds, "threads": 1,
                    "env_kwargs": env_kwargs,
                    "solvers": args.solvers, "overrides": args.overrides,
-                   "gn_overrides": args.gn_overrides, "ratio": ratio,
-                   "rows": rows, "curves": curves,
-                   "updates": {label: (c[-1]["updates"] if c else 0)
-                               for label, c in curves.items()}}
-        scored = {s: r for s, r in rows.items() if r and not s.startswith("penalty")}
+                   "gn_overrides": args.gn_overrides}
+        if several:
+            summary.update({"seeds": seed_list, "ratio": pooled, "per_seed": per_seed,
+                            "rows": rows, "curves": curves})
+        else:
+            summary.update({"seed": seed_list[0], "ratio": per_seed[0]["ratio"],
+                            "rows": {s: r[0] for s, r in rows.items()},
+                            "curves": {k: v[0] for k, v in curves.items()},
+                            "updates": per_seed[0]["updates"]})
+        scored = [(k, s, r) for s, rs in rows.items() if not s.startswith("penalty")
+                  for k, r in enumerate(rs) if r]
         if scored and args.agreement_seeds:
             from dexenvs.harness import EVAL_SEEDS
             from trainers.contact_gn.agreement import force_agreement
 
-            best = max(scored, key=lambda s: scored[s]["success_at_end"])
+            k, best, _ = max(scored, key=lambda t: t[2]["success_at_end"])
             seeds = [EVAL_SEEDS[0] + i for i in range(args.agreement_seeds)]
-            summary["agreement"] = {"solver": best, **force_agreement(
-                str(out / best / "policy"), f"dexenvs/{env_id}", seeds)}
+            summary["agreement"] = {"solver": best, "seed": seed_list[k], **force_agreement(
+                str(folders[k] / best / "policy"), f"dexenvs/{env_id}", seeds)}
         _write_json(args.plots / f"contact_gn_{env_id}{suffix}.json", summary)
-        r = ratio["ratio"]
-        r2 = ratio.get("ratio_at_gn_best")
-        line = (f"{env_id} ratio={'never' if r is None else f'{r:.2f}'} "
-                f"ratio_at_gn_best={'never' if r2 is None else f'{r2:.2f}'} "
-                f"adam_best={ratio['adam_best']:.4g} gn_best={ratio['gn_best']:.4g} "
-                + " ".join(f"{s}={rows[s]['success_at_end']:.2f}" for s in rows if rows[s]))
-        print(line, flush=True)
-        lines.append(line)
+        for k, entry in enumerate(per_seed):
+            r = entry["ratio"]
+            row_text = " ".join(f"{s}={rows[s][k]['success_at_end']:.2f}" for s in rows
+                                if rows[s][k])
+            which = f" seed={entry['seed']}" if several else ""
+            line = (f"{env_id}{which} ratio={_fmt(r['ratio'])} "
+                    f"ratio_at_gn_best={_fmt(r.get('ratio_at_gn_best'))} "
+                    f"adam_best={r['adam_best']:.4g} gn_best={r['gn_best']:.4g} " + row_text)
+            print(line.rstrip(), flush=True)
+            lines.append(line.rstrip())
+        if pooled:
+            line = _pooled_line(env_id, seed_list, pooled)
+            print(line, flush=True)
+            lines.append(line)
     print("\n".join(lines))
+    return 0
+
+
+def _pool_main(args) -> int:
+    try:
+        pooled = pool_summaries([json.loads(Path(p).read_text()) for p in args.pool])
+    except (OSError, ValueError, KeyError) as e:
+        raise SystemExit(f"--pool: {e}") from e
+    env_id, r = pooled["env_id"], pooled["ratio"]
+    for entry in pooled["per_seed"]:
+        q = entry["ratio"]
+        print(f"{env_id} seed={entry['seed']} ratio={_fmt(q['ratio'])} "
+              f"ratio_at_gn_best={_fmt(q.get('ratio_at_gn_best'))} "
+              f"adam_best={q['adam_best']:.4g} gn_best={q['gn_best']:.4g}")
+    print(_pooled_line(env_id, pooled["seeds"], r))
+    if args.tag:
+        args.plots.mkdir(parents=True, exist_ok=True)
+        plot(env_id, pooled["curves"], args.plots / f"contact_gn_{env_id}_{args.tag}.png",
+             ", ".join(f"{k}={v}" for k, v in (pooled["env_kwargs"] or {}).items()),
+             pooled["gn_overrides"] or [], level=r["level"])
+        _write_json(args.plots / f"contact_gn_{env_id}_{args.tag}.json",
+                    {**pooled, "pooled_from": [str(p) for p in args.pool]})
     return 0
 
 

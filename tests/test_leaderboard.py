@@ -236,6 +236,55 @@ def test_contact_gn_speed_ratio_compares_times_to_the_same_held_out_loss():
     assert r["ratio_at_gn_best"] == 90 / 200  # Adam gets to 0.9 first
 
 
+
+def test_contact_gn_pooled_ratio_takes_medians_over_seeds():
+    import pytest
+
+    from leaderboards.bench_contact_gn import median_time, pool_summaries, pooled_ratio
+
+    def curve(points):
+        return [{"wall_seconds": t, "test_loss": v} for t, v in points]
+
+    assert median_time([3.0, None, 1.0]) == 3.0
+    assert median_time([None, None, 1.0]) is None  # the median run never gets there
+    assert median_time([1.0, 3.0]) == 2.0 and median_time([1.0, None]) is None
+    with pytest.raises(ValueError):
+        median_time([])
+    # Adam's bests 0.5, 0.8 and (a lucky run) 0.1: the level is the median, 0.5
+    adam = [curve([(0, 2.0), (100, 0.5)]), curve([(0, 2.0), (200, 0.8)]),
+            curve([(0, 2.0), (50, 0.9), (290, 0.1)])]
+    gn = [curve([(10, 1.0), (40, 0.45)]), curve([(10, 1.0), (60, 0.4)]),
+          curve([(10, 1.2), (300, 0.95)])]  # the third GN run never gets to 0.5
+    r = pooled_ratio(gn, adam)
+    assert r["level"] == 0.5 and r["adam_bests"] == [0.5, 0.8, 0.1]
+    assert r["adam_seconds"] == 290.0  # times 100, never, 290
+    assert r["gn_seconds"] == 60.0  # times 40, 60, never
+    assert r["ratio"] == pytest.approx(290 / 60)
+    # GN's median best is 0.45: GN's times 40, 60, never; Adam gets there only in its lucky
+    # run, so its median run never does
+    assert r["level_at_gn_best"] == 0.45 and r["gn_seconds_at_gn_best"] == 60.0
+    assert r["adam_seconds_at_gn_best"] is None and r["ratio_at_gn_best"] is None
+    # one unlucky GN run does not decide it; two do
+    assert pooled_ratio([gn[0], gn[2], gn[1]], adam)["ratio"] == r["ratio"]
+    assert pooled_ratio([gn[2], gn[2], gn[1]], adam)["ratio"] is None
+    with pytest.raises(ValueError, match="held-out"):
+        pooled_ratio([curve([])], adam)
+
+    def summary(seed, gn_curve, adam_curve, **kw):
+        return {"env_id": "CubeTwoFinger-v1", "seconds": 300.0, "overrides": [],
+                "gn_overrides": [], "env_kwargs": {}, "seed": seed,
+                "curves": {"gn": gn_curve, "adam": adam_curve}, **kw}
+
+    pooled = pool_summaries([summary(k, *ga) for k, ga in enumerate(zip(gn, adam, strict=True))])
+    assert pooled["seeds"] == [0, 1, 2] and pooled["ratio"] == r
+    assert [e["ratio"]["adam_best"] for e in pooled["per_seed"]] == [0.5, 0.8, 0.1]
+    with pytest.raises(ValueError, match="gn_overrides"):
+        pool_summaries([summary(0, gn[0], adam[0]),
+                        summary(1, gn[1], adam[1], gn_overrides=["krylov_block=16"])])
+    with pytest.raises(ValueError, match="twice"):
+        pool_summaries([summary(0, gn[0], adam[0]), summary(0, gn[1], adam[1])])
+
+
 def test_contact_gn_bench_picks_the_result_of_the_run_and_env_kwargs(tmp_path):
     import json
     import os
