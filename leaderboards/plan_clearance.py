@@ -1,7 +1,7 @@
 """Where a ``contact_gn`` policy's hand meets the object: in its template plan and in MuJoCo.
 
-    python -m leaderboards.plan_clearance --policy DIR [--env CubeGrasp-v2] [--seeds 0 1 2] \\
-        [--steps 12] [--within 0.01] [--json OUT.json]
+    python -m leaderboards.plan_clearance --policy DIR [--env CubeGrasp-v2] \\
+        [--seeds 0 1 2 | --frozen N] [--steps 12] [--within 0.01] [--json OUT.json]
 
 For each seed the script resets the env, binds the policy, and
 
@@ -119,11 +119,26 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--policy", required=True, help="a saved contact_gn policy folder")
     p.add_argument("--env", default="CubeGrasp-v2")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0])
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--seeds", type=int, nargs="+", default=None,
+                       help="env reset seeds (default 0); the harness's frozen evaluation "
+                            "seeds are 1000000 on, see --frozen")
+    which.add_argument("--frozen", type=int, default=None, metavar="N",
+                       help="the first N of the harness's frozen evaluation seeds")
     p.add_argument("--steps", type=int, default=12)
     p.add_argument("--within", type=float, default=0.01, help="m; bodies farther are left out")
     p.add_argument("--json", default=None, help="also write the per-step distances here")
     a = p.parse_args(argv)
+    if a.frozen is not None:
+        from dexenvs.harness import EVAL_SEEDS
+
+        if not 1 <= a.frozen <= len(EVAL_SEEDS):
+            print(f"error: --frozen must be 1..{len(EVAL_SEEDS)}, got {a.frozen}",
+                  file=sys.stderr)
+            return 2
+        a.seeds = [int(s) for s in EVAL_SEEDS[:a.frozen]]
+    elif a.seeds is None:
+        a.seeds = [0]
     try:
         res = measure(a.policy, a.env, a.seeds, a.steps, a.within)
     except (ValueError, FileNotFoundError) as e:

@@ -147,6 +147,7 @@ def test_the_plan_clearance_script_measures_plan_and_mujoco_alike(tmp_path, caps
 
     import mujoco
 
+    from dexenvs.harness import EVAL_SEEDS
     from leaderboards import plan_clearance
 
     policy = _tiny().fit(ENV, trainers.Budget(seconds=2), seed=0, progress=False)
@@ -179,6 +180,11 @@ def test_the_plan_clearance_script_measures_plan_and_mujoco_alike(tmp_path, caps
     assert "plan | MuJoCo" in capsys.readouterr().out
     assert plan_clearance.main(["--policy", str(folder), "--steps", "0"]) == 2
     assert plan_clearance.main(["--policy", str(folder), "--within", "-1"]) == 2
+    # --frozen N: the harness's first N frozen seeds
+    assert plan_clearance.main(["--policy", str(folder), "--env", "CubeGrasp-v2", "--steps",
+                                "1", "--frozen", "1", "--json", str(out)]) == 0
+    assert list(json.loads(out.read_text())) == [str(EVAL_SEEDS[0])]
+    assert plan_clearance.main(["--policy", str(folder), "--frozen", "0"]) == 2
 
 
 def test_chosen_contact_links_train_deploy_and_leave_the_collision_bodies(reloaded):
