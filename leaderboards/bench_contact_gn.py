@@ -202,9 +202,10 @@ def _wait_all(procs: list[subprocess.Popen]) -> None:
 
 
 def _newest_result(results: Path, env_id: str, since: float, label: str,
-                   env_kwargs: dict | None = None) -> dict | None:
+                   env_kwargs: dict | None = None, policy: Path | None = None) -> dict | None:
     """The newest harness result of run ``label`` written since ``since`` whose env kwargs
-    (besides the action mode) are ``env_kwargs``."""
+    (besides the action mode) are ``env_kwargs`` and, when ``policy`` is given, that scored
+    that policy folder (so a reused run folder, or two runs of one solver, get their own)."""
     folder = results / env_id / "contact_gn"
     config_of_run = _spec(label)[1]
     solver, model = config_of_run["solver"], config_of_run.get("contact_model", "proposed")
@@ -216,6 +217,9 @@ def _newest_result(results: Path, env_id: str, since: float, label: str,
         config = d.get("trainer_config") or {}
         kwargs = {k: v for k, v in (d.get("env_kwargs") or {}).items() if k != "action_mode"}
         if kwargs != (env_kwargs or {}):
+            continue
+        if policy is not None and (not d.get("policy_path") or Path(d["policy_path"]).resolve()
+                                   != Path(policy).resolve()):
             continue
         if config.get("solver") == solver and config.get("contact_model",
                                                           "proposed") == model:
@@ -377,12 +381,19 @@ def main(argv: list[str] | None = None) -> int:
             for _, label, _ in specs:
                 curves[label].append(load_policy(out / label / "policy").loss_curve)
             for s, found in rows.items():
-                found.append(_newest_result(args.results, env_id, started, s, env_kwargs))
+                found.append(_newest_result(args.results, env_id, started, s, env_kwargs,
+                                            policy=out / _spec(s)[0] / "policy"))
         per_seed = [{"seed": seed, "ratio": speed_ratio(curves["gn"][k], curves["adam"][k]),
                      "updates": {label: (c[k][-1]["updates"] if c[k] else 0)
                                  for label, c in curves.items()}}
                     for k, seed in enumerate(seed_list)]
         pooled = pooled_ratio(curves["gn"], curves["adam"]) if several else None
+        # the same comparison against Adam at each other learning rate listed (adam:LR)
+        others = {label: {"per_seed": [speed_ratio(g, a) for g, a in
+                                       zip(curves["gn"], curves[label], strict=True)],
+                          "pooled": (pooled_ratio(curves["gn"], curves[label]) if several
+                                     else None)}
+                  for _, label, _ in specs if label.startswith("adam-lr")}
         plot(env_id, curves if several else {k: v[0] for k, v in curves.items()},
              args.plots / f"contact_gn_{env_id}{suffix}.png",
              ", ".join(f"{k}={v}" for k, v in env_kwargs.items()), args.gn_overrides,
@@ -399,6 +410,8 @@ def main(argv: list[str] | None = None) -> int:
                             "rows": {s: r[0] for s, r in rows.items()},
                             "curves": {k: v[0] for k, v in curves.items()},
                             "updates": per_seed[0]["updates"]})
+        if others:
+            summary["ratio_vs"] = others
         scored = [(k, s, r) for s, rs in rows.items() if not s.startswith("penalty")
                   for k, r in enumerate(rs) if r]
         if scored and args.agreement_seeds:
@@ -422,6 +435,13 @@ def main(argv: list[str] | None = None) -> int:
             lines.append(line.rstrip())
         if pooled:
             line = _pooled_line(env_id, seed_list, pooled)
+            print(line, flush=True)
+            lines.append(line)
+        for label, vs in others.items():
+            line = (f"{env_id} against {label}: per-seed ratios "
+                    + ", ".join(_fmt(r["ratio"]) for r in vs["per_seed"])
+                    + ("; pooled: " + _pooled_line(env_id, seed_list, vs["pooled"])
+                       .split(": ", 1)[1] if vs["pooled"] else ""))
             print(line, flush=True)
             lines.append(line)
     print("\n".join(lines))

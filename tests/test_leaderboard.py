@@ -299,9 +299,10 @@ def test_contact_gn_bench_picks_the_result_of_the_run_and_env_kwargs(tmp_path):
     folder.mkdir(parents=True)
     close = {"task_kwargs": {"pinch_gap": 0.001}}
 
-    def row(name, solver, model, kwargs, success, age):
+    def row(name, solver, model, kwargs, success, age, policy=None):
         path = folder / f"{name}.json"
         path.write_text(json.dumps({
+            "policy_path": str(policy or tmp_path / "runs" / name / "policy"),
             "trainer_config": {"solver": solver, "contact_model": model},
             "env_kwargs": {"action_mode": "joint_pos", **kwargs}, "success_at_end": success,
             "success_once": success, "safe_deploy_rate": 1.0, "episodes": [{}] * 4}))
@@ -318,6 +319,16 @@ def test_contact_gn_bench_picks_the_result_of_the_run_and_env_kwargs(tmp_path):
     assert got["penalty"]["success_at_end"] == 0.25
     assert got["penalty:adam"]["success_at_end"] == 0.5
     assert got["gn"]["success_at_end"] == 0.75 and got["adam"] is None
+    # given the run's policy folder, only a result that scored that folder counts, whenever
+    # it was written (a reused run folder); a newer result of another run does not
+    row("mine", "adam", "proposed", {}, 0.125, 600, tmp_path / "bench" / "adam" / "policy")
+    row("theirs", "adam", "proposed", {}, 0.875, 1)
+    assert _newest_result(tmp_path, "CubeTwoFinger-v1", 900.0, "adam")["success_at_end"] == 0.875
+    mine = _newest_result(tmp_path, "CubeTwoFinger-v1", 0.0, "adam",
+                          policy=tmp_path / "bench" / "adam" / "policy")
+    assert mine["success_at_end"] == 0.125
+    assert _newest_result(tmp_path, "CubeTwoFinger-v1", 0.0, "adam",
+                          policy=tmp_path / "elsewhere" / "policy") is None
 
 
 def test_two_finger_reach_study_backs_the_documented_limitation():
