@@ -115,7 +115,9 @@ def pooled_ratio(gn: list[list[dict]], adam: list[list[dict]]) -> dict:
     held-out losses (the best loss a typical Adam run reaches); each solver's time is the
     median over its runs of the time to reach that level, a run that never does counting as
     infinitely late; the ratio is Adam's median time over GN's (None: GN's median run never
-    gets there). The same at the median of GN's per-seed bests (``ratio_at_gn_best``). Use an
+    gets there). The same at the median of GN's per-seed bests (``ratio_at_gn_best``), and at
+    the median of Adam's last held-out losses (``ratio_at_adam_final``: a looser reading of
+    "the final loss Adam reaches", higher than its best where Adam's loss jumps). Use an
     odd number of seeds: with an even one the median of the times averages the two middle
     runs, and one of them may never get there."""
     if not gn or not adam:
@@ -124,9 +126,12 @@ def pooled_ratio(gn: list[list[dict]], adam: list[list[dict]]) -> dict:
     gn_bests = [best_loss(c) for c in gn]
     if None in adam_bests or None in gn_bests:
         raise ValueError("every run needs a held-out loss")
+    adam_finals = [next(p["test_loss"] for p in reversed(c) if p.get("test_loss") is not None)
+                   for c in adam]
     out: dict = {"runs": {"gn": len(gn), "adam": len(adam)},
-                 "adam_bests": adam_bests, "gn_bests": gn_bests}
-    for name, bests in (("", adam_bests), ("_at_gn_best", gn_bests)):
+                 "adam_bests": adam_bests, "gn_bests": gn_bests, "adam_finals": adam_finals}
+    for name, bests in (("", adam_bests), ("_at_gn_best", gn_bests),
+                        ("_at_adam_final", adam_finals)):
         level = float(sorted(bests)[len(bests) // 2] if len(bests) % 2
                       else 0.5 * sum(sorted(bests)[len(bests) // 2 - 1:len(bests) // 2 + 1]))
         t_adam = median_time([time_to_reach(c, level) for c in adam])
@@ -299,7 +304,9 @@ def _pooled_line(env_id: str, seeds: list[int], r: dict) -> str:
     return (f"{env_id} pooled over seeds {seeds}: ratio={_fmt(r['ratio'])} (to Adam's median "
             f"best {r['level']:.4g}: {times('')}) ratio_at_gn_best="
             f"{_fmt(r['ratio_at_gn_best'])} (to GN's median best {r['level_at_gn_best']:.4g}: "
-            f"{times('_at_gn_best')})")
+            f"{times('_at_gn_best')}) ratio_at_adam_final={_fmt(r['ratio_at_adam_final'])} "
+            f"(to Adam's median final {r['level_at_adam_final']:.4g}: "
+            f"{times('_at_adam_final')})")
 
 
 def _write_json(path: Path, data: dict) -> None:

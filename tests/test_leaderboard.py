@@ -264,6 +264,10 @@ def test_contact_gn_pooled_ratio_takes_medians_over_seeds():
     # run, so its median run never does
     assert r["level_at_gn_best"] == 0.45 and r["gn_seconds_at_gn_best"] == 60.0
     assert r["adam_seconds_at_gn_best"] is None and r["ratio_at_gn_best"] is None
+    # Adam's last losses are its bests here but for the lucky run's: median 0.5 again
+    assert r["adam_finals"] == [0.5, 0.8, 0.1] and r["ratio_at_adam_final"] == r["ratio"]
+    jumpy = [curve([(0, 2.0), (100, 0.5), (290, 0.9)])] + adam[1:]  # its last point jumps
+    assert pooled_ratio(gn, jumpy)["level_at_adam_final"] == 0.8
     # one unlucky GN run does not decide it; two do
     assert pooled_ratio([gn[0], gn[2], gn[1]], adam)["ratio"] == r["ratio"]
     assert pooled_ratio([gn[2], gn[2], gn[1]], adam)["ratio"] is None
