@@ -1,9 +1,9 @@
 """Measures the contact-proposal trainer (``contact_gn``) against its targets, per task:
 
-1. trains it with each solver (Gauss-Newton, Adam, gradient descent at several learning rates)
-   for the same wall-clock budget on one CPU thread each (``threads=1``), seed 0 (or every
-   seed of ``--seeds``), through ``dexenvs train`` (so every run is a normal policy folder
-   with its command recorded);
+1. trains it with each solver (Gauss-Newton, Adam and gradient descent at several learning
+   rates) for the same wall-clock budget on one CPU thread each (``threads=1``), seed 0 (or
+   every seed of ``--seeds``), through ``dexenvs train`` (so every run is a normal policy
+   folder with its command recorded);
 2. prints the speed ratio: the time Adam takes to reach its best held-out loss divided by the
    time Gauss-Newton takes to reach that same loss (the target is >= 3; "never" when GN does not
    get there), and the same ratio at the best loss GN reaches (``ratio_at_gn_best``; "never"
@@ -11,7 +11,9 @@
    on rollouts from reset states no update saw, logged every ``test_every`` seconds, so it is
    comparable across solvers and along the continuation schedule. With several ``--seeds``
    it prints the ratio of every seed and the pooled one (:func:`pooled_ratio`: medians over
-   the seeds, so that one lucky or unlucky run does not decide it);
+   the seeds, so that one lucky or unlucky run does not decide it). Each ``adam:LR`` listed
+   is compared with GN the same way, and the Adam setting with the lowest median best is
+   named (the fairest baseline listed);
 3. plots held-out loss against wall-clock minutes for all solvers, as the paper's Fig. 5 does
    (``leaderboards/plots/contact_gn_<env>.png``);
 4. evaluates the GN and Adam policies (and the ``penalty`` soft-contact baseline when listed)
@@ -38,6 +40,7 @@ import argparse
 import json
 import math
 import os
+import statistics
 import subprocess
 import sys
 import time
@@ -45,7 +48,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_ENVS = ("CubeTwoFinger-v1", "CubeGrasp-v2")
-DEFAULT_SOLVERS = ("gn", "adam", "gd:0.001", "penalty", "gd:0.0001")  # the committed runs
+# Adam at 1e-3 is the trainer's default; at 3e-4 and 1e-4 it goes lower on CubeTwoFinger
+# (README), so the default comparison lists them too. The committed untagged runs predate them.
+DEFAULT_SOLVERS = ("gn", "adam", "adam:0.0003", "adam:0.0001", "gd:0.001", "penalty",
+                   "gd:0.0001")
 SCORED = ("gn", "adam", "penalty", "penalty:adam")  # evaluated in MuJoCo with the harness
 
 
@@ -141,6 +147,35 @@ def pooled_ratio(gn: list[list[dict]], adam: list[list[dict]]) -> dict:
                     f"ratio{name}": (t_adam / t_gn) if t_adam and t_gn else None})
     return out
 
+
+
+def compare(curves: dict[str, list[list[dict]]], seeds: list[int]):
+    """The comparisons of one task's runs (``curves[label][k]``: the run of ``seeds[k]``):
+    per seed, GN against Adam (``speed_ratio``, with each run's update count); pooled over
+    the seeds when there are several (``pooled_ratio``); the same against every other Adam
+    learning rate listed (labels ``adam-lr…``); and, when there are such, the Adam setting
+    with the lowest median held-out best (the fairest baseline among those listed)."""
+    for label in ("gn", "adam"):
+        if len(curves.get(label, ())) != len(seeds):
+            raise ValueError(f"need one {label} run per seed ({len(seeds)}), got "
+                             f"{len(curves.get(label, ()))}")
+    several = len(seeds) > 1
+    per_seed = [{"seed": seed, "ratio": speed_ratio(curves["gn"][k], curves["adam"][k]),
+                 "updates": {label: (c[k][-1]["updates"] if c[k] else 0)
+                             for label, c in curves.items()}}
+                for k, seed in enumerate(seeds)]
+    pooled = pooled_ratio(curves["gn"], curves["adam"]) if several else None
+    others = {label: {"per_seed": [speed_ratio(g, a) for g, a in
+                                   zip(curves["gn"], runs, strict=True)],
+                      "pooled": pooled_ratio(curves["gn"], runs) if several else None}
+              for label, runs in curves.items() if label.startswith("adam-lr")}
+    best_adam = None
+    if others:
+        medians = {label: statistics.median(best_loss(c) for c in curves[label])
+                   for label in ("adam", *others)}
+        best = min(medians, key=medians.get)
+        best_adam = {"label": best, "median_best": medians[best], "median_bests": medians}
+    return per_seed, pooled, others, best_adam
 
 
 def pool_summaries(summaries: list[dict]) -> dict:
@@ -390,17 +425,7 @@ def main(argv: list[str] | None = None) -> int:
             for s, found in rows.items():
                 found.append(_newest_result(args.results, env_id, started, s, env_kwargs,
                                             policy=out / _spec(s)[0] / "policy"))
-        per_seed = [{"seed": seed, "ratio": speed_ratio(curves["gn"][k], curves["adam"][k]),
-                     "updates": {label: (c[k][-1]["updates"] if c[k] else 0)
-                                 for label, c in curves.items()}}
-                    for k, seed in enumerate(seed_list)]
-        pooled = pooled_ratio(curves["gn"], curves["adam"]) if several else None
-        # the same comparison against Adam at each other learning rate listed (adam:LR)
-        others = {label: {"per_seed": [speed_ratio(g, a) for g, a in
-                                       zip(curves["gn"], curves[label], strict=True)],
-                          "pooled": (pooled_ratio(curves["gn"], curves[label]) if several
-                                     else None)}
-                  for _, label, _ in specs if label.startswith("adam-lr")}
+        per_seed, pooled, others, best_adam = compare(curves, seed_list)
         plot(env_id, curves if several else {k: v[0] for k, v in curves.items()},
              args.plots / f"contact_gn_{env_id}{suffix}.png",
              ", ".join(f"{k}={v}" for k, v in env_kwargs.items()), args.gn_overrides,
@@ -418,7 +443,7 @@ def main(argv: list[str] | None = None) -> int:
                             "curves": {k: v[0] for k, v in curves.items()},
                             "updates": per_seed[0]["updates"]})
         if others:
-            summary["ratio_vs"] = others
+            summary.update({"ratio_vs": others, "best_adam": best_adam})
         scored = [(k, s, r) for s, rs in rows.items() if not s.startswith("penalty")
                   for k, r in enumerate(rs) if r]
         if scored and args.agreement_seeds:
@@ -442,6 +467,12 @@ def main(argv: list[str] | None = None) -> int:
             lines.append(line.rstrip())
         if pooled:
             line = _pooled_line(env_id, seed_list, pooled)
+            print(line, flush=True)
+            lines.append(line)
+        if others:
+            b = summary["best_adam"]
+            line = (f"{env_id} best Adam setting listed: {b['label']} (median held-out best "
+                    + ", ".join(f"{k} {v:.4g}" for k, v in b["median_bests"].items()) + ")")
             print(line, flush=True)
             lines.append(line)
         for label, vs in others.items():

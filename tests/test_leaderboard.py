@@ -289,6 +289,38 @@ def test_contact_gn_pooled_ratio_takes_medians_over_seeds():
         pool_summaries([summary(0, gn[0], adam[0]), summary(0, gn[1], adam[1])])
 
 
+
+def test_contact_gn_bench_compares_gn_with_every_adam_setting_listed():
+    import pytest
+
+    from leaderboards.bench_contact_gn import compare, pooled_ratio
+
+    def curve(points):
+        return [{"wall_seconds": t, "test_loss": v, "updates": i + 1}
+                for i, (t, v) in enumerate(points)]
+
+    gn = [curve([(10, 1.0), (60, 0.6)]), curve([(10, 1.0), (90, 0.7)]),
+          curve([(10, 1.0), (120, 0.65)])]
+    adam = [curve([(30, 1.0), (200, 0.7)]), curve([(30, 1.0), (250, 0.9)]),
+            curve([(30, 1.0), (280, 0.8)])]
+    slow = [curve([(30, 1.0), (100, 0.5)]), curve([(30, 1.0), (150, 0.55)]),
+            curve([(30, 1.0), (200, 0.45)])]  # a smaller learning rate that goes lower
+    per_seed, pooled, others, best = compare({"gn": gn, "adam": adam, "adam-lr0.0001": slow},
+                                             [0, 1, 2])
+    assert [e["seed"] for e in per_seed] == [0, 1, 2]
+    assert per_seed[0]["ratio"]["ratio"] == 200 / 60  # Adam gets to its 0.7 at 200 s, GN at 60
+    assert per_seed[0]["updates"] == {"gn": 2, "adam": 2, "adam-lr0.0001": 2}
+    assert pooled == pooled_ratio(gn, adam) and pooled["level"] == 0.8
+    assert others["adam-lr0.0001"]["pooled"]["ratio"] is None  # GN never gets to 0.5
+    assert best == {"label": "adam-lr0.0001", "median_best": 0.5,
+                    "median_bests": {"adam": 0.8, "adam-lr0.0001": 0.5}}
+    # one seed: no pooling, and no best setting without other learning rates
+    per_seed, pooled, others, best = compare({"gn": gn[:1], "adam": adam[:1]}, [7])
+    assert pooled is None and others == {} and best is None and per_seed[0]["seed"] == 7
+    with pytest.raises(ValueError, match="one adam run per seed"):
+        compare({"gn": gn, "adam": adam[:2]}, [0, 1, 2])
+
+
 def test_contact_gn_bench_picks_the_result_of_the_run_and_env_kwargs(tmp_path):
     import json
     import os
