@@ -315,7 +315,7 @@ def plot(env_id: str, curves: dict[str, list[dict] | list[list[dict]]], path: Pa
     ax.set_ylabel("held-out loss (full consistency)")
     ax.set_title(f"contact_gn on {env_id}" + (f"\n{note}" if note else ""), fontsize=10)
     ax.grid(alpha=0.3)
-    ax.legend()
+    ax.legend(fontsize=7)
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")
     fig.savefig(tmp)
