@@ -99,7 +99,6 @@ def speed_ratio(gn: list[dict], adam: list[dict]) -> dict:
     return out
 
 
-
 def best_loss(curve: list[dict]) -> float | None:
     """The lowest held-out loss of a run (None: it logged none)."""
     return min((p["test_loss"] for p in curve if p.get("test_loss") is not None), default=None)
@@ -138,15 +137,13 @@ def pooled_ratio(gn: list[list[dict]], adam: list[list[dict]]) -> dict:
                  "adam_bests": adam_bests, "gn_bests": gn_bests, "adam_finals": adam_finals}
     for name, bests in (("", adam_bests), ("_at_gn_best", gn_bests),
                         ("_at_adam_final", adam_finals)):
-        level = float(sorted(bests)[len(bests) // 2] if len(bests) % 2
-                      else 0.5 * sum(sorted(bests)[len(bests) // 2 - 1:len(bests) // 2 + 1]))
+        level = float(statistics.median(bests))
         t_adam = median_time([time_to_reach(c, level) for c in adam])
         t_gn = median_time([time_to_reach(c, level) for c in gn])
         out.update({f"level{name}": level, f"adam_seconds{name}": t_adam,
                     f"gn_seconds{name}": t_gn,
                     f"ratio{name}": (t_adam / t_gn) if t_adam and t_gn else None})
     return out
-
 
 
 def compare(curves: dict[str, list[list[dict]]], seeds: list[int]):
