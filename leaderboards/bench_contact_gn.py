@@ -324,16 +324,24 @@ def _fmt(x: float | None) -> str:
     return "never" if x is None else f"{x:.2f}"
 
 
-def _pooled_line(env_id: str, seeds: list[int], r: dict) -> str:
-    """One line for :func:`pooled_ratio`'s result, with the median times behind each ratio
-    (a time of "never": the median run of that solver does not reach the level)."""
+def _seed_line(env_id: str, r: dict, seed: int | None = None) -> str:
+    """One line for :func:`speed_ratio`'s result (of training seed ``seed`` when given)."""
+    which = "" if seed is None else f" seed={seed}"
+    return (f"{env_id}{which} ratio={_fmt(r['ratio'])} "
+            f"ratio_at_gn_best={_fmt(r.get('ratio_at_gn_best'))} "
+            f"adam_best={r['adam_best']:.4g} gn_best={r['gn_best']:.4g}")
+
+
+def _pooled_text(r: dict) -> str:
+    """:func:`pooled_ratio`'s result in words, with the median times behind each ratio (a
+    time of "never": the median run of that solver does not reach the level)."""
     def seconds(t):
         return "never" if t is None else f"{t:.0f} s"
 
     def times(k):
         return f"Adam {seconds(r['adam_seconds' + k])}, GN {seconds(r['gn_seconds' + k])}"
 
-    return (f"{env_id} pooled over seeds {seeds}: ratio={_fmt(r['ratio'])} (to Adam's median "
+    return (f"ratio={_fmt(r['ratio'])} (to Adam's median "
             f"best {r['level']:.4g}: {times('')}) ratio_at_gn_best="
             f"{_fmt(r['ratio_at_gn_best'])} (to GN's median best {r['level_at_gn_best']:.4g}: "
             f"{times('_at_gn_best')}) ratio_at_adam_final={_fmt(r['ratio_at_adam_final'])} "
@@ -453,17 +461,14 @@ def main(argv: list[str] | None = None) -> int:
                 str(folders[k] / best / "policy"), f"dexenvs/{env_id}", seeds)}
         _write_json(args.plots / f"contact_gn_{env_id}{suffix}.json", summary)
         for k, entry in enumerate(per_seed):
-            r = entry["ratio"]
             row_text = " ".join(f"{s}={rows[s][k]['success_at_end']:.2f}" for s in rows
                                 if rows[s][k])
-            which = f" seed={entry['seed']}" if several else ""
-            line = (f"{env_id}{which} ratio={_fmt(r['ratio'])} "
-                    f"ratio_at_gn_best={_fmt(r.get('ratio_at_gn_best'))} "
-                    f"adam_best={r['adam_best']:.4g} gn_best={r['gn_best']:.4g} " + row_text)
-            print(line.rstrip(), flush=True)
-            lines.append(line.rstrip())
+            line = (_seed_line(env_id, entry["ratio"], entry["seed"] if several else None)
+                    + " " + row_text).rstrip()
+            print(line, flush=True)
+            lines.append(line)
         if pooled:
-            line = _pooled_line(env_id, seed_list, pooled)
+            line = f"{env_id} pooled over seeds {seed_list}: {_pooled_text(pooled)}"
             print(line, flush=True)
             lines.append(line)
         if others:
@@ -475,8 +480,7 @@ def main(argv: list[str] | None = None) -> int:
         for label, vs in others.items():
             line = (f"{env_id} against {label}: per-seed ratios "
                     + ", ".join(_fmt(r["ratio"]) for r in vs["per_seed"])
-                    + ("; pooled: " + _pooled_line(env_id, seed_list, vs["pooled"])
-                       .split(": ", 1)[1] if vs["pooled"] else ""))
+                    + (f"; pooled: {_pooled_text(vs['pooled'])}" if vs["pooled"] else ""))
             print(line, flush=True)
             lines.append(line)
     print("\n".join(lines))
@@ -490,11 +494,8 @@ def _pool_main(args) -> int:
         raise SystemExit(f"--pool: {e}") from e
     env_id, r = pooled["env_id"], pooled["ratio"]
     for entry in pooled["per_seed"]:
-        q = entry["ratio"]
-        print(f"{env_id} seed={entry['seed']} ratio={_fmt(q['ratio'])} "
-              f"ratio_at_gn_best={_fmt(q.get('ratio_at_gn_best'))} "
-              f"adam_best={q['adam_best']:.4g} gn_best={q['gn_best']:.4g}")
-    print(_pooled_line(env_id, pooled["seeds"], r))
+        print(_seed_line(env_id, entry["ratio"], entry["seed"]))
+    print(f"{env_id} pooled over seeds {pooled['seeds']}: {_pooled_text(r)}")
     if args.tag:
         args.plots.mkdir(parents=True, exist_ok=True)
         plot(env_id, pooled["curves"], args.plots / f"contact_gn_{env_id}_{args.tag}.png",
