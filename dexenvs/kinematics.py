@@ -331,9 +331,9 @@ class TorchKinematics:
         self._generic = {
             "n": len(generic), "c": self._tensor(c[..., None]), "k1": self._tensor(k1[..., None]),
             "k2": self._tensor(k2[..., None]), "sl": self._tensor(sl[..., None]),
-            "hinge": (hinge_adr < self.nq).any(), "hinge_adr": self._index(hinge_adr),
+            "hinge": bool((hinge_adr < self.nq).any()), "hinge_adr": self._index(hinge_adr),
             "hinge_q0": self._tensor(q0[hinge_adr][:, None]),
-            "slide": (slide_adr < self.nq).any(), "slide_adr": self._index(slide_adr),
+            "slide": bool((slide_adr < self.nq).any()), "slide_adr": self._index(slide_adr),
             "slide_q0": self._tensor(q0[slide_adr][:, None]),
         }
         balls = [i for i in range(n) if frames[i].jtype == _BALL]

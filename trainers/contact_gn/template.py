@@ -325,6 +325,10 @@ class State:
     lag: torch.Tensor | None = None
 
 
+# a pytree node, so that torch.func (forward-mode products) and torch.compile take and return it
+torch.utils._pytree.register_dataclass(State)
+
+
 class TemplateModel:
     """The template model of one env: robot joints, contact links, the free object, the table.
 
@@ -372,6 +376,15 @@ class TemplateModel:
         self.coupled_driver = torch.as_tensor(
             [list(robot_joints).index(d) for _, d, _ in couplings], dtype=torch.long)
         self.coupled_ratio = self._t([r for _, _, r in couplings])
+        # q -> qpos as one product, q @ map + qpos0 * keep (no index_copy into an expanded
+        # qpos0: under torch.compile its forward-mode product came out wrong)
+        qmap = np.zeros((len(jids), model.nq))
+        qmap[np.arange(len(jids)), self.qpos_index.numpy()] = 1.0
+        for (_, _, ratio), f, d in zip(couplings, self.coupled_index.tolist(),
+                                       self.coupled_driver.tolist(), strict=True):
+            qmap[d, f] = ratio
+        self._qpos_map = self._t(qmap)
+        self._qpos_keep = self._t((qmap == 0).all(0).astype(float))
         # robot bodies that only collide (their shapes must stay out of the object)
         self.collision_names = tuple(b for b in collision_bodies
                                      if b not in links and _shapes(model, model.body(b).id))
@@ -407,7 +420,7 @@ class TemplateModel:
         imat = imat.reshape(3, 3)
         inertia = imat @ np.diag(model.body_inertia[body.id]) @ imat.T
         self.inertia = self._t(inertia)
-        self.hinge = model.jnt_type[jnt[0]] == _HINGE
+        self.hinge = bool(model.jnt_type[jnt[0]] == _HINGE)
         if self.hinge:
             if np.abs(model.jnt_pos[jnt[0]]).max() > 1e-9:
                 raise ValueError(f"object body {object_body!r}: its hinge must pass through the "
@@ -425,16 +438,22 @@ class TemplateModel:
                                  "cylinder collision geom")
             self.object_shape = UnionShape(shapes, dtype)
             self.object_half = None
+            self.object_half_min = self.object_half_max = None
         else:
             shapes = _shapes(model, body.id)
             if len(shapes) != 1 or shapes[0].kind != "box" or np.abs(shapes[0].pos).max() > 1e-9:
                 raise ValueError(f"object body {object_body!r} must have one centred box geom")
             self.object_half = self._t(shapes[0].size)
+            # the box's smallest and largest half size as Python floats (no tensor-to-float
+            # conversion inside a compiled step)
+            self.object_half_min = float(np.min(shapes[0].size))
+            self.object_half_max = float(np.max(shapes[0].size))
             self.object_shape = BoxShape(self.object_half)
         self.object_geoms = tuple(
             g for g in range(model.ngeom) if model.geom_bodyid[g] == body.id
             and (model.geom_contype[g] or model.geom_conaffinity[g]))
         self.gravity = self._t(model.opt.gravity)
+        self.gravity_norm = float(np.linalg.norm(model.opt.gravity))
         self.table_z = None if table_z is None else float(table_z)
         #: contact pairs between the object and the table (when there is a table): one, or
         #: several spread over the face that rests on it, whose friction then also resists
@@ -466,11 +485,7 @@ class TemplateModel:
     def full_qpos(self, q: torch.Tensor) -> torch.Tensor:
         """The model qpos (B, nq) of commanded joints ``q`` (B, n): ``qpos0`` elsewhere, the
         coupled joints following their drivers."""
-        qpos = self.qpos0.expand(q.shape[0], -1).index_copy(1, self.qpos_index, q)
-        if len(self.coupled_index):
-            qpos = qpos.index_copy(1, self.coupled_index,
-                                   q[:, self.coupled_driver] * self.coupled_ratio)
-        return qpos
+        return torch.addmm(self.qpos0 * self._qpos_keep, q, self._qpos_map)
 
     def body_poses(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """World positions (B, L + E + C, 3) and rotations (B, L + E + C, 3, 3): the contact
