@@ -37,7 +37,9 @@ class GaussNewtonProduct:
 
     Built from one evaluation of the residual (``r = residual()``, a 1-D tensor depending on
     ``params``); ``gradient`` is ``J^T r``. Each call of the object costs one double-backward
-    product and one backward product through the residual's graph."""
+    product and one backward product through the residual's graph. A residual closure with a
+    ``jvp`` attribute (``v -> J v`` by forward mode, e.g. through compiled code, which double
+    backward cannot go through) has ``J v`` from it instead."""
 
     def __init__(self, residual: Callable[[], torch.Tensor], params: Sequence[torch.Tensor],
                  damping: float = 0.0) -> None:
@@ -47,6 +49,13 @@ class GaussNewtonProduct:
             raise ValueError(f"the residual must be a 1-D tensor, got shape {tuple(r.shape)}")
         self.r = r
         self.damping = float(damping)
+        self._forward = getattr(residual, "jvp", None)
+        if self._forward is not None:
+            grad = torch.autograd.grad(r, self.params, grad_outputs=r.detach(),
+                                       retain_graph=True, allow_unused=True)
+            self.gradient = [torch.zeros_like(p) if g is None else g
+                             for g, p in zip(grad, self.params, strict=True)]
+            return
         # g(u) = J^T u, differentiable w.r.t. u (it is linear in u)
         self._u = torch.zeros_like(r, requires_grad=True)
         self._g = torch.autograd.grad(r, self.params, grad_outputs=self._u, create_graph=True,
@@ -59,7 +68,9 @@ class GaussNewtonProduct:
                          for g, p in zip(grad, self.params, strict=True)]
 
     def jvp(self, v: Sequence[torch.Tensor]) -> torch.Tensor:
-        """``J v`` (one double-backward product)."""
+        """``J v`` (one double-backward product, or the residual's forward-mode one)."""
+        if self._forward is not None:
+            return self._forward(v)
         live = [(g, vi) for g, vi in zip(self._g, v, strict=True) if g.requires_grad]
         if not live:
             return torch.zeros_like(self.r)
@@ -80,6 +91,8 @@ class GaussNewtonProduct:
         graph), which on CPU costs far less than ``K`` single products: the time of a
         rollout of many small operations is per-operation overhead, paid once here."""
         k = v[0].shape[0]
+        if self._forward is not None:  # one forward-mode product per direction
+            return torch.stack([self._forward([vi[j] for vi in v]) for j in range(k)])
         live = [(g, vi) for g, vi in zip(self._g, v, strict=True) if g.requires_grad]
         if not live:
             return self.r.new_zeros((k, self.r.numel()))
@@ -91,6 +104,9 @@ class GaussNewtonProduct:
     def vjp_block(self, w: torch.Tensor) -> Tensors:
         """``J^T W`` for ``K`` residual-space vectors ``w`` (``(K, len(r))``) at once: one
         tensor ``(K, *p.shape)`` per parameter."""
+        if self._forward is not None:  # compiled backward: one product per vector
+            rows = [self.vjp(wj) for wj in w]
+            return [torch.stack([row[i] for row in rows]) for i in range(len(self.params))]
         out = torch.autograd.grad(self.r, self.params, grad_outputs=w, retain_graph=True,
                                   allow_unused=True, is_grads_batched=True)
         k = w.shape[0]

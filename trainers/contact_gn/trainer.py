@@ -132,6 +132,15 @@ class ContactGNConfig:
     """float64 or float32 for the network and the template model."""
     threads: int = 1
     """torch threads (the method's claim is one CPU core)."""
+    compile: bool = False
+    """Compile one template step (observation, network, contacts, template step and its
+    residual terms) with ``torch.compile`` (inductor, C++ through the system compiler). The
+    rollout is thousands of small tensor operations, so eager torch spends most of its time in
+    per-operation overhead; compiled, a step costs several times less. The first call
+    compiles (minutes on a cold cache, counted in the time budget; inductor caches the code on
+    disk, so later runs compile faster), and each new batch size compiles again. Off by
+    default. gn computes ``J v`` by forward mode through the compiled step
+    (``torch.func.jvp``), since double backward does not go through compiled code."""
     stiffness: float = 100.0
     """Deployment: N/m turning a proposed force into a position offset of the link."""
     command_margin: float = COMMAND_MARGIN
@@ -397,6 +406,9 @@ class ContactGNConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0: follow the clock), got "
                                  f"{getattr(self, name)!r}")
+        if self.compile and self.contact_model != "proposed":
+            raise ValueError("compile compiles the proposed-contact step; contact_model="
+                             f"{self.contact_model!r} runs eager")
         if self.lr_decay and (self.updates == 0 or self.solver == "gn"):
             raise ValueError("lr_decay lowers the adam / gd step size over a known number of "
                              f"steps: it needs updates=N and solver adam or gd (got updates="
@@ -776,7 +788,16 @@ def force_unit(template) -> float:
     if template.hinge:
         resist = template.hinge_friction + template.hinge_damping * 1.0
         return 10.0 * max(resist, 1e-3) / template.object_shape.extent
-    return 10.0 * template.mass * float(template.gravity.norm())
+    return 10.0 * template.mass * template.gravity_norm
+
+
+def _no_donated_buffers():
+    """A context compiling (on a first call) a step whose backward may run several times:
+    Gauss-Newton takes several backward products through one compiled graph (retain_graph),
+    which AOTAutograd's donated buffers forbid. Scoped, so other compiled code keeps them."""
+    import torch._functorch.config
+
+    return torch._functorch.config.patch(donated_buffer=False)
 
 
 FORCE_MODELS = ("free", "cone", "push")
@@ -943,7 +964,7 @@ def balance_forces(template, state, points, forces, wrench, gaps, torque=None, t
     cube slid away within ten steps."""
     import torch
 
-    lever = float(template.object_half.max())
+    lever = template.object_half_max
     r = (points - state.pos.unsqueeze(1)) / lever
     zero = torch.zeros_like(r[..., 0])
     skew = torch.stack([torch.stack([zero, -r[..., 2], r[..., 1]], -1),
@@ -1023,7 +1044,7 @@ def face_support(template, state, contacts, friction: float, torsion_scale: floa
     pairs = forces.shape[1] - n_links
     rot = quat_to_mat(state.quat)
     below = state.pos.clone()
-    below[:, 2] = below[:, 2] - float(template.object_half.min())
+    below[:, 2] = below[:, 2] - template.object_half_min
     obj_table = torch.einsum("bji,bj->bi", rot, below - state.pos)  # object frame
     obj_points = torch.cat([contacts.obj_points[:, :n_links],
                             obj_table.unsqueeze(1).expand(-1, pairs, 3)], 1)
@@ -1048,7 +1069,7 @@ def face_support(template, state, contacts, friction: float, torsion_scale: floa
     spin_bound = (torsion_scale * friction * template.torsion_radius) * fn
     tau = torch.minimum(torch.maximum(need[:, 2], -spin_bound), spin_bound)
     tip = need[:, :2]
-    tip_bound = float(template.object_half.min()) * fn
+    tip_bound = template.object_half_min * fn
     length = tip.pow(2).sum(-1).add(1e-30).sqrt()
     tip = tip * (tip_bound / torch.maximum(length, tip_bound.clamp_min(1e-30))).unsqueeze(-1)
     tipping = torch.cat([tip, torch.zeros_like(tip[:, :1])], -1)
@@ -1125,11 +1146,13 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
         contacts.link_axes = -rotate(quat_to_mat(state.quat).unsqueeze(1),
                                      template.object_shape.normal(obj[:, :n_links]))
     gate = gaps = None
-    if gap_gate > 0 or balance:
+    # a tensor gate (the ramped gate of a compiled step) is on: only a positive gap_gate ramps
+    gated = isinstance(gap_gate, torch.Tensor) or gap_gate > 0
+    if gated or balance:
         if link_poses is None:
             link_poses = template.link_poses(state.q)
         gaps = pair_gaps(template, state, anchors, link_poses)
-    if gap_gate > 0:  # the links' proposals reach the object only near it
+    if gated:  # the links' proposals reach the object only near it
         gate = torch.exp(-(gaps[:, :n_links] / gap_gate).pow(2))
         contacts.forces = torch.cat([contacts.forces[:, :n_links] * gate.unsqueeze(-1),
                                      contacts.forces[:, n_links:]], 1)
@@ -1141,7 +1164,7 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
         w = out[:, wrench_index(template):wrench_index(template) + 6]
         unit = output_scale * force_unit(template)
         wrench = torch.cat([unit * w[:, :3],
-                            (unit * float(template.object_half.max())) * w[:, 3:]], -1)
+                            (unit * template.object_half_max) * w[:, 3:]], -1)
         world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1), obj)
         if contacts.link_torsion is None:
             contacts.forces = balance_forces(template, state, world, contacts.forces, wrench,
@@ -1725,7 +1748,7 @@ class ContactGNTrainer(Trainer):
         steps: list = []
         with torch.no_grad():
             r = self.residual_fn(np.arange(self.config.test_rollouts), 1.0,
-                                 pool=self._test_pool, terms_out=steps)()
+                                 pool=self._test_pool, terms_out=steps, eager=True)()
         loss = 0.5 * float((r * r).sum())
         if terms is not None:
             scale = self.config.test_rollouts * self.config.horizon
@@ -1757,13 +1780,15 @@ class ContactGNTrainer(Trainer):
 
     def residual_fn(self, idx: np.ndarray, consistency: float, pool: dict | None = None,
                     terms_out: list | None = None, start=None, end_out: dict | None = None,
-                    imitate=None):
+                    imitate=None, eager: bool = False):
         """A closure computing the stacked residual of the rollouts starting at ``idx`` of the
         training pool (or of ``pool``), or at ``start`` = ``(State, goal_pos, goal_quat)``;
         ``terms_out`` (a list) receives the per-step term dicts of each call and ``end_out``
         (a dict) the final state under ``"state"``; ``imitate`` = ``(rows, rates, valid)``
         adds the ``imitate`` term to the first step: those rollouts' commands against the
-        expert's (``Weights.imitate``)."""
+        expert's (``Weights.imitate``). ``eager`` runs the rollout uncompiled under
+        ``compile=true`` too (the held-out loss: its batch size would compile the step again,
+        for a no-grad pass that costs well under a second eager)."""
         import torch
 
         from trainers.contact_gn.penalty import PENALTY, penalty_step
@@ -1782,6 +1807,10 @@ class ContactGNTrainer(Trainer):
 
         n_links = len(t.link_names)
         penalty = cfg.contact_model == "penalty"
+
+        if cfg.compile and not eager:
+            return self._compiled_residual(start, gpos, gquat, consistency, terms_out,
+                                           end_out, imitate)
 
         def residual():
             state, terms = start, []
@@ -1818,6 +1847,112 @@ class ContactGNTrainer(Trainer):
                 end_out["state"] = state
             return stack(terms) / math.sqrt(n_rollouts * cfg.horizon)
 
+        return residual
+
+    def _step_constants(self, consistency: float):
+        """The per-update inputs of :meth:`_step` (consistency weight, gap gate, face scale):
+        tensors where they change during training, so a compiled step is not recompiled."""
+        import torch
+
+        cfg, dtype = self.config, self.template.dtype
+        c = torch.tensor(float(consistency), dtype=dtype)
+        gate = (torch.tensor(cfg.gap_gate / max(consistency, 1e-6), dtype=dtype)
+                if cfg.gap_gate_ramp else cfg.gap_gate)
+        return c, gate, (c if cfg.passive_face_ramp else 1.0)
+
+    def _step(self, params, state, poses, gpos, gquat, consistency, gap_gate, face_scale):
+        """One proposed-contact step of a training rollout: observe, run the network (the
+        module's own parameters, or ``params`` by name through ``torch.func.functional_call``),
+        decode, step the template, weigh the terms. Returns ``(next state, its body poses,
+        the step's terms, their stacked vector)``; :meth:`residual_fn` compiles it."""
+        import torch
+
+        from trainers.contact_gn.residuals import stack
+
+        t, cfg = self.template, self.config
+        x, anchors = encode(t, state, gpos, gquat, poses)
+        out = (self.net(x) if params is None
+               else torch.func.functional_call(self.net, params, (x,)))
+        state, poses, terms, _ = proposed_step(
+            t, state, poses, out, anchors, gpos, gquat, self.weights, consistency,
+            output_scale=cfg.output_scale, velocity_scale=cfg.velocity_scale,
+            force_model=cfg.force_model, friction_model=cfg.friction_model,
+            balance=cfg.balance, passive_table=cfg.passive_table, gap_gate=gap_gate,
+            face_scale=face_scale)
+        return state, poses, terms, stack([terms])
+
+    def _compiled(self):
+        """``(step, step_jvp)``: :meth:`_step` compiled, and its forward-mode product (the
+        next state, poses and step residual with their tangents along a parameter direction)
+        compiled with ``torch.func.jvp`` inside, built on first use."""
+        if getattr(self, "_compiled_fns", None) is None:
+            import torch
+
+            step = torch.compile(self._step)
+
+            def step_jvp(params, tangents, state, dstate, poses, dposes, consts):
+                def f(p, s, ps):
+                    nxt, pn, _, r = self._step(p, s, ps, *consts)
+                    return nxt, pn, r
+
+                return torch.func.jvp(f, (params, state, poses), (tangents, dstate, dposes))
+
+            self._compiled_fns = (step, torch.compile(step_jvp))
+        return self._compiled_fns
+
+    def _compiled_residual(self, start, gpos, gquat, consistency, terms_out, end_out, imitate):
+        """:meth:`residual_fn` with every step compiled (``compile=true``); the closure's
+        ``jvp`` attribute gives ``J v`` by forward mode, for Gauss-Newton."""
+        import torch
+
+        t, cfg = self.template, self.config
+        n_rollouts = start.q.shape[0]
+        norm = math.sqrt(n_rollouts * cfg.horizon)
+        consts = (gpos, gquat, *self._step_constants(consistency))
+        step, step_jvp = self._compiled()
+
+        def imitate_term(qdot):
+            rows, rate, valid = imitate
+            return (self.weights.imitate * valid) * (qdot[rows] - rate)
+
+        def residual():
+            state, terms, parts = start, [], []
+            poses = t.body_poses(state.q)
+            for k in range(cfg.horizon):
+                with _no_donated_buffers():
+                    state, poses, step_terms, r = step(None, state, poses, *consts)
+                parts.append(r)
+                if imitate is not None and k == 0:
+                    step_terms = {**step_terms, "imitate": imitate_term(state.qdot)}
+                    parts.append(step_terms["imitate"].reshape(-1))
+                terms.append(step_terms)
+            if terms_out is not None:
+                terms_out[:] = terms
+            if end_out is not None:
+                end_out["state"] = state
+            return torch.cat(parts) / norm
+
+        def jvp(v):
+            named = [(n, p) for n, p in self.net.named_parameters()]
+            params = {n: p.detach() for n, p in named}
+            tangents = {n: vi.detach() for (n, _), vi in zip(named, v, strict=True)}
+            # primals and tangents of one layout (forward-mode views need it)
+            state = torch.utils._pytree.tree_map(torch.Tensor.contiguous, start)
+            poses = tuple(x.contiguous() for x in t.body_poses(state.q))
+            dstate = torch.utils._pytree.tree_map(torch.zeros_like, state)
+            dposes = tuple(torch.zeros_like(x) for x in poses)
+            parts = []
+            for k in range(cfg.horizon):
+                with _no_donated_buffers():
+                    (state, poses, _), (dstate, dposes, dr) = step_jvp(
+                        params, tangents, state, dstate, poses, dposes, consts)
+                parts.append(dr)
+                if imitate is not None and k == 0:
+                    rows, _, valid = imitate
+                    parts.append(((self.weights.imitate * valid) * dstate.qdot[rows]).reshape(-1))
+            return torch.cat(parts) / norm
+
+        residual.jvp = jvp
         return residual
 
     def _done(self) -> bool:
