@@ -54,6 +54,11 @@ def test_compiled_rollout_matches_the_eager_one():
     eager = _products(trainer, start, compiled=False)
     assert compiled.r.shape == eager.r.shape and float(eager.r.abs().max()) > 1e-3
     assert torch.allclose(compiled.r, eager.r, atol=1e-12, rtol=0)
+    # a no-grad call (the solver's trial step) runs the same graph and hands back no graph
+    object.__setattr__(trainer.config, "compile", True)
+    with torch.no_grad():
+        again = trainer.residual_fn(None, 0.5, start=start, imitate=trainer._imitate)()
+    assert not again.requires_grad and torch.equal(again, compiled.r.detach())
     scale = max(float(g.abs().max()) for g in eager.gradient)
     assert _gap(compiled.gradient, eager.gradient) < 1e-9 * scale
     gen = torch.Generator().manual_seed(0)

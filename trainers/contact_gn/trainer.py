@@ -791,15 +791,6 @@ def force_unit(template) -> float:
     return 10.0 * template.mass * template.gravity_norm
 
 
-def _no_donated_buffers():
-    """A context compiling (on a first call) a step whose backward may run several times:
-    Gauss-Newton takes several backward products through one compiled graph (retain_graph),
-    which AOTAutograd's donated buffers forbid. Scoped, so other compiled code keeps them."""
-    import torch._functorch.config
-
-    return torch._functorch.config.patch(donated_buffer=False)
-
-
 FORCE_MODELS = ("free", "cone", "push")
 ROBOT_STATES = ("measured", "commanded")
 """The parametrisations of a pair's proposed force (``ContactGNConfig.force_model``)."""
@@ -1887,7 +1878,14 @@ class ContactGNTrainer(Trainer):
         compiled with ``torch.func.jvp`` inside, built on first use."""
         if getattr(self, "_compiled_fns", None) is None:
             import torch
+            import torch._functorch.config
 
+            # Gauss-Newton takes several backward products through one compiled graph
+            # (retain_graph), which AOTAutograd's donated buffers forbid. Process-wide: a
+            # scoped patch around the compiling call was not enough once a graph compiled
+            # for an Adam trainer was reused by a Gauss-Newton one (donated buffers only
+            # save memory)
+            torch._functorch.config.donated_buffer = False
             step = torch.compile(self._step)
 
             def step_jvp(params, tangents, state, dstate, poses, dposes, consts):
@@ -1915,22 +1913,35 @@ class ContactGNTrainer(Trainer):
             rows, rate, valid = imitate
             return (self.weights.imitate * valid) * (qdot[rows] - rate)
 
-        def residual():
+        def rollout():
             state, terms, parts = start, [], []
             poses = t.body_poses(state.q)
             for k in range(cfg.horizon):
-                with _no_donated_buffers():
-                    state, poses, step_terms, r = step(None, state, poses, *consts)
+                state, poses, step_terms, r = step(None, state, poses, *consts)
                 parts.append(r)
                 if imitate is not None and k == 0:
                     step_terms = {**step_terms, "imitate": imitate_term(state.qdot)}
                     parts.append(step_terms["imitate"].reshape(-1))
                 terms.append(step_terms)
+            return torch.cat(parts) / norm, terms, state
+
+        def residual():
+            if torch.is_grad_enabled():
+                r, terms, state = rollout()
+            else:
+                # a no-grad call (the solver's trial step) runs the compiled training graph
+                # and drops its graph: grad mode is part of what a compiled step is
+                # specialised on, so a no-grad rollout would compile the step once more
+                with torch.enable_grad():
+                    r, terms, state = rollout()
+                r, terms, state = torch.utils._pytree.tree_map(
+                    lambda x: x.detach() if isinstance(x, torch.Tensor) else x,
+                    (r, terms, state))
             if terms_out is not None:
                 terms_out[:] = terms
             if end_out is not None:
                 end_out["state"] = state
-            return torch.cat(parts) / norm
+            return r
 
         def jvp(v):
             named = [(n, p) for n, p in self.net.named_parameters()]
@@ -1943,9 +1954,8 @@ class ContactGNTrainer(Trainer):
             dposes = tuple(torch.zeros_like(x) for x in poses)
             parts = []
             for k in range(cfg.horizon):
-                with _no_donated_buffers():
-                    (state, poses, _), (dstate, dposes, dr) = step_jvp(
-                        params, tangents, state, dstate, poses, dposes, consts)
+                (state, poses, _), (dstate, dposes, dr) = step_jvp(
+                    params, tangents, state, dstate, poses, dposes, consts)
                 parts.append(dr)
                 if imitate is not None and k == 0:
                     rows, _, valid = imitate
