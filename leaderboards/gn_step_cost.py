@@ -11,7 +11,9 @@ string) the script builds the trainer on the env (seed 0, one thread, the consis
 at 1), fixes one batch of training rollouts, and takes ``--steps`` Levenberg-Marquardt steps
 on it, timing each. It times the same number of Adam steps (forward and backward of the same
 residual) in the same process, so every figure is a ratio measured in one run: a GN step's
-seconds over an Adam step's, and the loss each reaches on that batch. The loss is that of the
+seconds over an Adam step's, and the loss each reaches on that batch. The first step of each
+is timed on its own (``first_step_seconds``: with ``compile=true`` it compiles the step) and
+the per-step figures average the others (all of them when ``--steps 1``). The loss is that of the
 fixed batch, so it says how much a step of each kind lowers the residual, not how a policy
 generalises (the trainers' held-out curves, ``leaderboards.bench_contact_gn``, say that)."""
 
@@ -42,6 +44,12 @@ def _trainer(env_id: str, batch: int, solver: str, options: dict):
     return tr, tr.residual_fn(np.arange(batch), 1.0)
 
 
+def _per_step(times: list[float]) -> float:
+    # the steps after the first (which may compile); the one step if there is only one
+    rest = times[1:] or times
+    return sum(rest) / len(rest)
+
+
 def measure(env_id: str, settings=DEFAULT_SETTINGS, steps: int = 4, batch: int = 16,
             common: dict | None = None) -> dict:
     """``{"adam": {...}, setting: {...}}``: seconds per step, the losses before and after, and
@@ -62,7 +70,8 @@ def measure(env_id: str, settings=DEFAULT_SETTINGS, steps: int = 4, batch: int =
         tr.opt.step()
         times.append(time.perf_counter() - t)
         losses.append(float(loss.detach()))
-    out = {"adam": {"seconds_per_step": sum(times) / steps, "loss_first": losses[0],
+    out = {"adam": {"seconds_per_step": _per_step(times), "first_step_seconds": times[0],
+                    "loss_first": losses[0],
                     "loss_after": float(0.5 * (residual().detach() ** 2).sum()),
                     "steps": steps}}
     adam_step = out["adam"]["seconds_per_step"]
@@ -73,11 +82,12 @@ def measure(env_id: str, settings=DEFAULT_SETTINGS, steps: int = 4, batch: int =
             t = time.perf_counter()
             infos.append(tr.opt.step(residual))
             times.append(time.perf_counter() - t)
-        out[setting] = {"seconds_per_step": sum(times) / steps, "loss_first": infos[0].loss,
+        out[setting] = {"seconds_per_step": _per_step(times), "first_step_seconds": times[0],
+                        "loss_first": infos[0].loss,
                         "loss_after": infos[-1].new_loss, "steps": steps,
                         "accepted": sum(i.accepted for i in infos),
                         "subspace": [i.cg_iterations for i in infos],
-                        "adam_steps_per_step": sum(times) / steps / adam_step}
+                        "adam_steps_per_step": _per_step(times) / adam_step}
     return out
 
 
@@ -97,11 +107,13 @@ def main(argv=None) -> int:
                   parse_kv(args.common, "a config option"))
     a = res["adam"]
     print(f"{args.env}, batch {args.batch}, one thread")
-    print(f"  adam: {a['seconds_per_step']:.3f} s/step; loss {a['loss_first']:.4g} -> "
+    print(f"  adam: {a['seconds_per_step']:.3f} s/step (first {a['first_step_seconds']:.1f} s); "
+          f"loss {a['loss_first']:.4g} -> "
           f"{a['loss_after']:.4g} after {a['steps']} steps")
     for setting in args.settings:
         g = res[setting]
-        print(f"  gn {setting}: {g['seconds_per_step']:.2f} s/step = "
+        print(f"  gn {setting}: {g['seconds_per_step']:.3f} s/step "
+              f"(first {g['first_step_seconds']:.1f} s) = "
               f"{g['adam_steps_per_step']:.1f} Adam steps; loss {g['loss_first']:.4g} -> "
               f"{g['loss_after']:.4g} after {g['steps']} steps ({g['accepted']} accepted; "
               f"subspace / CG iterations {g['subspace']})")

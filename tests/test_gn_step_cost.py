@@ -20,7 +20,7 @@ def test_step_cost_measures_both_solvers(tmp_path):
 
     res = json.loads(out.read_text())["results"]
     assert set(res) == {"adam", "cg_iterations=3", "krylov_block=4 krylov_rounds=2"}
-    assert res["adam"]["seconds_per_step"] > 0
+    assert res["adam"]["seconds_per_step"] > 0 and res["adam"]["first_step_seconds"] > 0
     for name in ("cg_iterations=3", "krylov_block=4 krylov_rounds=2"):
         row = res[name]
         assert row["seconds_per_step"] > 0 and row["adam_steps_per_step"] > 0
