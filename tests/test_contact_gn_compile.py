@@ -5,7 +5,8 @@ has it.
 
 Compiling costs tens of seconds to minutes on a cold inductor cache; the products test runs
 by default (the feature is correctness-critical: forward mode through compiled code is where
-a wrong tangent hid once), the compiled training run is marked slow."""
+a wrong tangent hid once); the same check with demonstration starts and the imitate term,
+and a compiled training run, are marked slow."""
 
 from __future__ import annotations
 
@@ -48,8 +49,26 @@ def _gap(a, b) -> float:
 
 
 def test_compiled_rollout_matches_the_eager_one():
-    trainer = _ready(compile=True)
+    _check_products(_ready(compile=True))
+
+
+@pytest.mark.slow
+def test_compiled_rollout_matches_the_eager_one_with_the_imitate_term(tmp_path, monkeypatch):
+    """With demonstration starts and the ``imitate`` term, which the compiled rollout adds
+    outside the compiled step (and its forward-mode product too). Slow: the three expert
+    demonstrations alone take about 90 s."""
+    from dexenvs import demos
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    demos.generate(ENV, 3, seed=0)
+    trainer = _ready(compile=True, demo_fraction=0.5, weights={"imitate": 5.0})
+    _check_products(trainer, imitate=True)
+
+
+def _check_products(trainer, imitate: bool = False) -> None:
     start, _ = trainer._batch_start()
+    if imitate:
+        assert trainer._imitate is not None and bool(trainer._imitate[2].any())
     compiled = _products(trainer, start, compiled=True)
     eager = _products(trainer, start, compiled=False)
     assert compiled.r.shape == eager.r.shape and float(eager.r.abs().max()) > 1e-3
