@@ -1,7 +1,8 @@
 """What one Gauss-Newton step of ``contact_gn`` costs, and what it buys, against Adam steps.
 
     python -m leaderboards.gn_step_cost [KEY=VALUE ...] --env CubeTwoFinger-v1 [--steps 4] \\
-        [--batch 16] [--json OUT] [--settings "cg_iterations=10" "krylov_block=16 krylov_rounds=3"]
+        [--batch 16] [--json OUT] [--adam-settings compile=true] \\
+        [--settings "cg_iterations=10" "krylov_block=16 krylov_rounds=3"]
 
 ``KEY=VALUE`` options (before ``--settings``, which takes the rest of the line) apply to every
 run, Adam's too.
@@ -50,16 +51,8 @@ def _per_step(times: list[float]) -> float:
     return sum(rest) / len(rest)
 
 
-def measure(env_id: str, settings=DEFAULT_SETTINGS, steps: int = 4, batch: int = 16,
-            common: dict | None = None) -> dict:
-    """``{"adam": {...}, setting: {...}}``: seconds per step, the losses before and after, and
-    for each Gauss-Newton setting its step's seconds over an Adam step's. ``common``: config
-    options for every run (Adam's too), e.g. ``{"horizon": 5}``."""
-    common = dict(common or {})
-    if steps < 1 or batch < 1:
-        raise ValueError(f"steps and batch must be >= 1, got {steps}, {batch}")
-    full = env_id if "/" in env_id else f"dexenvs/{env_id}"
-    tr, residual = _trainer(full, batch, "adam", common)
+def _adam_row(env_id: str, batch: int, options: dict, steps: int) -> dict:
+    tr, residual = _trainer(env_id, batch, "adam", options)
     times, losses = [], []
     for _ in range(steps):  # every step timed, as Gauss-Newton's below
         t = time.perf_counter()
@@ -70,10 +63,27 @@ def measure(env_id: str, settings=DEFAULT_SETTINGS, steps: int = 4, batch: int =
         tr.opt.step()
         times.append(time.perf_counter() - t)
         losses.append(float(loss.detach()))
-    out = {"adam": {"seconds_per_step": _per_step(times), "first_step_seconds": times[0],
-                    "loss_first": losses[0],
-                    "loss_after": float(0.5 * (residual().detach() ** 2).sum()),
-                    "steps": steps}}
+    return {"seconds_per_step": _per_step(times), "first_step_seconds": times[0],
+            "loss_first": losses[0],
+            "loss_after": float(0.5 * (residual().detach() ** 2).sum()), "steps": steps}
+
+
+def measure(env_id: str, settings=DEFAULT_SETTINGS, steps: int = 4, batch: int = 16,
+            common: dict | None = None, adam_settings=()) -> dict:
+    """``{"adam": {...}, setting: {...}}``: seconds per step, the losses before and after, and
+    for each Gauss-Newton setting its step's seconds over an Adam step's. ``common``: config
+    options for every run (Adam's too), e.g. ``{"horizon": 5}``. Each of ``adam_settings``
+    (e.g. ``"compile=true"``) adds a row ``"adam SETTING"`` of Adam steps with those options,
+    its ``speedup`` the plain Adam step's seconds over its own."""
+    common = dict(common or {})
+    if steps < 1 or batch < 1:
+        raise ValueError(f"steps and batch must be >= 1, got {steps}, {batch}")
+    full = env_id if "/" in env_id else f"dexenvs/{env_id}"
+    out = {"adam": _adam_row(full, batch, common, steps)}
+    for setting in adam_settings:
+        row = _adam_row(full, batch, {**common, **_parse(setting)}, steps)
+        row["speedup"] = out["adam"]["seconds_per_step"] / row["seconds_per_step"]
+        out[f"adam {setting}"] = row
     adam_step = out["adam"]["seconds_per_step"]
     for setting in settings:
         tr, residual = _trainer(full, batch, "gn", {**common, **_parse(setting)})
@@ -96,6 +106,8 @@ def main(argv=None) -> int:
     ap.add_argument("--env", default="CubeTwoFinger-v1")
     ap.add_argument("--settings", nargs="+", default=list(DEFAULT_SETTINGS),
                     help="Gauss-Newton settings, each one string of key=value options")
+    ap.add_argument("--adam-settings", nargs="+", default=[],
+                    help="more Adam settings to time in the same process, e.g. compile=true")
     ap.add_argument("--steps", type=int, default=4)
     ap.add_argument("--batch", type=int, default=16)
     ap.add_argument("--json", default=None, help="also write the figures to this file")
@@ -104,12 +116,16 @@ def main(argv=None) -> int:
     from dexenvs.cli import parse_kv
 
     res = measure(args.env, args.settings, args.steps, args.batch,
-                  parse_kv(args.common, "a config option"))
+                  parse_kv(args.common, "a config option"), args.adam_settings)
     a = res["adam"]
     print(f"{args.env}, batch {args.batch}, one thread")
     print(f"  adam: {a['seconds_per_step']:.3f} s/step (first {a['first_step_seconds']:.1f} s); "
           f"loss {a['loss_first']:.4g} -> "
           f"{a['loss_after']:.4g} after {a['steps']} steps")
+    for setting in args.adam_settings:
+        b = res[f"adam {setting}"]
+        print(f"  adam {setting}: {b['seconds_per_step']:.3f} s/step (first "
+              f"{b['first_step_seconds']:.1f} s) = {b['speedup']:.1f}x faster than adam")
     for setting in args.settings:
         g = res[setting]
         print(f"  gn {setting}: {g['seconds_per_step']:.3f} s/step "

@@ -14,12 +14,15 @@ def test_step_cost_measures_both_solvers(tmp_path):
     out = tmp_path / "cost.json"
     assert gn_step_cost.main(["--env", "CubeTwoFinger-v1", "--steps", "2", "--batch", "2",
                               "--settings", "cg_iterations=3", "krylov_block=4 krylov_rounds=2",
+                              "--adam-settings", "learning_rate=0.0001",
                               "--json", str(out), "horizon=3", "hidden=[16]", "pool=4",
                               "test_rollouts=2"]) == 0
     import json
 
     res = json.loads(out.read_text())["results"]
-    assert set(res) == {"adam", "cg_iterations=3", "krylov_block=4 krylov_rounds=2"}
+    assert set(res) == {"adam", "adam learning_rate=0.0001", "cg_iterations=3",
+                        "krylov_block=4 krylov_rounds=2"}
+    assert res["adam learning_rate=0.0001"]["speedup"] > 0
     assert res["adam"]["seconds_per_step"] > 0 and res["adam"]["first_step_seconds"] > 0
     for name in ("cg_iterations=3", "krylov_block=4 krylov_rounds=2"):
         row = res[name]
