@@ -1807,9 +1807,9 @@ class ContactGNTrainer(Trainer):
             state, terms = start, []
             poses = t.body_poses(state.q)  # forward kinematics once per state
             for _ in range(cfg.horizon):
-                x, anchors = encode(t, state, gpos, gquat, poses)
-                out = self.net(x)
                 if penalty:
+                    x, _ = encode(t, state, gpos, gquat, poses)
+                    out = self.net(x)
                     qdot = limit_command(t, cfg.velocity_scale * out, state.qdot)
                     poses_next = t.body_poses(state.q + t.dt * qdot)
                     nxt = penalty_step(t, state, qdot, (poses[0][:, :n_links],
@@ -1819,14 +1819,10 @@ class ContactGNTrainer(Trainer):
                     terms.append(task_residuals(t, nxt, qdot, gpos, gquat, self.weights))
                     state, poses = nxt, poses_next
                     continue
-                state, poses, step_terms, _ = proposed_step(
-                    t, state, poses, out, anchors, gpos, gquat, self.weights, consistency,
-                    output_scale=cfg.output_scale, velocity_scale=cfg.velocity_scale,
-                    force_model=cfg.force_model, friction_model=cfg.friction_model,
-                    balance=cfg.balance, passive_table=cfg.passive_table,
-                    gap_gate=(cfg.gap_gate / max(consistency, 1e-6) if cfg.gap_gate_ramp
-                              else cfg.gap_gate),
-                    face_scale=consistency if cfg.passive_face_ramp else 1.0)
+                state, poses, step_terms = self._advance(
+                    None, state, poses, gpos, gquat, consistency,
+                    cfg.gap_gate / max(consistency, 1e-6) if cfg.gap_gate_ramp
+                    else cfg.gap_gate, consistency if cfg.passive_face_ramp else 1.0)
                 if imitate is not None and not terms:
                     rows, rate, valid = imitate
                     step_terms["imitate"] = (self.weights.imitate * valid) * (
@@ -1851,14 +1847,12 @@ class ContactGNTrainer(Trainer):
                 if cfg.gap_gate_ramp else cfg.gap_gate)
         return c, gate, (c if cfg.passive_face_ramp else 1.0)
 
-    def _step(self, params, state, poses, gpos, gquat, consistency, gap_gate, face_scale):
+    def _advance(self, params, state, poses, gpos, gquat, consistency, gap_gate, face_scale):
         """One proposed-contact step of a training rollout: observe, run the network (the
         module's own parameters, or ``params`` by name through ``torch.func.functional_call``),
         decode, step the template, weigh the terms. Returns ``(next state, its body poses,
-        the step's terms, their stacked vector)``; :meth:`residual_fn` compiles it."""
+        the step's terms)``."""
         import torch
-
-        from trainers.contact_gn.residuals import stack
 
         t, cfg = self.template, self.config
         x, anchors = encode(t, state, gpos, gquat, poses)
@@ -1870,6 +1864,15 @@ class ContactGNTrainer(Trainer):
             force_model=cfg.force_model, friction_model=cfg.friction_model,
             balance=cfg.balance, passive_table=cfg.passive_table, gap_gate=gap_gate,
             face_scale=face_scale)
+        return state, poses, terms
+
+    def _step(self, params, state, poses, gpos, gquat, consistency, gap_gate, face_scale):
+        """:meth:`_advance` and the step's stacked residual vector, the unit
+        ``compile=true`` compiles."""
+        from trainers.contact_gn.residuals import stack
+
+        state, poses, terms = self._advance(params, state, poses, gpos, gquat, consistency,
+                                            gap_gate, face_scale)
         return state, poses, terms, stack([terms])
 
     def _compiled(self):
