@@ -20,7 +20,11 @@
    with the harness on the frozen seeds (the leaderboard rows, written to ``--results``) and
    measures, for the better of GN and Adam, the agreement between its
    proposed contact forces and MuJoCo's;
-5. writes everything to ``leaderboards/plots/contact_gn_<env>.json`` and prints one line per
+5. with ``--fidelity N`` (default 10), scores every proposed-contact policy's template plan
+   on the first N frozen seeds beside MuJoCo's open and closed loop, over the episode
+   (:mod:`leaderboards.plan_fidelity`: success in the plan against success in MuJoCo, and the
+   table's share of the plan's positive work on the object);
+6. writes everything to ``leaderboards/plots/contact_gn_<env>.json`` and prints one line per
    task: ``<env> ratio=<r> gn=<success> adam=<success>``.
 
     python -m leaderboards.bench_contact_gn --envs CubeTwoFinger-v1 --seconds 300
@@ -362,6 +366,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seconds", type=float, default=300.0, help="training budget per run")
     ap.add_argument("--eval", type=int, default=100, help="harness episodes for gn and adam")
     ap.add_argument("--agreement-seeds", type=int, default=10)
+    ap.add_argument("--fidelity", type=int, default=10, metavar="N",
+                    help="frozen seeds on which each proposed-contact policy's template plan "
+                         "is scored beside MuJoCo (leaderboards.plan_fidelity; 0: none)")
     ap.add_argument("--parallel", type=int, default=2, help="runs at once (one per core)")
     ap.add_argument("--out", type=Path, default=ROOT / "outputs" / "bench_contact_gn")
     ap.add_argument("--results", type=Path, default=ROOT / "leaderboards" / "results")
@@ -459,6 +466,8 @@ def main(argv: list[str] | None = None) -> int:
             seeds = [EVAL_SEEDS[0] + i for i in range(args.agreement_seeds)]
             summary["agreement"] = {"solver": best, "seed": seed_list[k], **force_agreement(
                 str(folders[k] / best / "policy"), f"dexenvs/{env_id}", seeds)}
+        if args.fidelity:
+            summary["fidelity"] = _fidelity(env_id, specs, folders, seed_list, args.fidelity)
         _write_json(args.plots / f"contact_gn_{env_id}{suffix}.json", summary)
         for k, entry in enumerate(per_seed):
             row_text = " ".join(f"{s}={rows[s][k]['success_at_end']:.2f}" for s in rows
@@ -477,6 +486,11 @@ def main(argv: list[str] | None = None) -> int:
                     + ", ".join(f"{k} {v:.4g}" for k, v in b["median_bests"].items()) + ")")
             print(line, flush=True)
             lines.append(line)
+        for label, per in summary.get("fidelity", {}).items():
+            line = f"{env_id} {label} plan fidelity: " + "; ".join(
+                f"seed {seed}: {_fidelity_text(f)}" for seed, f in per.items())
+            print(line, flush=True)
+            lines.append(line)
         for label, vs in others.items():
             line = (f"{env_id} against {label}: per-seed ratios "
                     + ", ".join(_fmt(r["ratio"]) for r in vs["per_seed"])
@@ -485,6 +499,30 @@ def main(argv: list[str] | None = None) -> int:
             lines.append(line)
     print("\n".join(lines))
     return 0
+
+
+def _fidelity(env_id: str, specs, folders, seeds, n: int) -> dict:
+    """``{label: {seed: plan_fidelity summary}}`` of every proposed-contact run, on the
+    first ``n`` frozen seeds over the episode."""
+    from dexenvs.harness import EVAL_SEEDS
+    from leaderboards import plan_fidelity
+
+    out: dict = {}
+    for solver, label, _ in specs:
+        if solver.startswith("penalty"):
+            continue  # no proposed contacts, no plan
+        out[label] = {str(seed): plan_fidelity.summary(plan_fidelity.measure(
+            str(folder / label / "policy"), env_id, [int(s) for s in EVAL_SEEDS[:n]]))
+            for seed, folder in zip(seeds, folders, strict=True)}
+    return out
+
+
+def _fidelity_text(f: dict) -> str:
+    share = "—" if f["table_positive"] is None else f"{100 * f['table_positive']:.0f} %"
+    return (f"plan {100 * f['plan_end']:.0f} %/{100 * f['plan_once']:.0f} %, MuJoCo open loop "
+            f"{100 * f['open_end']:.0f} %/{100 * f['open_once']:.0f} %, closed "
+            f"{100 * f['closed_end']:.0f} %/{100 * f['closed_once']:.0f} % (end/once), "
+            f"table's positive work {share}")
 
 
 def _pool_main(args) -> int:

@@ -203,3 +203,78 @@ def test_chosen_contact_links_train_deploy_and_leave_the_collision_bodies(reload
                      (("rh_ffdistal", "rh_ffdistal"), "repeated")):
         with pytest.raises(ValueError, match=f"links must name.*{why}.*valid: .*rh_ffmiddle"):
             _tiny(links=bad).fit(ENV, trainers.Budget(seconds=1), seed=0, progress=False)
+
+
+def test_the_plan_fidelity_script_scores_plans_and_balances_the_plans_energy(tmp_path, capsys):
+    """``leaderboards.plan_fidelity``: the pairs' work plus gravity's is the change of the
+    template cube's kinetic energy over each planned step; a planned state is scored by the
+    task's own rule, and MuJoCo's data is left as it was; the script's rates are fractions of
+    the seeds; bad sizes are refused."""
+    import json
+
+    from dexenvs.core.rotations import quat_yaw
+    from leaderboards import plan_fidelity
+    from trainers.contact_gn.template import quat_to_mat
+
+    env_id = "dexenvs/CubeTwoFinger-v1"
+    policy = _tiny().fit(env_id, trainers.Budget(seconds=2), seed=0, progress=False)
+    folder = tmp_path / "policy"
+    policy.save(folder)
+    env = gym.make(env_id)
+    try:
+        env.reset(seed=3)
+        base = env.unwrapped
+        again = trainers.load_policy(folder)
+        again.bind(base)
+        again.reset()
+        t = again.template
+        states, work, n_links = plan_fidelity._plan(again, 4)
+        assert work.shape == (4, t.n_pairs) and n_links == len(t.link_names)
+        assert np.abs(work).max() > 1e-6  # the untrained network's forces move the cube
+        # the same rollout, its velocities: sum of work + gravity's = the kinetic energy's change
+        state, gp, gq = again._rollout_start("imagine", 4)
+        for k, (st, _, _, nxt) in enumerate(again.template_rollout(state, gp, gq, 4)):
+            def energy(s):
+                inertia = quat_to_mat(s.quat)[0] @ t.inertia @ quat_to_mat(s.quat)[0].T
+                return float(0.5 * t.mass * s.vel[0] @ s.vel[0]
+                             + 0.5 * s.omega[0] @ inertia @ s.omega[0])
+            gravity = float(t.mass * t.gravity @ (0.5 * (st.vel[0] + nxt.vel[0]))) * t.dt
+            change = energy(nxt) - energy(st)
+            assert work[k].sum() + gravity == pytest.approx(change, rel=1e-6, abs=1e-12), k
+            assert states[k][1] == pytest.approx(nxt.pos[0].numpy())
+        # the env's own state, scored as a plan, is scored as the task scores it; data kept
+        qpos = base.data.qpos.copy()
+        a = t.object_qpos
+        own = (qpos.copy(), qpos[a:a + 3].copy(), qpos[a + 3:a + 7].copy())
+        base.task.goal_yaw = quat_yaw(own[2])  # the cube is where its goal is
+        assert base.task.evaluate(base).success
+        assert plan_fidelity._score_plan(base, t, [own]) == [True]
+        np.testing.assert_array_equal(base.data.qpos, qpos)
+        w, x, y, z = own[2]  # the same cube a half turn about the vertical: no success
+        assert plan_fidelity._score_plan(base, t, [(own[0], own[1], np.array([-z, -y, x, w]))]) \
+            == [False]
+        assert base.task.evaluate(base).success
+    finally:
+        env.close()
+    out = tmp_path / "fid.json"
+    assert plan_fidelity.main(["--policy", str(folder), "--env", "CubeTwoFinger-v1", "--seeds",
+                               "0", "1", "--steps", "3", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert sorted(res["seeds"]) == ["0", "1"]
+    s = res["summary"]
+    assert s["seeds"] == 2 and all(s[f"{k}_end"] in (0.0, 0.5, 1.0)
+                                   for k in ("plan", "open", "closed"))
+    assert s["table_positive"] is None or 0.0 <= s["table_positive"] <= 1.0
+    assert "the table's share of the plan's positive work" in capsys.readouterr().out
+    assert plan_fidelity.main(["--policy", str(folder), "--steps", "0"]) == 2
+    assert plan_fidelity.main(["--policy", str(folder), "--frozen", "0"]) == 2
+    # the bench scores each proposed-contact run's plan on the first frozen seeds (a penalty
+    # run proposes no contacts and has no plan)
+    from leaderboards import bench_contact_gn as bench
+
+    policy.save(tmp_path / "run" / "adam" / "policy")
+    specs = [(s, *bench._spec(s)) for s in ("adam", "penalty")]
+    fid = bench._fidelity("CubeTwoFinger-v1", specs, [tmp_path / "run"], [7], 1)
+    assert list(fid) == ["adam"] and list(fid["adam"]) == ["7"]
+    assert fid["adam"]["7"]["seeds"] == 1
+    assert "MuJoCo open loop" in bench._fidelity_text(fid["adam"]["7"])

@@ -1,0 +1,243 @@
+"""Does a ``contact_gn`` policy's template plan come true in MuJoCo? Success in the plan, open
+loop and closed loop from the same starts, and who does the work on the object in the plan.
+
+    python -m leaderboards.plan_fidelity --policy DIR [--env CubeTwoFinger-v1] \\
+        [--frozen 20 | --seeds 0 1 2] [--steps N] [--json OUT.json]
+
+For each seed the script resets the env and binds the policy, then
+
+* **plan**: rolls the network forward ``--steps`` steps in its own template from that state
+  (:meth:`~trainers.contact_gn.trainer.ContactGNPolicy.template_rollout`) and scores each
+  planned state with the task's own success rule (the planned joints and object pose placed
+  in MuJoCo's data, ``task.evaluate``);
+* **open loop**: resets with the same seed and executes that plan in MuJoCo without feedback
+  (:meth:`~trainers.contact_gn.trainer.ContactGNPolicy.follow_plan`);
+* **closed loop**: resets once more and runs the policy as the harness does.
+
+It reports the success rate at the end and at any step of each, and how far MuJoCo's object
+(open loop) ends from the planned one: position (cm) and rotation (rad). A plan that succeeds
+where the open loop does not is a template MuJoCo cannot follow; an open loop that succeeds
+where the closed loop does not is feedback that goes wrong.
+
+**Work on the object in the plan.** Each proposed pair's force ``f`` at its object point
+``r`` (from the centre of mass) does work ``f . (v + w x r) dt`` over a step, with ``v`` and
+``w`` the mean of the object's velocity and angular velocity before and after the step; a
+proposed moment ``tau`` does ``tau . w dt``. With gravity's, these add up to the change of the
+object's kinetic energy over the template's step (for a cube, whose inertia is the same about
+every axis, exactly). A static table is passive: its support does no work on an
+object at rest and its friction only takes energy out. The ``table_positive`` share is the
+table pairs' positive work over all pairs' positive work in the plan. Well above zero, the
+plan's table drives the object (the cheat of CubeTwoFinger's turning table pair, README's
+contact_gn section); the fingers must then do what the table did, or MuJoCo's object does not
+move. Free objects only (the cube tasks): a hinged object's pose is not set in MuJoCo."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+
+def _quat_angle(a: np.ndarray, b: np.ndarray) -> float:
+    """The rotation angle (rad) between unit quaternions ``a`` and ``b``."""
+    return float(2.0 * np.arccos(np.clip(abs(float(np.dot(a, b))), 0.0, 1.0)))
+
+
+def _plan(policy, steps: int):
+    """The template plan from the bound env's state: ``(states, work, n_links)``, per step
+    the next state's (full qpos, object position, object quaternion), each pair's work on the
+    object over the step (steps, K; J), and the number of link pairs (the table pairs follow
+    them). A proposed moment's work is counted with its pair: the table's torsion and tipping
+    moment with the first table pair, each link's torsion with its link."""
+    import torch
+
+    from trainers.contact_gn.template import quat_to_mat
+
+    t = policy.template
+    n_links = len(t.link_names)
+    state, gp, gq = policy._rollout_start("imagine", steps)
+    states, work = [], []
+    for st, _, c, nxt in policy.template_rollout(state, gp, gq, steps):
+        r = torch.einsum("bij,bkj->bki", quat_to_mat(st.quat), c.obj_points)[0]  # (K, 3)
+        v, w = 0.5 * (st.vel[0] + nxt.vel[0]), 0.5 * (st.omega[0] + nxt.omega[0])
+        point_vel = v.unsqueeze(0) + torch.linalg.cross(w.expand_as(r), r, dim=-1)
+        per_pair = (c.forces[0] * point_vel).sum(-1) * t.dt  # (K,)
+        table = c.table_torque()
+        if table is not None and per_pair.shape[0] > n_links:
+            per_pair[n_links] += (table[0] * w).sum() * t.dt
+        if c.link_torsion is not None:
+            per_pair[:n_links] += (c.link_torsion[0].unsqueeze(-1) * c.link_axes[0]
+                                   * w).sum(-1) * t.dt
+        work.append(per_pair.numpy().copy())
+        states.append((t.full_qpos(nxt.q)[0].numpy().copy(), nxt.pos[0].numpy().copy(),
+                       nxt.quat[0].numpy().copy()))
+    return states, np.array(work), n_links
+
+
+def _score_plan(base, t, states) -> list[bool]:
+    """The task's success at each planned state, the planned joints and object pose written
+    into MuJoCo's data (velocities zero) and put back afterwards."""
+    import mujoco
+
+    m, d = base.model, base.data
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    saved = np.empty(mujoco.mj_stateSize(m, spec))
+    mujoco.mj_getState(m, d, saved, spec)
+    a = t.object_qpos
+    out = []
+    try:
+        for qpos, pos, quat in states:
+            d.qpos[:] = qpos
+            d.qpos[a:a + 3] = pos
+            d.qpos[a + 3:a + 7] = quat
+            d.qvel[:] = 0.0
+            mujoco.mj_forward(m, d)
+            out.append(bool(base.task.evaluate(base).success))
+    finally:
+        mujoco.mj_setState(m, d, saved, spec)
+        mujoco.mj_forward(m, d)
+    return out
+
+
+def _run(env, policy, steps: int, plan: bool):
+    """MuJoCo from the bound env's state: ``steps`` steps of the policy (``plan``: its template
+    plan, open loop). Returns the success at each step and the object's last (pos, quat)."""
+    base = env.unwrapped
+    t = policy.template
+    if plan:
+        policy.follow_plan(steps)
+    success = []
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(policy.act(None))
+        success.append(bool(base.task.evaluate(base).success))
+        if terminated or truncated:
+            break
+    a = t.object_qpos
+    return success, (base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy())
+
+
+def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),
+            steps: int | None = None) -> dict:
+    """Per seed: ``plan`` / ``open`` / ``closed`` success at the end and at any step, the
+    open loop's final object offset from the plan (``pos_error`` m, ``rot_error`` rad), and the
+    plan's work per pair (``work``, J, pairs in the template's order, the table pairs last).
+    ``steps`` defaults to the env's episode length."""
+    import gymnasium as gym
+
+    import dexenvs  # noqa: F401
+    import trainers
+
+    policy = trainers.load_policy(policy_dir)
+    if getattr(policy, "template_rollout", None) is None:
+        raise ValueError(f"{policy_dir} is not a contact_gn policy (it has no template plan)")
+    env = gym.make(env_id if env_id.startswith("dexenvs/") else f"dexenvs/{env_id}")
+    try:
+        if steps is None:
+            steps = int(env.spec.max_episode_steps)
+        if isinstance(steps, bool) or steps < 1:
+            raise ValueError(f"steps must be an int >= 1, got {steps!r}")
+        base = env.unwrapped
+        out: dict = {}
+        for seed in seeds:
+            env.reset(seed=int(seed))
+            policy.bind(base)
+            policy.reset()
+            t = policy.template
+            if t.hinge:
+                raise ValueError(f"{env_id}'s object turns on a hinge; the plan's object pose "
+                                 "cannot be set in MuJoCo's data (a free object only: the "
+                                 "cube tasks)")
+            states, work, n_links = _plan(policy, steps)
+            plan_ok = _score_plan(base, t, states)
+            runs = {}
+            for name, open_loop in (("open", True), ("closed", False)):
+                env.reset(seed=int(seed))
+                policy.bind(base)
+                policy.reset()
+                runs[name] = _run(env, policy, steps, open_loop)
+            open_ok, (pos, quat) = runs["open"]
+            _, plan_pos, plan_quat = states[len(open_ok) - 1]
+            out[int(seed)] = {
+                "plan": {"end": plan_ok[-1], "once": any(plan_ok)},
+                "open": {"end": open_ok[-1], "once": any(open_ok)},
+                "closed": {"end": runs["closed"][0][-1], "once": any(runs["closed"][0])},
+                "pos_error": float(np.linalg.norm(pos - plan_pos)),
+                "rot_error": _quat_angle(quat, plan_quat),
+                "work": work.sum(0).tolist(),
+                "positive_work": np.maximum(work, 0.0).sum(0).tolist(),
+                "n_links": n_links,
+            }
+    finally:
+        env.close()
+    return out
+
+
+def summary(res: dict) -> dict:
+    """Success rates (fractions) of plan, open and closed loop at the end and once, the median
+    open-loop offsets from the plan, and the table's share of the plan's positive work
+    (pooled over the seeds; None where no pair did positive work)."""
+    n = len(res)
+    out = {f"{k}_{w}": sum(r[k][w] for r in res.values()) / n
+           for k in ("plan", "open", "closed") for w in ("end", "once")}
+    out["median_pos_error"] = float(np.median([r["pos_error"] for r in res.values()]))
+    out["median_rot_error"] = float(np.median([r["rot_error"] for r in res.values()]))
+    pos = np.array([r["positive_work"] for r in res.values()]).sum(0)
+    n_links = next(iter(res.values()))["n_links"]
+    out["table_positive"] = float(pos[n_links:].sum() / pos.sum()) if pos.sum() > 0 else None
+    out["seeds"] = n
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--policy", required=True, help="a saved contact_gn policy folder")
+    p.add_argument("--env", default="CubeTwoFinger-v1")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--seeds", type=int, nargs="+", default=None,
+                       help="env reset seeds; the harness's frozen ones: --frozen")
+    which.add_argument("--frozen", type=int, default=None, metavar="N",
+                       help="the first N of the harness's frozen evaluation seeds (default 20)")
+    p.add_argument("--steps", type=int, default=None,
+                   help="plan and run this many steps (default: the env's episode length)")
+    p.add_argument("--json", default=None, help="also write the per-seed results and summary")
+    a = p.parse_args(argv)
+    from dexenvs.harness import EVAL_SEEDS
+
+    if a.seeds is None:
+        n = 20 if a.frozen is None else a.frozen
+        if not 1 <= n <= len(EVAL_SEEDS):
+            print(f"error: --frozen must be 1..{len(EVAL_SEEDS)}, got {n}", file=sys.stderr)
+            return 2
+        a.seeds = [int(s) for s in EVAL_SEEDS[:n]]
+    try:
+        res = measure(a.policy, a.env, a.seeds, a.steps)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print(f"{a.env}: success at end / once (plan = the template's own rollout; open = that "
+          "plan executed in MuJoCo; closed = the policy in MuJoCo), the open loop's final "
+          "offset from the plan, and the plan's work on the object (mJ; links, then table)")
+    for seed, r in res.items():
+        cells = " ".join(f"{k} {int(r[k]['end'])}/{int(r[k]['once'])}"
+                         for k in ("plan", "open", "closed"))
+        work = " ".join(f"{1000 * w:+.2f}" for w in r["work"])
+        print(f"  seed {seed}: {cells}  offset {100 * r['pos_error']:.1f} cm "
+              f"{r['rot_error']:.2f} rad  work {work}")
+    s = summary(res)
+    share = "—" if s["table_positive"] is None else f"{100 * s['table_positive']:.0f} %"
+    print(f"over {s['seeds']} seeds: plan {100 * s['plan_end']:.0f} % / "
+          f"{100 * s['plan_once']:.0f} %, open loop {100 * s['open_end']:.0f} % / "
+          f"{100 * s['open_once']:.0f} %, closed loop {100 * s['closed_end']:.0f} % / "
+          f"{100 * s['closed_once']:.0f} %; median offset {100 * s['median_pos_error']:.1f} cm "
+          f"{s['median_rot_error']:.2f} rad; the table's share of the plan's positive work "
+          f"{share}")
+    if a.json:
+        from dexenvs.io import write_json
+
+        write_json(a.json, {"seeds": {str(k): v for k, v in res.items()}, "summary": s})
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
