@@ -373,6 +373,33 @@ def test_a_budget_in_updates_makes_runs_repeatable(caplog):
         trainers.make("contact_gn", updates=-1)
 
 
+def test_keep_best_deploys_the_parameters_of_the_lowest_held_out_loss():
+    """``keep_best``: the deployed weights are those at the held-out evaluation with the lowest
+    loss (here update 2 of 5), marked in the curve; without it, the last ones. The held-out
+    values are scripted so that the best is not the last; the weights are the run's own."""
+    kw = dict(solver="adam", learning_rate=1e-2, pool=8, batch=4, horizon=3, hidden=(8,),
+              test_rollouts=2, updates=5, test_every_updates=1)
+    for keep in (True, False):
+        trainer = trainers.make("contact_gn", keep_best=keep, **kw)
+        losses = iter([5.0, 1.0, 3.0, 4.0, 6.0])
+        trainer.test_loss = lambda terms=None, losses=losses: next(losses)
+        seen: list = []  # the parameters after each update
+
+        def snap(info, trainer=trainer, seen=seen):
+            seen.append({k: v.detach().double().numpy().copy()
+                         for k, v in trainer.net.state_dict().items()})
+
+        policy = trainer.fit(ENV, trainers.Budget(seconds=60), seed=0, progress=False,
+                             callback=snap)
+        assert len(seen) == 5
+        want = seen[1] if keep else seen[-1]
+        for key, w in policy.weights.items():
+            np.testing.assert_array_equal(w, want[key])
+        assert any(not np.array_equal(seen[1][k], seen[-1][k]) for k in want)
+        marked = [p["updates"] for p in policy.loss_curve if p.get("deployed")]
+        assert marked == ([2] if keep else [])
+
+
 def test_lr_decay_keeps_the_rate_through_the_ramp_then_lowers_it():
     """``lr_decay``: Adam steps at ``learning_rate`` while the consistency weight ramps, then
     along a cosine down to a hundredth of it at the last step; it needs a step budget."""

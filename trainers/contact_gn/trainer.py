@@ -353,6 +353,14 @@ class ContactGNConfig:
     ``test_every`` seconds (also once at the end), so the curve's points are repeatable too
     (save one more wherever a periodic checkpoint lands, every 600 s by default: the
     checkpoint's policy carries the held-out loss of its step)."""
+    keep_best: bool = False
+    """Deploy the parameters with the lowest held-out loss seen (at any of its evaluations,
+    the one at the end included) instead of the last ones, as a best-model checkpoint does.
+    The held-out loss is the residual at full consistency on reset states no update saw, so
+    it compares points along the continuation schedule. Off by default (the last parameters,
+    as before). Compiled Adam runs on CubeTwoFinger blew up after their best: held-out bests
+    of 0.066 and 0.17 ended at 9.8e5 and 2983, and the last parameters sent the template's
+    cube metres away within 20 steps (README, contact_gn section)."""
 
     def __post_init__(self) -> None:
         if self.solver not in ("gn", "adam", "gd"):
@@ -1638,6 +1646,7 @@ class ContactGNTrainer(Trainer):
         self._last_test = -math.inf
         self._diverged: int | None = None
         self._continued: dict | None = None  # end states of earlier rollouts
+        self._best: tuple | None = None  # keep_best: (held-out loss, update, parameters)
 
     def _snapshot(self, base, rec: dict, goal=None) -> None:
         """Append the env's current state to the lists of ``rec``: qpos, qvel, the goal
@@ -2107,6 +2116,7 @@ class ContactGNTrainer(Trainer):
             extra["test_loss"] = self.test_loss(terms)
             if extra["test_loss"] is not None:
                 extra["test_terms"] = {k: round(v, 6) for k, v in terms.items()}
+                self._note_best(extra["test_loss"])
             self._last_test = now
             self.metrics["test_loss"] = extra["test_loss"]
         self._curve.append({"env_steps": 0, "updates": self._updates,
@@ -2114,18 +2124,40 @@ class ContactGNTrainer(Trainer):
                             **extra})
         return 0
 
+    def _note_best(self, test_loss: float) -> None:
+        """With ``keep_best``: keep a copy of the parameters if ``test_loss`` (theirs, now) is
+        the lowest held-out loss so far."""
+        if self.config.keep_best and (self._best is None or test_loss < self._best[0]):
+            self._best = (test_loss, self._updates,
+                          {k: v.detach().cpu().double().numpy().copy()
+                           for k, v in self.net.state_dict().items()})
+
     def _policy(self) -> ContactGNPolicy:
         weights = {k: v.detach().cpu().double().numpy().copy()
                    for k, v in self.net.state_dict().items()}
         cfg = self.config
         if self._curve and "test_loss" not in self._curve[-1]:
             self._curve[-1]["test_loss"] = self.test_loss()
+            if self._curve[-1]["test_loss"] is not None:
+                self._note_best(self._curve[-1]["test_loss"])
+        if self._best is not None and self._best[1] != self._updates:
+            logger.info("contact_gn: keep_best deploys the parameters of update %d (held-out "
+                        "loss %.4g), not those of the last update, %d (%s)", self._best[1],
+                        self._best[0], self._updates,
+                        f"{self._curve[-1]['test_loss']:.4g}" if self._curve
+                        and self._curve[-1].get("test_loss") is not None else "blown up")
+            weights = {k: v.copy() for k, v in self._best[2].items()}
+        for point in self._curve:  # the point whose parameters deploy, marked in the curve
+            point.pop("deployed", None)
+            if self._best is not None and point["updates"] == self._best[1]:
+                point["deployed"] = True
         keep = ("env_steps", "updates", "wall_seconds", "loss", "test_loss", "test_terms",
-                "consistency", "diverged")
+                "consistency", "diverged", "deployed")
         every = max(1, len(self._curve) // 200)
         curve = [{k: v for k, v in p.items() if k in keep}
                  for i, p in enumerate(self._curve)
-                 if i % every == 0 or "test_loss" in p or i == len(self._curve) - 1]
+                 if i % every == 0 or "test_loss" in p or "deployed" in p
+                 or i == len(self._curve) - 1]
         return ContactGNPolicy(weights=weights, links=self.links, hidden=cfg.hidden,
                                contact_model=cfg.contact_model, table_pairs=cfg.table_pairs,
                                table_corners=cfg.table_corners, table_torsion=cfg.table_torsion,
