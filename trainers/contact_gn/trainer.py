@@ -1647,6 +1647,7 @@ class ContactGNTrainer(Trainer):
         self._diverged: int | None = None
         self._continued: dict | None = None  # end states of earlier rollouts
         self._best: tuple | None = None  # keep_best: (held-out loss, update, parameters)
+        self._told_best: int | None = None  # the update whose choice the log has told
 
     def _snapshot(self, base, rec: dict, goal=None) -> None:
         """Append the env's current state to the lists of ``rec``: qpos, qvel, the goal
@@ -2141,11 +2142,14 @@ class ContactGNTrainer(Trainer):
             if self._curve[-1]["test_loss"] is not None:
                 self._note_best(self._curve[-1]["test_loss"])
         if self._best is not None and self._best[1] != self._updates:
-            logger.info("contact_gn: keep_best deploys the parameters of update %d (held-out "
-                        "loss %.4g), not those of the last update, %d (%s)", self._best[1],
-                        self._best[0], self._updates,
-                        f"{self._curve[-1]['test_loss']:.4g}" if self._curve
-                        and self._curve[-1].get("test_loss") is not None else "blown up")
+            if self._best[1] != self._told_best:  # said once per choice
+                self._told_best = self._best[1]
+                logger.info("contact_gn: keep_best deploys the parameters of update %d "
+                            "(held-out loss %.4g), not those of the last update, %d (%s)",
+                            self._best[1], self._best[0], self._updates,
+                            f"{self._curve[-1]['test_loss']:.4g}" if self._curve
+                            and self._curve[-1].get("test_loss") is not None
+                            else "blown up")
             weights = {k: v.copy() for k, v in self._best[2].items()}
         for point in self._curve:  # the point whose parameters deploy, marked in the curve
             point.pop("deployed", None)
