@@ -400,6 +400,33 @@ def test_keep_best_deploys_the_parameters_of_the_lowest_held_out_loss():
         assert marked == ([2] if keep else [])
 
 
+def test_the_clock_ramp_starts_after_the_first_update(monkeypatch):
+    """On the clock the consistency ramp starts after the first update, over the budget then
+    left: a slow first update (compiling, here a 1.5 s sleep in a 3 s budget) does not use
+    up the ramp. Over the whole budget the second update would be at 0.01 ** 0.5 = 0.1."""
+    import time as clock
+
+    trainer = trainers.make("contact_gn", solver="adam", pool=8, batch=4, horizon=2,
+                            hidden=(8,), test_rollouts=2, consistency_start=0.01,
+                            consistency_ramp=1.0, test_every=100.0)
+    first = trainer._batch_start
+    calls = []
+
+    def slow(*a, **kw):
+        calls.append(1)
+        if len(calls) == 1:
+            clock.sleep(1.5)
+        return first(*a, **kw)
+
+    monkeypatch.setattr(trainer, "_batch_start", slow)
+    trainer.fit(ENV, trainers.Budget(seconds=3), seed=0, progress=False)
+    c = [p["consistency"] for p in trainer._curve]
+    assert len(c) >= 10 and c[0] == pytest.approx(0.01, rel=1e-12)
+    assert c[1] < 0.03, c[:3]  # the ramp had just begun
+    assert all(b >= a for a, b in zip(c, c[1:], strict=False))  # it only rises
+    assert c[-1] > 0.3, c[-3:]  # and spans the budget left
+
+
 def test_lr_decay_keeps_the_rate_through_the_ramp_then_lowers_it():
     """``lr_decay``: Adam steps at ``learning_rate`` while the consistency weight ramps, then
     along a cosine down to a hundredth of it at the last step; it needs a step budget."""

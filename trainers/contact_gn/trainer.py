@@ -25,8 +25,8 @@ A batch of randomised rollouts from the env's own reset distribution (training s
 (:mod:`trainers.contact_gn.residuals`) are stacked into one vector and minimised with
 matrix-free Levenberg-Marquardt (``solver="gn"``), Adam or gradient descent. The consistency
 weight ramps from ``consistency_start`` to 1 over the first ``consistency_ramp`` of the budget
-(continuation): of the wall-clock budget by default, of a fixed number of steps with
-``updates=N``, which makes a run repeatable. Every ``test_every`` seconds (or
+(continuation): of the wall-clock budget left after the first update by default, of a fixed
+number of steps with ``updates=N``, which makes a run repeatable. Every ``test_every`` seconds (or
 ``test_every_updates`` steps) the loss of held-out rollouts at full consistency is logged (the
 curve ``leaderboards/bench_contact_gn.py`` compares solvers on). No MuJoCo call is made in the
 loop.
@@ -125,7 +125,11 @@ class ContactGNConfig:
     """Initial weight of the physical-consistency terms (continuation)."""
     consistency_ramp: float = 0.5
     """Fraction of the budget (of ``updates`` when set, else of the time budget) over which the
-    consistency weight ramps to 1."""
+    consistency weight ramps to 1. On the clock, the ramp starts after the first update and
+    spans that fraction of the budget then left: the setup (drawing the start states,
+    replaying demonstrations) and the first update's ``torch.compile`` do not use it up. With
+    ``compile=true`` and demonstration starts the first update came 188 s into a 300 s
+    budget on CubeTwoFinger, when a ramp over the whole budget was already past its end."""
     pool: int = 256
     """Reset states drawn from the env (training seeds) to sample rollouts from."""
     dtype: str = "float64"
@@ -1647,6 +1651,7 @@ class ContactGNTrainer(Trainer):
         self._diverged: int | None = None
         self._continued: dict | None = None  # end states of earlier rollouts
         self._best: tuple | None = None  # keep_best: (held-out loss, update, parameters)
+        self._ramp_clock: tuple | None = None  # (start, seconds) of the clock's ramp
         self._told_best: int | None = None  # the update whose choice the log has told
 
     def _snapshot(self, base, rec: dict, goal=None) -> None:
@@ -1763,8 +1768,10 @@ class ContactGNTrainer(Trainer):
         cfg = self.config
         if cfg.updates:
             frac = self._updates / cfg.updates
+        elif self._ramp_clock is None:  # the first update
+            frac = 0.0
         else:
-            frac = (time.perf_counter() - self._t0) / self._budget_seconds
+            frac = (time.perf_counter() - self._ramp_clock[0]) / self._ramp_clock[1]
         if cfg.consistency_ramp <= 0 or frac >= cfg.consistency_ramp:
             return 1.0
         # geometric ramp from consistency_start to 1
@@ -2068,6 +2075,7 @@ class ContactGNTrainer(Trainer):
         import torch
 
         cfg = self.config
+        self._update_began = time.perf_counter()
         c = self.consistency()
         start, ages = self._batch_start()
         end: dict = {}
@@ -2106,6 +2114,12 @@ class ContactGNTrainer(Trainer):
                                     "loss": None, "consistency": c, "diverged": True})
                 return 0
         self._remember(end.get("state"), start, ages + cfg.horizon)
+        if self._ramp_clock is None:
+            # the clock's ramp starts now, over the budget left (setup and compiling spent)
+            spent = time.perf_counter() - self._update_began
+            left = (self._budget_seconds if self.remaining_seconds is None
+                    else self.remaining_seconds - spent)
+            self._ramp_clock = (time.perf_counter(), max(left, 1e-3))
         self._updates += 1
         now = time.perf_counter() - self._t0
         if cfg.test_every_updates:
