@@ -522,7 +522,8 @@ def _fidelity_text(f: dict) -> str:
     return (f"plan {100 * f['plan_end']:.0f} %/{100 * f['plan_once']:.0f} %, MuJoCo open loop "
             f"{100 * f['open_end']:.0f} %/{100 * f['open_once']:.0f} %, closed "
             f"{100 * f['closed_end']:.0f} %/{100 * f['closed_once']:.0f} % (end/once), "
-            f"table's positive work {share}")
+            f"positive work: links {1000 * f['median_link_positive']:.3f} mJ, table "
+            f"{1000 * f['median_table_positive']:.3f} mJ ({share})")
 
 
 def _pool_main(args) -> int:

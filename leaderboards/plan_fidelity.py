@@ -24,12 +24,14 @@ where the closed loop does not is feedback that goes wrong.
 ``w`` the mean of the object's velocity and angular velocity before and after the step; a
 proposed moment ``tau`` does ``tau . w dt``. With gravity's, these add up to the change of the
 object's kinetic energy over the template's step (for a cube, whose inertia is the same about
-every axis, exactly). A static table is passive: its support does no work on an
-object at rest and its friction only takes energy out. The ``table_positive`` share is the
-table pairs' positive work over all pairs' positive work in the plan. Well above zero, the
-plan's table drives the object (the cheat of CubeTwoFinger's turning table pair, README's
-contact_gn section); the fingers must then do what the table did, or MuJoCo's object does not
-move. Free objects only (the cube tasks): a hinged object's pose is not set in MuJoCo."""
+every axis, exactly). A static table is passive: its support does no work on an object at
+rest and its friction only takes energy out. The ``table_positive`` share is the table pairs'
+positive work over all pairs' positive work in the plan, reported with the median positive
+work of the links and of the table per seed (a share says little where the links do next to
+nothing). A large share with the links doing little means the plan's table drives the object
+(the cheat of CubeTwoFinger's turning table pair, README's contact_gn section): the fingers
+would have to do what the table did, or MuJoCo's object does not move. Free objects only (the
+cube tasks): a hinged object's pose is not set in MuJoCo."""
 
 from __future__ import annotations
 
@@ -175,16 +177,21 @@ def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),
 
 def summary(res: dict) -> dict:
     """Success rates (fractions) of plan, open and closed loop at the end and once, the median
-    open-loop offsets from the plan, and the table's share of the plan's positive work
-    (pooled over the seeds; None where no pair did positive work)."""
+    open-loop offsets from the plan, the table's share of the plan's positive work (pooled
+    over the seeds; None where no pair did positive work), and the median positive work per
+    seed of the links and of the table (J)."""
     n = len(res)
     out = {f"{k}_{w}": sum(r[k][w] for r in res.values()) / n
            for k in ("plan", "open", "closed") for w in ("end", "once")}
     out["median_pos_error"] = float(np.median([r["pos_error"] for r in res.values()]))
     out["median_rot_error"] = float(np.median([r["rot_error"] for r in res.values()]))
-    pos = np.array([r["positive_work"] for r in res.values()]).sum(0)
+    pos = np.array([r["positive_work"] for r in res.values()])
     n_links = next(iter(res.values()))["n_links"]
-    out["table_positive"] = float(pos[n_links:].sum() / pos.sum()) if pos.sum() > 0 else None
+    total = pos.sum()
+    out["table_positive"] = float(pos[:, n_links:].sum() / total) if total > 0 else None
+    # per seed, in J: a share alone says little where the links do next to nothing
+    out["median_link_positive"] = float(np.median(pos[:, :n_links].sum(1)))
+    out["median_table_positive"] = float(np.median(pos[:, n_links:].sum(1)))
     out["seeds"] = n
     return out
 
@@ -230,8 +237,9 @@ def main(argv=None) -> int:
           f"{100 * s['plan_once']:.0f} %, open loop {100 * s['open_end']:.0f} % / "
           f"{100 * s['open_once']:.0f} %, closed loop {100 * s['closed_end']:.0f} % / "
           f"{100 * s['closed_once']:.0f} %; median offset {100 * s['median_pos_error']:.1f} cm "
-          f"{s['median_rot_error']:.2f} rad; the table's share of the plan's positive work "
-          f"{share}")
+          f"{s['median_rot_error']:.2f} rad; the plan's positive work on the object, median "
+          f"per seed: links {1000 * s['median_link_positive']:.3f} mJ, table "
+          f"{1000 * s['median_table_positive']:.3f} mJ (the table's share {share})")
     if a.json:
         from dexenvs.io import write_json
 

@@ -265,7 +265,8 @@ def test_the_plan_fidelity_script_scores_plans_and_balances_the_plans_energy(tmp
     assert s["seeds"] == 2 and all(s[f"{k}_end"] in (0.0, 0.5, 1.0)
                                    for k in ("plan", "open", "closed"))
     assert s["table_positive"] is None or 0.0 <= s["table_positive"] <= 1.0
-    assert "the table's share of the plan's positive work" in capsys.readouterr().out
+    assert s["median_link_positive"] >= 0.0 and s["median_table_positive"] >= 0.0
+    assert "the table's share" in capsys.readouterr().out
     assert plan_fidelity.main(["--policy", str(folder), "--steps", "0"]) == 2
     assert plan_fidelity.main(["--policy", str(folder), "--frozen", "0"]) == 2
     # the bench scores each proposed-contact run's plan on the first frozen seeds (a penalty
