@@ -225,6 +225,16 @@ class ContactGNConfig:
     never moves the object; with ``friction_model=coulomb`` a sliding turn meets the ``slip``
     term's Coulomb rule by construction. The normal force stays proposed (``passive_table``
     limits it). Saved with the policy."""
+    pusher_limit: bool = False
+    """A link pushes the object only as fast as it moves itself: each link pair's force is
+    scaled down where it would leave its point on the object moving away from the link,
+    along the contact normal, faster than the link's own point moves over the step
+    (:func:`pusher_limit`; saved with the policy, which deploys the same forces). Without it,
+    the faithful CubeTwoFinger template (every table moment passive, cone forces) turned the
+    cube by one-step kicks: 0.1-0.2 N at the fingertips spun it to 38 rad/s for one 0.04 s
+    step, and MuJoCo's open loop ended 1.05-1.33 rad from those plans (README, contact_gn
+    section). ``slip`` only pays for one step's separation under load, where the task gains
+    for the rest of the rollout. A free object only (not WheelTurn's wheel)."""
     passive_face_ramp: bool = False
     """With ``passive_face``: in training the torsion's bound is ``c mu r f_n``, ``c`` the
     consistency weight of the continuation, so early on a light push turns the object and its
@@ -418,6 +428,9 @@ class ContactGNConfig:
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0 (0: follow the clock), got "
                                  f"{getattr(self, name)!r}")
+        if self.pusher_limit and self.contact_model != "proposed":
+            raise ValueError("pusher_limit limits proposed link forces; contact_model="
+                             f"{self.contact_model!r} proposes none")
         if self.compile and self.contact_model != "proposed":
             raise ValueError("compile compiles the proposed-contact step; contact_model="
                              f"{self.contact_model!r} runs eager")
@@ -1018,6 +1031,78 @@ def passive_support(template, state, forces):
     return torch.cat([forces[:, :n_links], table * scale[:, None, None]], 1)
 
 
+def pusher_limit(template, state, qdot, contacts, link_poses=None):
+    """``contacts`` with each link pair's force (and torsion) scaled by a factor in [0, 1],
+    where needed, so that the link's push leaves its point on the object moving away from the
+    link, along the contact normal, no faster than the link's own point moves over the step.
+    A kinematic fingertip pushes an object point only as fast as it moves itself (an
+    inelastic push, the velocity level of a unilateral contact); a larger proposed force would
+    break the contact within the step. Without it, the template's fingertips spun
+    CubeTwoFinger's 36 g cube to 38 rad/s with 0.1-0.2 N in one 0.04 s step, a kick MuJoCo's
+    position-servoed fingers cannot give (README, contact_gn section).
+
+    Per link ``k`` (inward normal ``n_k`` at its object point, ``r_k`` from the centre of
+    mass): the separation rate after the step is ``a_k + s_k b_k``, where ``a_k`` is that of
+    the object moved by gravity, the table pairs and the other links' forces, less the
+    link point's velocity (from the joints after ``qdot``), and ``b_k`` the part of link
+    ``k``'s own force along ``n_k``. A pushing link with ``a_k + b_k > 0`` gets
+    ``s_k = clip(-a_k / b_k, 0, 1)``: one pass, each link against the others' unscaled
+    forces, so the scaling errs towards less force. Pulls (``f . n_k < 0``) are left to the
+    ``cone`` residual and slip along the face to ``slip``. A free object only."""
+    import torch
+
+    from trainers.contact_gn.template import quat_to_mat, rotate
+
+    t = template
+    n_links = len(t.link_names)
+    if link_poses is None:
+        link_poses = t.link_poses(state.q)
+    q_next, _ = t.robot_step(state.q, state.lag, qdot)
+    pos_n, mat_n = t.link_poses(q_next)
+    partner = contacts.partner_points[:, :n_links]
+    v_link = (pos_n + rotate(mat_n, partner) - link_poses[0]
+              - rotate(link_poses[1], partner)) / t.dt
+    rot = quat_to_mat(state.quat)
+    r = rotate(rot.unsqueeze(1), contacts.obj_points)  # (B, K, 3) from the centre of mass
+    normals = -rotate(rot.unsqueeze(1), t.object_shape.normal(contacts.obj_points[:, :n_links]))
+    f = contacts.forces
+    f_links = f[:, :n_links]
+    inertia = rot @ t.inertia @ rot.transpose(-1, -2)
+
+    def spin(moment):  # the angular velocity change over the step of a moment (B, ..., 3)
+        inv = torch.linalg.inv(inertia)
+        shape = (inv.shape[0],) + (1,) * (moment.dim() - 2) + (3, 3)
+        return t.dt * (inv.reshape(shape) @ moment.unsqueeze(-1)).squeeze(-1)
+
+    own_moment = torch.linalg.cross(r[:, :n_links], f_links, dim=-1)  # (B, L, 3)
+    if contacts.link_torsion is not None:
+        own_moment = own_moment + contacts.link_torsion.unsqueeze(-1) * contacts.link_axes
+    rest = torch.linalg.cross(r[:, n_links:], f[:, n_links:], dim=-1).sum(1)
+    table = contacts.table_torque()
+    if table is not None:
+        rest = rest + table
+    gyro = torch.linalg.cross(state.omega, rotate(inertia, state.omega), dim=-1)
+    # the object's velocities after the step under everything but the links, then each link's
+    # own part
+    vel = state.vel + t.dt * (t.gravity + f[:, n_links:].sum(1) / t.mass)
+    omega = state.omega + spin(rest - gyro)
+    dv = t.dt * f_links / t.mass  # (B, L, 3)
+    dw = spin(own_moment)  # (B, L, 3)
+    all_v, all_w = vel + dv.sum(1), omega + dw.sum(1)
+    others_v = all_v.unsqueeze(1) - dv  # (B, L, 3): everything but link k itself
+    others_w = all_w.unsqueeze(1) - dw
+    rl = r[:, :n_links]
+    a = ((others_v + torch.linalg.cross(others_w, rl, dim=-1) - v_link) * normals).sum(-1)
+    b = ((dv + torch.linalg.cross(dw, rl, dim=-1)) * normals).sum(-1)
+    pushing = (f_links * normals).sum(-1) > 0
+    cap = pushing & (b > 1e-12) & (a + b > 0)
+    scale = torch.where(cap, (-a / b.clamp_min(1e-12)).clamp(0.0, 1.0), torch.ones_like(a))
+    contacts.forces = torch.cat([f_links * scale.unsqueeze(-1), f[:, n_links:]], 1)
+    if contacts.link_torsion is not None:
+        contacts.link_torsion = contacts.link_torsion * scale
+    return contacts
+
+
 def face_support(template, state, contacts, friction: float, torsion_scale: float = 1.0):
     """The table face's passive friction and moments on the object: ``(obj_points (B, K, 3),
     partner_points (B, K, 3), forces (B, K, 3), torsion (B, P), tipping (B, 3))``.
@@ -1083,7 +1168,7 @@ def face_support(template, state, contacts, friction: float, torsion_scale: floa
 def decode(template, out, state, output_scale, velocity_scale, anchors, *,
            force_model: str = "free", friction: float = 0.8, balance: bool = False,
            link_poses=None, passive_table: bool = False, gap_gate: float = 0.0,
-           face_scale: float = 1.0):
+           face_scale: float = 1.0, pusher: bool = False):
     """Network output -> (joint velocities, Contacts). Link pairs' points are offsets from the
     nearest points of link and object (``anchors``, from :func:`encode`). ``force_model``: as
     :class:`ContactGNConfig` has it; ``friction``: the cone's ``mu`` (``Weights.friction``);
@@ -1092,7 +1177,9 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
     ``gap_gate``: scale the link pairs' forces and moments by their gaps (see
     :class:`ContactGNConfig`); ``passive_table``: then limit the table's push
     (:func:`passive_support`); ``face_scale``: the passive face's torsion bound factor
-    (:func:`face_support`). With the template's ``link_torsion`` the contacts also carry
+    (:func:`face_support`); ``pusher``: limit each link's push to its own motion
+    (:func:`pusher_limit`, before the passive table). With the template's ``link_torsion`` the
+    contacts also carry
     each link's moment about its contact normal (``Contacts.link_torsion``, ``link_axes``),
     which ``balance`` corrects too."""
     import torch
@@ -1176,6 +1263,8 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
             contacts.forces, contacts.link_torsion = balance_forces(
                 template, state, world, contacts.forces, wrench, gaps, contacts.table_torque(),
                 twists=(contacts.link_axes, contacts.link_torsion), gate=gate)
+    if pusher:
+        contacts = pusher_limit(template, state, qdot, contacts, link_poses)
     if passive_table and template.table_z is not None:
         contacts.forces = passive_support(template, state, contacts.forces)
     if getattr(template, "passive_face", False):
@@ -1211,7 +1300,7 @@ def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, wei
                   consistency: float, *, output_scale: float, velocity_scale: float,
                   force_model: str = "free", friction_model: str = "stick",
                   balance: bool = False, passive_table: bool = False,
-                  gap_gate: float = 0.0, face_scale: float = 1.0):
+                  gap_gate: float = 0.0, face_scale: float = 1.0, pusher: bool = False):
     """One step of a contact-proposal rollout from the outputs ``out`` (B, n_outputs) at
     ``state`` (its :meth:`~trainers.contact_gn.template.TemplateModel.body_poses` ``poses``
     and :func:`encode` ``anchors``): decode them, step the template, and weigh the step's
@@ -1229,7 +1318,7 @@ def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, wei
     qdot, contacts = decode(t, out, state, output_scale, velocity_scale, anchors,
                             force_model=force_model, friction=weights.friction,
                             balance=balance, passive_table=passive_table, gap_gate=gap_gate,
-                            face_scale=face_scale,
+                            face_scale=face_scale, pusher=pusher,
                             link_poses=(poses[0][:, :n_links], poses[1][:, :n_links]))
     world = state.pos.unsqueeze(1) + torch.einsum(
         "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
@@ -1258,9 +1347,10 @@ class ContactGNPolicy(BasePolicy):
                  passive_table: bool = False, robot_state: str = "measured",
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
                  servo_lag: bool = False, gap_gate: float = 0.0,
-                 passive_face: bool = False, **info) -> None:
+                 passive_face: bool = False, pusher_limit: bool = False, **info) -> None:
         super().__init__(**info)
         self.passive_face = bool(passive_face)
+        self.pusher_limit = bool(pusher_limit)
         if not (isinstance(gap_gate, int | float) and math.isfinite(gap_gate) and gap_gate >= 0):
             raise CheckpointError(f"gap_gate must be a finite number >= 0, got {gap_gate!r}")
         self.gap_gate = float(gap_gate)
@@ -1415,7 +1505,8 @@ class ContactGNPolicy(BasePolicy):
             return decode(t, out, state, self.output_scale, self.velocity_scale, anchors,
                           force_model=self.force_model, friction=self.friction,
                           balance=self.balance, passive_table=self.passive_table,
-                          gap_gate=self.gap_gate, link_poses=(poses[0][:, :n], poses[1][:, :n]))
+                          gap_gate=self.gap_gate, pusher=self.pusher_limit,
+                          link_poses=(poses[0][:, :n], poses[1][:, :n]))
 
     def follow_plan(self, steps: int) -> None:
         """Plan ``steps`` steps from the bound env's current state in the template (as
@@ -1479,7 +1570,7 @@ class ContactGNPolicy(BasePolicy):
                 qdot, c = decode(t, self.net(x), state, self.output_scale, self.velocity_scale,
                                  anchors, force_model=self.force_model, friction=self.friction,
                                  balance=self.balance, passive_table=self.passive_table,
-                                 gap_gate=self.gap_gate,
+                                 gap_gate=self.gap_gate, pusher=self.pusher_limit,
                                  link_poses=(poses[0][:, :n], poses[1][:, :n]))
                 world = state.pos.unsqueeze(1) + torch.einsum(
                     "bij,bkj->bki", quat_to_mat(state.quat), c.obj_points)
@@ -1530,7 +1621,8 @@ class ContactGNPolicy(BasePolicy):
                 "balance": self.balance, "passive_table": self.passive_table,
                 "robot_state": self.robot_state, "link_torsion": self.link_torsion,
                 "command_margin": self.command_margin, "servo_lag": self.servo_lag,
-                "gap_gate": self.gap_gate, "passive_face": self.passive_face}
+                "gap_gate": self.gap_gate, "passive_face": self.passive_face,
+                "pusher_limit": self.pusher_limit}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1562,7 +1654,8 @@ class ContactGNPolicy(BasePolicy):
                    command_margin=extra.get("command_margin", COMMAND_MARGIN),
                    servo_lag=bool(extra.get("servo_lag", False)),
                    gap_gate=extra.get("gap_gate", 0.0),
-                   passive_face=bool(extra.get("passive_face", False)), **kw,
+                   passive_face=bool(extra.get("passive_face", False)),
+                   pusher_limit=bool(extra.get("pusher_limit", False)), **kw,
                    **cls._common(manifest))
 
 
@@ -1615,6 +1708,9 @@ class ContactGNTrainer(Trainer):
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
                                  f"{env_id} needs contact_model='proposed'")
+            if cfg.pusher_limit and self.template.hinge:
+                raise ValueError(f"pusher_limit moves a free object; the wheel of {env_id} "
+                                 "turns on a hinge")
             if cfg.balance and self.template.hinge:
                 raise ValueError(f"balance proposes the whole contact wrench on a free object; "
                                  f"the hinge of {env_id} takes part of it")
@@ -1880,7 +1976,7 @@ class ContactGNTrainer(Trainer):
             output_scale=cfg.output_scale, velocity_scale=cfg.velocity_scale,
             force_model=cfg.force_model, friction_model=cfg.friction_model,
             balance=cfg.balance, passive_table=cfg.passive_table, gap_gate=gap_gate,
-            face_scale=face_scale)
+            face_scale=face_scale, pusher=cfg.pusher_limit)
         return state, poses, terms
 
     def _step(self, params, state, poses, gpos, gquat, consistency, gap_gate, face_scale):
@@ -2184,6 +2280,6 @@ class ContactGNTrainer(Trainer):
                                robot_state=cfg.robot_state, link_torsion=cfg.link_torsion,
                                command_margin=cfg.command_margin, servo_lag=cfg.servo_lag,
                                gap_gate=cfg.gap_gate, passive_face=cfg.passive_face,
-                               output_scale=cfg.output_scale,
+                               pusher_limit=cfg.pusher_limit, output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())

@@ -1,0 +1,149 @@
+"""``contact_gn`` ``pusher_limit``: a link pushes the object only as fast as it moves itself."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+import trainers  # noqa: E402
+from trainers.contact_gn.residuals import Contacts  # noqa: E402
+from trainers.contact_gn.template import quat_to_mat, rotate  # noqa: E402
+from trainers.contact_gn.trainer import pusher_limit  # noqa: E402
+
+ENV = "dexenvs/CubeTwoFinger-v1"
+
+
+@pytest.fixture(scope="module")
+def setup():
+    """A template of ``ENV`` and a reset state of its pool, the cube at rest on the table."""
+    trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
+                            hidden=(8,), test_rollouts=2)
+    trainer.env_id = ENV
+    trainer._budget_seconds = 10.0
+    trainer._setup(ENV, 0)
+    t = trainer.template
+    state = trainer._initial(trainer._pool, np.array([0]))
+    # exactly at rest (the settled reset creeps at micrometres a second)
+    state = dataclasses.replace(state, vel=torch.zeros_like(state.vel),
+                                omega=torch.zeros_like(state.omega))
+    return t, state
+
+
+def _contacts(t, state, points, forces):
+    """Contacts with the links' object points ``points`` (L, 3; object frame) and world forces
+    ``forces`` (L, 3), the partners at the link origins, and the table pair carrying the
+    cube's weight below its centre."""
+    n_links = len(t.link_names)
+    k = t.n_pairs
+    obj = torch.zeros(1, k, 3, dtype=t.dtype)
+    obj[0, :n_links] = torch.as_tensor(np.array(points), dtype=t.dtype)
+    obj[0, n_links:, 2] = -float(t.object_shape.half[2])
+    partner = torch.zeros(1, k, 3, dtype=t.dtype)
+    f = torch.zeros(1, k, 3, dtype=t.dtype)
+    f[0, :n_links] = torch.as_tensor(forces, dtype=t.dtype)
+    f[0, n_links:, 2] = t.mass * t.gravity_norm / (k - n_links)
+    return Contacts(obj, partner, f)
+
+
+def _separation(t, state, qdot, contacts, link: int) -> float:
+    """The rate (m/s) at which link ``link``'s point on the object moves away from the link
+    along the contact normal after the template's step under ``contacts``."""
+    world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1),
+                                            contacts.obj_points)
+    nxt = t.step(state, qdot, world, contacts.forces)
+    rot = quat_to_mat(state.quat)[0]
+    r = rot @ contacts.obj_points[0, link]
+    normal = -rot @ t.object_shape.normal(contacts.obj_points[0, link:link + 1])[0]
+    v_obj = nxt.vel[0] + torch.linalg.cross(nxt.omega[0], r, dim=-1)
+    pos0, mat0 = t.link_poses(state.q)
+    pos1, mat1 = t.link_poses(nxt.q)
+    p = contacts.partner_points[0, link]
+    v_link = (pos1[0, link] + mat1[0, link] @ p - pos0[0, link] - mat0[0, link] @ p) / t.dt
+    return float((v_obj - v_link) @ normal)
+
+
+def _face_point(t, state, direction, offset):
+    """The object-frame point on the face whose outward normal is nearest world
+    ``direction``, ``offset`` (object frame) from its centre, and the inward world normal."""
+    rot = quat_to_mat(state.quat)[0]
+    half = t.object_shape.half
+    local = rot.T @ torch.as_tensor(direction, dtype=t.dtype)
+    axis = int(local.abs().argmax())
+    point = torch.as_tensor(offset, dtype=t.dtype).clone()
+    point[axis] = float(half[axis]) * float(torch.sign(local[axis]))
+    normal = -rot @ t.object_shape.normal(point[None])[0]
+    return point, normal
+
+
+def test_a_still_finger_cannot_kick_the_cube_but_a_squeeze_stands(setup):
+    """A 0.5 N push at a face point off its centre from a link that does not move spins the
+    cube away from it; the limit takes that push to zero. Two equal pushes on opposite
+    faces through the centre (a squeeze) move no point away and are left whole."""
+    t, state = setup
+    qdot = torch.zeros_like(state.q)
+    point, normal = _face_point(t, state, [1.0, 0.0, 0.0], [0.0, 0.012, 0.0])
+    forces = np.zeros((len(t.link_names), 3))
+    forces[0] = 0.5 * normal.numpy()
+    kick = _contacts(t, state, [point.numpy(), [0, 0, 0]], forces)
+    assert _separation(t, state, qdot, kick, 0) > 0.05  # unlimited: the cube flies off
+    limited = pusher_limit(t, state, qdot, _contacts(t, state, [point.numpy(), [0, 0, 0]],
+                                                      forces))
+    assert float(limited.forces[0, 0].norm()) == pytest.approx(0.0, abs=1e-12)
+    assert _separation(t, state, qdot, limited, 0) == pytest.approx(0.0, abs=1e-9)
+    assert torch.equal(limited.forces[0, 2:], kick.forces[0, 2:])  # the table is not touched
+
+    p0, n0 = _face_point(t, state, [1.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    p1, n1 = _face_point(t, state, [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0])
+    squeeze = np.stack([0.5 * n0.numpy(), 0.5 * n1.numpy()])
+    held = pusher_limit(t, state, qdot, _contacts(t, state, [p0.numpy(), p1.numpy()],
+                                                   squeeze))
+    np.testing.assert_allclose(held.forces[0, :2].numpy(), squeeze, atol=1e-12)
+
+
+def test_a_moving_finger_pushes_the_cube_exactly_as_fast_as_it_moves(setup):
+    """A link moving into a face: a small push is left whole (the face still falls behind
+    the link), a large one is cut to the force after which the face's point moves away from
+    the link at exactly the link's speed, zero separation."""
+    t, state = setup
+    link = 0
+    qdot = torch.zeros_like(state.q)
+    qdot[0, :] = 0.3  # every joint at 0.3 rad/s: the first finger's link moves
+    pos0, _ = t.link_poses(state.q)
+    pos1, _ = t.link_poses(state.q + t.dt * qdot)
+    v_link = (pos1[0, link] - pos0[0, link]) / t.dt
+    assert float(v_link.norm()) > 0.01
+    point, normal = _face_point(t, state, (-v_link).numpy(), [0.0, 0.0, 0.0])
+    approach = float(v_link @ normal)
+    assert approach > 0  # the link moves into the face it pushes
+    for newtons, whole in ((1e-4, True), (5.0, False)):
+        forces = np.zeros((len(t.link_names), 3))
+        forces[link] = newtons * normal.numpy()
+        c = pusher_limit(t, state, qdot, _contacts(t, state, [point.numpy(), [0, 0, 0]],
+                                                    forces))
+        got = float(c.forces[0, link].norm())
+        if whole:
+            assert got == pytest.approx(newtons, rel=1e-12)
+            assert _separation(t, state, qdot, c, link) < 0
+        else:
+            assert 0 < got < newtons
+            assert _separation(t, state, qdot, c, link) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_pusher_limit_trains_deploys_and_is_refused_where_it_cannot_apply(tmp_path):
+    policy = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
+                           hidden=(8,), test_rollouts=2, pusher_limit=True).fit(
+        ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    assert policy.pusher_limit
+    policy.save(tmp_path / "p")
+    again = trainers.load_policy(tmp_path / "p")
+    assert again.pusher_limit
+    with pytest.raises(ValueError, match="pusher_limit limits proposed link forces"):
+        trainers.make("contact_gn", contact_model="penalty", pusher_limit=True)
+    with pytest.raises(ValueError, match="pusher_limit moves a free object"):
+        trainers.make("contact_gn", pusher_limit=True, pool=2, batch=2, horizon=2,
+                      hidden=(8,), test_rollouts=2).fit(
+            "dexenvs/WheelTurn-v1", trainers.Budget(seconds=1), seed=0, progress=False)
