@@ -81,7 +81,8 @@ def _face_point(t, state, direction, offset):
 
 def test_a_still_finger_cannot_kick_the_cube_but_a_squeeze_stands(setup):
     """A 0.5 N push at a face point off its centre from a link that does not move spins the
-    cube away from it; the limit takes that push to zero. Two equal pushes on opposite
+    cube away from it; the limit takes that push to zero, whatever the table proposes against
+    it. Two equal pushes on opposite
     faces through the centre (a squeeze) move no point away and are left whole."""
     t, state = setup
     qdot = torch.zeros_like(state.q)
@@ -95,6 +96,17 @@ def test_a_still_finger_cannot_kick_the_cube_but_a_squeeze_stands(setup):
     assert float(limited.forces[0, 0].norm()) == pytest.approx(0.0, abs=1e-12)
     assert _separation(t, state, qdot, limited, 0) == pytest.approx(0.0, abs=1e-9)
     assert torch.equal(limited.forces[0, 2:], kick.forces[0, 2:])  # the table is not touched
+    # a proposed table moment and friction against the kick do not buy it back: only the
+    # table's vertical push counts (a passive face replaces the rest after the limit)
+    bought = _contacts(t, state, [point.numpy(), [0, 0, 0]], forces)
+    world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1),
+                                            kick.obj_points)
+    turn = float(torch.sign(t.step(state, qdot, world, kick.forces).omega[0, 2]))
+    assert turn != 0
+    bought.torsion = torch.full((1, t.n_pairs - len(t.link_names)), -turn, dtype=t.dtype)
+    bought.forces[0, 2, :2] = -kick.forces[0, 0, :2]
+    bought = pusher_limit(t, state, qdot, bought)
+    assert float(bought.forces[0, 0].norm()) == pytest.approx(0.0, abs=1e-12)
 
     p0, n0 = _face_point(t, state, [1.0, 0.0, 0.0], [0.0, 0.0, 0.0])
     p1, n1 = _face_point(t, state, [-1.0, 0.0, 0.0], [0.0, 0.0, 0.0])

@@ -1045,9 +1045,13 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None):
     mass): the separation rate after the step is ``a_k + s_k b_k``, where ``a_k`` is that of
     the object moved by gravity, the table pairs and the other links' forces, less the
     link point's velocity (from the joints after ``qdot``), and ``b_k`` the part of link
-    ``k``'s own force along ``n_k``. A pushing link with ``a_k + b_k > 0`` gets
+    ``k``'s own force along ``n_k``. Of the table pairs only their vertical push counts: their
+    friction and moments can only hold the object back (``passive_face`` recomputes them after
+    this limit from the links' forces) or are a loophole of their own (proposed ones), and
+    counting the proposed ones let a network buy a fingertip kick with a large opposing table
+    torsion that ``passive_face`` then replaced. A pushing link with ``a_k + b_k > 0`` gets
     ``s_k = clip(-a_k / b_k, 0, 1)``: one pass, each link against the others' unscaled
-    forces, so the scaling errs towards less force. Pulls (``f . n_k < 0``) are left to the
+    forces. Both choices err towards less force. Pulls (``f . n_k < 0``) are left to the
     ``cone`` residual and slip along the face to ``slip``. A free object only."""
     import torch
 
@@ -1077,15 +1081,13 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None):
     own_moment = torch.linalg.cross(r[:, :n_links], f_links, dim=-1)  # (B, L, 3)
     if contacts.link_torsion is not None:
         own_moment = own_moment + contacts.link_torsion.unsqueeze(-1) * contacts.link_axes
-    rest = torch.linalg.cross(r[:, n_links:], f[:, n_links:], dim=-1).sum(1)
-    table = contacts.table_torque()
-    if table is not None:
-        rest = rest + table
     gyro = torch.linalg.cross(state.omega, rotate(inertia, state.omega), dim=-1)
-    # the object's velocities after the step under everything but the links, then each link's
-    # own part
-    vel = state.vel + t.dt * (t.gravity + f[:, n_links:].sum(1) / t.mass)
-    omega = state.omega + spin(rest - gyro)
+    # the object's velocities after the step under everything but the links (of the table
+    # pairs, only their vertical push), then each link's own part
+    support = torch.zeros_like(state.vel)
+    support[:, 2] = f[:, n_links:, 2].sum(-1)
+    vel = state.vel + t.dt * (t.gravity + support / t.mass)
+    omega = state.omega - spin(gyro)
     dv = t.dt * f_links / t.mass  # (B, L, 3)
     dw = spin(own_moment)  # (B, L, 3)
     all_v, all_w = vel + dv.sum(1), omega + dw.sum(1)
