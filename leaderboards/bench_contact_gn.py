@@ -521,7 +521,8 @@ def _fidelity_text(f: dict) -> str:
     share = "—" if f["table_positive"] is None else f"{100 * f['table_positive']:.0f} %"
     return (f"plan {100 * f['plan_end']:.0f} %/{100 * f['plan_once']:.0f} %, MuJoCo open loop "
             f"{100 * f['open_end']:.0f} %/{100 * f['open_once']:.0f} %, closed "
-            f"{100 * f['closed_end']:.0f} %/{100 * f['closed_once']:.0f} % (end/once), "
+            f"{100 * f['closed_end']:.0f} %/{100 * f['closed_once']:.0f} % (end/once), peak "
+            f"spin {f['max_peak_spin_plan']:.1f} | {f['max_peak_spin_open']:.1f} rad/s, "
             f"positive work: links {1000 * f['median_link_positive']:.3f} mJ, table "
             f"{1000 * f['median_table_positive']:.3f} mJ ({share})")
 

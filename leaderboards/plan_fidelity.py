@@ -14,8 +14,10 @@ For each seed the script resets the env and binds the policy, then
   (:meth:`~trainers.contact_gn.trainer.ContactGNPolicy.follow_plan`);
 * **closed loop**: resets once more and runs the policy as the harness does.
 
-It reports the success rate at the end and at any step of each, and how far MuJoCo's object
-(open loop) ends from the planned one: position (cm) and rotation (rad). A plan that succeeds
+It reports the success rate at the end and at any step of each, how far MuJoCo's object
+(open loop) ends from the planned one: position (cm) and rotation (rad), and the object's
+peak angular speed in the plan and in the open loop (a one-step kick of the template's light
+cube shows as tens of rad/s in the plan only). A plan that succeeds
 where the open loop does not is a template MuJoCo cannot follow; an open loop that succeeds
 where the closed loop does not is feedback that goes wrong.
 
@@ -48,7 +50,8 @@ def _quat_angle(a: np.ndarray, b: np.ndarray) -> float:
 
 def _plan(policy, steps: int):
     """The template plan from the bound env's state: ``(states, work, n_links)``, per step
-    the next state's (full qpos, object position, object quaternion), each pair's work on the
+    the next state's (full qpos, object position, object quaternion, object angular speed
+    rad/s), each pair's work on the
     object over the step (steps, K; J), and the number of link pairs (the table pairs follow
     them). A proposed moment's work is counted with its pair: the table's torsion and tipping
     moment with the first table pair, each link's torsion with its link."""
@@ -73,7 +76,7 @@ def _plan(policy, steps: int):
                                    * w).sum(-1) * t.dt
         work.append(per_pair.numpy().copy())
         states.append((t.full_qpos(nxt.q)[0].numpy().copy(), nxt.pos[0].numpy().copy(),
-                       nxt.quat[0].numpy().copy()))
+                       nxt.quat[0].numpy().copy(), float(nxt.omega[0].norm())))
     return states, np.array(work), n_links
 
 
@@ -89,7 +92,7 @@ def _score_plan(base, t, states) -> list[bool]:
     a = t.object_qpos
     out = []
     try:
-        for qpos, pos, quat in states:
+        for qpos, pos, quat, *_ in states:
             d.qpos[:] = qpos
             d.qpos[a:a + 3] = pos
             d.qpos[a + 3:a + 7] = quat
@@ -104,19 +107,23 @@ def _score_plan(base, t, states) -> list[bool]:
 
 def _run(env, policy, steps: int, plan: bool):
     """MuJoCo from the bound env's state: ``steps`` steps of the policy (``plan``: its template
-    plan, open loop). Returns the success at each step and the object's last (pos, quat)."""
+    plan, open loop). Returns the success at each step, the object's last (pos, quat) and its
+    peak angular speed (rad/s)."""
     base = env.unwrapped
     t = policy.template
     if plan:
         policy.follow_plan(steps)
-    success = []
+    success, peak = [], 0.0
+    d = t.object_dof
     for _ in range(steps):
         _, _, terminated, truncated, _ = env.step(policy.act(None))
         success.append(bool(base.task.evaluate(base).success))
+        peak = max(peak, float(np.linalg.norm(base.data.qvel[d + 3:d + 6])))
         if terminated or truncated:
             break
     a = t.object_qpos
-    return success, (base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy())
+    return (success, (base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy()),
+            peak)
 
 
 def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),
@@ -158,14 +165,15 @@ def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),
                 policy.bind(base)
                 policy.reset()
                 runs[name] = _run(env, policy, steps, open_loop)
-            open_ok, (pos, quat) = runs["open"]
-            _, plan_pos, plan_quat = states[len(open_ok) - 1]
+            open_ok, (pos, quat), open_peak = runs["open"]
+            _, plan_pos, plan_quat, _ = states[len(open_ok) - 1]
             out[int(seed)] = {
                 "plan": {"end": plan_ok[-1], "once": any(plan_ok)},
                 "open": {"end": open_ok[-1], "once": any(open_ok)},
                 "closed": {"end": runs["closed"][0][-1], "once": any(runs["closed"][0])},
                 "pos_error": float(np.linalg.norm(pos - plan_pos)),
                 "rot_error": _quat_angle(quat, plan_quat),
+                "peak_spin": {"plan": max(st[3] for st in states), "open": open_peak},
                 "work": work.sum(0).tolist(),
                 "positive_work": np.maximum(work, 0.0).sum(0).tolist(),
                 "n_links": n_links,
@@ -177,7 +185,8 @@ def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),
 
 def summary(res: dict) -> dict:
     """Success rates (fractions) of plan, open and closed loop at the end and once, the median
-    open-loop offsets from the plan, the table's share of the plan's positive work (pooled
+    open-loop offsets from the plan, the median and largest peak angular speed of the object in
+    the plan and in the open loop (rad/s), the table's share of the plan's positive work (pooled
     over the seeds; None where no pair did positive work), and the median positive work per
     seed of the links and of the table (J)."""
     n = len(res)
@@ -185,6 +194,10 @@ def summary(res: dict) -> dict:
            for k in ("plan", "open", "closed") for w in ("end", "once")}
     out["median_pos_error"] = float(np.median([r["pos_error"] for r in res.values()]))
     out["median_rot_error"] = float(np.median([r["rot_error"] for r in res.values()]))
+    for side in ("plan", "open"):  # the object's fastest turn: a one-step kick shows here
+        peaks = [r["peak_spin"][side] for r in res.values()]
+        out[f"median_peak_spin_{side}"] = float(np.median(peaks))
+        out[f"max_peak_spin_{side}"] = float(np.max(peaks))
     pos = np.array([r["positive_work"] for r in res.values()])
     n_links = next(iter(res.values()))["n_links"]
     total = pos.sum()
@@ -230,14 +243,18 @@ def main(argv=None) -> int:
                          for k in ("plan", "open", "closed"))
         work = " ".join(f"{1000 * w:+.2f}" for w in r["work"])
         print(f"  seed {seed}: {cells}  offset {100 * r['pos_error']:.1f} cm "
-              f"{r['rot_error']:.2f} rad  work {work}")
+              f"{r['rot_error']:.2f} rad  peak spin {r['peak_spin']['plan']:.1f} | "
+              f"{r['peak_spin']['open']:.1f} rad/s  work {work}")
     s = summary(res)
     share = "—" if s["table_positive"] is None else f"{100 * s['table_positive']:.0f} %"
     print(f"over {s['seeds']} seeds: plan {100 * s['plan_end']:.0f} % / "
           f"{100 * s['plan_once']:.0f} %, open loop {100 * s['open_end']:.0f} % / "
           f"{100 * s['open_once']:.0f} %, closed loop {100 * s['closed_end']:.0f} % / "
           f"{100 * s['closed_once']:.0f} %; median offset {100 * s['median_pos_error']:.1f} cm "
-          f"{s['median_rot_error']:.2f} rad; the plan's positive work on the object, median "
+          f"{s['median_rot_error']:.2f} rad; the cube's peak spin, median (largest): plan "
+          f"{s['median_peak_spin_plan']:.1f} ({s['max_peak_spin_plan']:.1f}) rad/s, open "
+          f"loop {s['median_peak_spin_open']:.1f} ({s['max_peak_spin_open']:.1f}) rad/s; "
+          f"the plan's positive work on the object, median "
           f"per seed: links {1000 * s['median_link_positive']:.3f} mJ, table "
           f"{1000 * s['median_table_positive']:.3f} mJ (the table's share {share})")
     if a.json:

@@ -242,17 +242,18 @@ def test_the_plan_fidelity_script_scores_plans_and_balances_the_plans_energy(tmp
             change = energy(nxt) - energy(st)
             assert work[k].sum() + gravity == pytest.approx(change, rel=1e-6, abs=1e-12), k
             assert states[k][1] == pytest.approx(nxt.pos[0].numpy())
+            assert states[k][3] == pytest.approx(float(nxt.omega[0].norm()))
         # the env's own state, scored as a plan, is scored as the task scores it; data kept
         qpos = base.data.qpos.copy()
         a = t.object_qpos
-        own = (qpos.copy(), qpos[a:a + 3].copy(), qpos[a + 3:a + 7].copy())
+        own = (qpos.copy(), qpos[a:a + 3].copy(), qpos[a + 3:a + 7].copy(), 0.0)
         base.task.goal_yaw = quat_yaw(own[2])  # the cube is where its goal is
         assert base.task.evaluate(base).success
         assert plan_fidelity._score_plan(base, t, [own]) == [True]
         np.testing.assert_array_equal(base.data.qpos, qpos)
         w, x, y, z = own[2]  # the same cube a half turn about the vertical: no success
-        assert plan_fidelity._score_plan(base, t, [(own[0], own[1], np.array([-z, -y, x, w]))]) \
-            == [False]
+        turned = (own[0], own[1], np.array([-z, -y, x, w]), 0.0)
+        assert plan_fidelity._score_plan(base, t, [turned]) == [False]
         assert base.task.evaluate(base).success
     finally:
         env.close()
@@ -266,6 +267,9 @@ def test_the_plan_fidelity_script_scores_plans_and_balances_the_plans_energy(tmp
                                    for k in ("plan", "open", "closed"))
     assert s["table_positive"] is None or 0.0 <= s["table_positive"] <= 1.0
     assert s["median_link_positive"] >= 0.0 and s["median_table_positive"] >= 0.0
+    for side in ("plan", "open"):
+        peaks = [r["peak_spin"][side] for r in res["seeds"].values()]
+        assert s[f"max_peak_spin_{side}"] == max(peaks) >= s[f"median_peak_spin_{side}"] >= 0
     assert "the table's share" in capsys.readouterr().out
     assert plan_fidelity.main(["--policy", str(folder), "--steps", "0"]) == 2
     assert plan_fidelity.main(["--policy", str(folder), "--frozen", "0"]) == 2
