@@ -44,6 +44,29 @@ def _distances(m, d, hand, obj_geoms, within: float) -> dict[str, float]:
     return best
 
 
+def load_plan_policy(policy_dir: str):
+    """The saved ``contact_gn`` policy at ``policy_dir`` (one with a template plan)."""
+    import trainers
+
+    policy = trainers.load_policy(policy_dir)
+    if getattr(policy, "template_rollout", None) is None:
+        raise ValueError(f"{policy_dir} is not a contact_gn policy (it has no template plan)")
+    return policy
+
+
+def reset_bound(env, policy, seed: int, env_id: str):
+    """Reset ``env`` with ``seed``, bind and reset ``policy`` to it, and return its template;
+    a hinged object is refused (its plan's pose cannot be written into MuJoCo's data)."""
+    env.reset(seed=int(seed))
+    policy.bind(env.unwrapped)
+    policy.reset()
+    t = policy.template
+    if t.hinge:
+        raise ValueError(f"{env_id}'s object turns on a hinge; the plan's object pose cannot be "
+                         "set in MuJoCo's data (a free object only: the cube tasks)")
+    return t
+
+
 def measure(policy_dir: str, env_id: str = "CubeGrasp-v2", seeds=(0,), steps: int = 12,
             within: float = 0.01) -> dict:
     """``{seed: {body: {"plan": [d per step], "mujoco": [d per step]}}}`` (metres; ``None``
@@ -52,29 +75,19 @@ def measure(policy_dir: str, env_id: str = "CubeGrasp-v2", seeds=(0,), steps: in
     import mujoco
 
     import dexenvs  # noqa: F401
-    import trainers
 
     if steps < 1:
         raise ValueError(f"steps must be >= 1, got {steps}")
     if not within > 0:
         raise ValueError(f"within must be > 0 (m), got {within}")
-    policy = trainers.load_policy(policy_dir)
-    if getattr(policy, "template_rollout", None) is None:
-        raise ValueError(f"{policy_dir} is not a contact_gn policy (it has no template plan)")
+    policy = load_plan_policy(policy_dir)
     env = gym.make(env_id if env_id.startswith("dexenvs/") else f"dexenvs/{env_id}")
     out: dict = {}
     try:
         base = env.unwrapped
         m = base.model
         for seed in seeds:
-            env.reset(seed=int(seed))
-            policy.bind(base)
-            policy.reset()
-            t = policy.template
-            if t.hinge:
-                raise ValueError(f"{env_id}'s object turns on a hinge; the plan's object pose "
-                                 "cannot be set in MuJoCo's data (a free object only: the "
-                                 "cube tasks)")
+            t = reset_bound(env, policy, seed, env_id)
             obj = m.body(t.object_body).id
             obj_geoms = _geoms(m, {obj})
             robot = {int(m.geom_bodyid[g]) for g in range(m.ngeom)

@@ -135,11 +135,9 @@ def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),
     import gymnasium as gym
 
     import dexenvs  # noqa: F401
-    import trainers
+    from leaderboards.plan_clearance import load_plan_policy, reset_bound
 
-    policy = trainers.load_policy(policy_dir)
-    if getattr(policy, "template_rollout", None) is None:
-        raise ValueError(f"{policy_dir} is not a contact_gn policy (it has no template plan)")
+    policy = load_plan_policy(policy_dir)
     env = gym.make(env_id if env_id.startswith("dexenvs/") else f"dexenvs/{env_id}")
     try:
         if steps is None:
@@ -149,21 +147,12 @@ def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),
         base = env.unwrapped
         out: dict = {}
         for seed in seeds:
-            env.reset(seed=int(seed))
-            policy.bind(base)
-            policy.reset()
-            t = policy.template
-            if t.hinge:
-                raise ValueError(f"{env_id}'s object turns on a hinge; the plan's object pose "
-                                 "cannot be set in MuJoCo's data (a free object only: the "
-                                 "cube tasks)")
+            t = reset_bound(env, policy, seed, env_id)
             states, work, n_links = _plan(policy, steps)
             plan_ok = _score_plan(base, t, states)
             runs = {}
             for name, open_loop in (("open", True), ("closed", False)):
-                env.reset(seed=int(seed))
-                policy.bind(base)
-                policy.reset()
+                reset_bound(env, policy, seed, env_id)
                 runs[name] = _run(env, policy, steps, open_loop)
             open_ok, (pos, quat), open_peak = runs["open"]
             _, plan_pos, plan_quat, _ = states[len(open_ok) - 1]
