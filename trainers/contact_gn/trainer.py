@@ -234,7 +234,9 @@ class ContactGNConfig:
     cube by one-step kicks: 0.1-0.2 N at the fingertips spun it to 38 rad/s for one 0.04 s
     step, and MuJoCo's open loop ended 1.05-1.33 rad from those plans (README, contact_gn
     section). ``slip`` only pays for one step's separation under load, where the task gains
-    for the rest of the rollout. A free object only (not WheelTurn's wheel)."""
+    for the rest of the rollout. With the limit those plans turned nothing (the no-turn
+    optimum, 0 % in MuJoCo), and Adam at 1e-3 blew up in 2 of 4 runs. A free object only (not
+    WheelTurn's wheel)."""
     passive_face_ramp: bool = False
     """With ``passive_face``: in training the torsion's bound is ``c mu r f_n``, ``c`` the
     consistency weight of the continuation, so early on a light push turns the object and its
@@ -1072,9 +1074,9 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None):
     f = contacts.forces
     f_links = f[:, :n_links]
     inertia = rot @ t.inertia @ rot.transpose(-1, -2)
+    inv = torch.linalg.inv(inertia)
 
     def spin(moment):  # the angular velocity change over the step of a moment (B, ..., 3)
-        inv = torch.linalg.inv(inertia)
         shape = (inv.shape[0],) + (1,) * (moment.dim() - 2) + (3, 3)
         return t.dt * (inv.reshape(shape) @ moment.unsqueeze(-1)).squeeze(-1)
 
@@ -1181,9 +1183,8 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
     (:func:`passive_support`); ``face_scale``: the passive face's torsion bound factor
     (:func:`face_support`); ``pusher``: limit each link's push to its own motion
     (:func:`pusher_limit`, before the passive table). With the template's ``link_torsion`` the
-    contacts also carry
-    each link's moment about its contact normal (``Contacts.link_torsion``, ``link_axes``),
-    which ``balance`` corrects too."""
+    contacts also carry each link's moment about its contact normal (``Contacts.link_torsion``,
+    ``link_axes``), which ``balance`` corrects too."""
     import torch
 
     from trainers.contact_gn.residuals import Contacts
@@ -2246,8 +2247,6 @@ class ContactGNTrainer(Trainer):
                            for k, v in self.net.state_dict().items()})
 
     def _policy(self) -> ContactGNPolicy:
-        weights = {k: v.detach().cpu().double().numpy().copy()
-                   for k, v in self.net.state_dict().items()}
         cfg = self.config
         if self._curve and "test_loss" not in self._curve[-1]:
             self._curve[-1]["test_loss"] = self.test_loss()
@@ -2263,6 +2262,9 @@ class ContactGNTrainer(Trainer):
                             and self._curve[-1].get("test_loss") is not None
                             else "blown up")
             weights = {k: v.copy() for k, v in self._best[2].items()}
+        else:
+            weights = {k: v.detach().cpu().double().numpy().copy()
+                       for k, v in self.net.state_dict().items()}
         for point in self._curve:  # the point whose parameters deploy, marked in the curve
             point.pop("deployed", None)
             if self._best is not None and point["updates"] == self._best[1]:
