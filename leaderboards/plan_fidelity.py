@@ -55,29 +55,42 @@ def _plan(policy, steps: int):
     object over the step (steps, K; J), and the number of link pairs (the table pairs follow
     them). A proposed moment's work is counted with its pair: the table's torsion and tipping
     moment with the first table pair, each link's torsion with its link."""
+    t = policy.template
+    state, gp, gq = policy._rollout_start("imagine", steps)
+    states, work = [], []
+    for st, _, c, nxt in policy.template_rollout(state, gp, gq, steps):
+        work.append(step_work(t, st, c, nxt)[0])
+        states.append(planned_state(t, nxt))
+    return states, np.array(work), len(t.link_names)
+
+
+def planned_state(t, nxt, b: int = 0) -> tuple:
+    """Rollout ``b`` of the template state ``nxt`` as :func:`_score_plan` takes it: (full
+    qpos, object position, object quaternion, object angular speed rad/s)."""
+    return (t.full_qpos(nxt.q)[b].numpy().copy(), nxt.pos[b].numpy().copy(),
+            nxt.quat[b].numpy().copy(), float(nxt.omega[b].norm()))
+
+
+def step_work(t, st, c, nxt) -> np.ndarray:
+    """Each pair's work (J) on the object over the template's step from ``st`` to ``nxt``
+    under the contacts ``c``, per rollout (B, K): the module's doc says how it is counted."""
     import torch
 
     from trainers.contact_gn.template import quat_to_mat
 
-    t = policy.template
     n_links = len(t.link_names)
-    state, gp, gq = policy._rollout_start("imagine", steps)
-    states, work = [], []
-    for st, _, c, nxt in policy.template_rollout(state, gp, gq, steps):
-        r = torch.einsum("bij,bkj->bki", quat_to_mat(st.quat), c.obj_points)[0]  # (K, 3)
-        v, w = 0.5 * (st.vel[0] + nxt.vel[0]), 0.5 * (st.omega[0] + nxt.omega[0])
-        point_vel = v.unsqueeze(0) + torch.linalg.cross(w.expand_as(r), r, dim=-1)
-        per_pair = (c.forces[0] * point_vel).sum(-1) * t.dt  # (K,)
+    with torch.no_grad():
+        r = torch.einsum("bij,bkj->bki", quat_to_mat(st.quat), c.obj_points)  # (B, K, 3)
+        v, w = 0.5 * (st.vel + nxt.vel), 0.5 * (st.omega + nxt.omega)
+        point_vel = v.unsqueeze(1) + torch.linalg.cross(w.unsqueeze(1).expand_as(r), r, dim=-1)
+        per_pair = (c.forces * point_vel).sum(-1) * t.dt  # (B, K)
         table = c.table_torque()
-        if table is not None and per_pair.shape[0] > n_links:
-            per_pair[n_links] += (table[0] * w).sum() * t.dt
+        if table is not None and per_pair.shape[1] > n_links:
+            per_pair[:, n_links] += (table * w).sum(-1) * t.dt
         if c.link_torsion is not None:
-            per_pair[:n_links] += (c.link_torsion[0].unsqueeze(-1) * c.link_axes[0]
-                                   * w).sum(-1) * t.dt
-        work.append(per_pair.numpy().copy())
-        states.append((t.full_qpos(nxt.q)[0].numpy().copy(), nxt.pos[0].numpy().copy(),
-                       nxt.quat[0].numpy().copy(), float(nxt.omega[0].norm())))
-    return states, np.array(work), n_links
+            per_pair[:, :n_links] += (c.link_torsion.unsqueeze(-1) * c.link_axes
+                                      * w.unsqueeze(1)).sum(-1) * t.dt
+    return per_pair.numpy().copy()
 
 
 def _score_plan(base, t, states) -> list[bool]:

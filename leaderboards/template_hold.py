@@ -162,7 +162,6 @@ def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
         ContactGNConfig,
         encode,
         initial_network,
-        residual_weights,
         wrench_index,
     )
 
@@ -176,10 +175,7 @@ def run(states: dict, *, starts=("network", "expert"), solver: str = "adam",
     gpos = torch.as_tensor(states["goal_pos"], dtype=t.dtype)
     gquat = None if states["goal_quat"] is None else torch.as_tensor(states["goal_quat"],
                                                                       dtype=t.dtype)
-    problem = OpenLoop(t, residual_weights(cfg), start, gpos, gquat, horizon=horizon,
-                       output_scale=cfg.output_scale, velocity_scale=cfg.velocity_scale,
-                       force_model=cfg.force_model, friction_model=cfg.friction_model,
-                       table=table, balance=cfg.balance)
+    problem = OpenLoop.for_config(t, cfg, start, gpos, gquat, horizon=horizon, table=table)
     out = {}
     for name in starts:
         if name in ("network", "bare"):

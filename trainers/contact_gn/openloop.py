@@ -74,19 +74,33 @@ class OpenLoop:
     """The residual of rollouts from ``start`` (a batch of template states) driven by free
     outputs ``raw`` of shape (B, horizon, n_outputs): the network's output layout
     (:func:`~trainers.contact_gn.trainer.n_outputs`), decoded exactly as in training, at
-    full consistency. ``table=False`` zeroes the table pairs' forces (their points are still
-    proposed), to ask what the links alone would do. ``balance``: the outputs also propose the
-    contact wrench, and the forces are corrected to it (the trainer's ``balance``)."""
+    full consistency unless :attr:`consistency` is set lower. ``table=False`` zeroes the table
+    pairs' forces (their points are still proposed), to ask what the links alone would do.
+    ``balance``, ``passive_table``, ``gap_gate`` (with ``gap_gate_ramp``), ``passive_face_ramp``
+    and ``pusher``: the trainer's options of those names (:class:`~trainers.contact_gn.trainer.
+    ContactGNConfig`; ``pusher`` is its ``pusher_limit``), the ramps following
+    :attr:`consistency` as the trainer's follow its consistency weight. :meth:`for_config`
+    takes them all from a config."""
 
     def __init__(self, template: TemplateModel, weights: Weights, start: State,
                  goal_pos: torch.Tensor | None, goal_quat: torch.Tensor | None, *,
                  horizon: int, output_scale: float, velocity_scale: float,
                  force_model: str = "free", friction_model: str = "stick",
-                 table: bool = True, balance: bool = False) -> None:
+                 table: bool = True, balance: bool = False, passive_table: bool = False,
+                 gap_gate: float = 0.0, gap_gate_ramp: bool = False,
+                 passive_face_ramp: bool = False, pusher: bool = False) -> None:
         from trainers.contact_gn.trainer import n_outputs
 
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon!r}")
+        if not (math.isfinite(gap_gate) and gap_gate >= 0):
+            raise ValueError(f"gap_gate must be a finite number >= 0, got {gap_gate!r}")
+        self.passive_table, self.pusher = bool(passive_table), bool(pusher)
+        self.gap_gate, self.gap_gate_ramp = float(gap_gate), bool(gap_gate_ramp)
+        self.passive_face_ramp = bool(passive_face_ramp)
+        #: the consistency weight the residual is weighed with (1: full), which the ramps of
+        #: the gap gate and the passive face follow; :meth:`optimise` can ramp it
+        self.consistency = 1.0
         self.template, self.weights, self.start = template, weights, start
         self.goal_pos, self.goal_quat = goal_pos, goal_quat
         self.horizon = int(horizon)
@@ -104,6 +118,24 @@ class OpenLoop:
                 mask[n + 9 * i + 6:n + 9 * i + 9] = 0.0
         self._mask = mask
 
+    @classmethod
+    def for_config(cls, template: TemplateModel, config, start: State,
+                   goal_pos: torch.Tensor | None, goal_quat: torch.Tensor | None, *,
+                   horizon: int | None = None, table: bool = True) -> OpenLoop:
+        """The open-loop problem of a :class:`~trainers.contact_gn.trainer.ContactGNConfig`:
+        its weights (with ``task_scale``), output scales, force and friction models and step
+        options; ``horizon`` defaults to the config's. ``template`` must be built with the
+        config's template options (the trainer's ``template``)."""
+        from trainers.contact_gn.trainer import residual_weights
+
+        return cls(template, residual_weights(config), start, goal_pos, goal_quat,
+                   horizon=config.horizon if horizon is None else horizon,
+                   output_scale=config.output_scale, velocity_scale=config.velocity_scale,
+                   force_model=config.force_model, friction_model=config.friction_model,
+                   table=table, balance=config.balance, passive_table=config.passive_table,
+                   gap_gate=config.gap_gate, gap_gate_ramp=config.gap_gate_ramp,
+                   passive_face_ramp=config.passive_face_ramp, pusher=config.pusher_limit)
+
     def _check(self, raw: torch.Tensor) -> None:
         want = (self.batch, self.horizon, self.n_out)
         if tuple(raw.shape) != want:
@@ -111,23 +143,43 @@ class OpenLoop:
                              f"got {tuple(raw.shape)}")
 
     def _rollout(self, raw: torch.Tensor):
+        terms, path, forces = [], [self.start.pos], []
+        for _, contacts, nxt, step_terms in self._steps(raw):
+            terms.append(step_terms)
+            path.append(nxt.pos)
+            forces.append(contacts.forces)
+        return terms, path, forces
+
+    def _steps(self, raw: torch.Tensor):
+        """Yield ``(state, contacts, next state, terms)`` of each step of the rollout."""
         from trainers.contact_gn.trainer import encode, proposed_step
 
         t = self.template
         raw = raw * self._mask
-        state, terms, path, forces = self.start, [], [self.start.pos], []
+        c = float(self.consistency)
+        gate = self.gap_gate / max(c, 1e-6) if self.gap_gate_ramp else self.gap_gate
+        face = c if self.passive_face_ramp else 1.0
+        state = self.start
         poses = t.body_poses(state.q)
         for h in range(self.horizon):
             _, anchors = encode(t, state, self.goal_pos, self.goal_quat, poses)
-            state, poses, step_terms, contacts = proposed_step(
+            nxt, poses, step_terms, contacts = proposed_step(
                 t, state, poses, raw[:, h], anchors, self.goal_pos, self.goal_quat,
-                self.weights, 1.0, output_scale=self.output_scale,
+                self.weights, c, output_scale=self.output_scale,
                 velocity_scale=self.velocity_scale, force_model=self.force_model,
-                friction_model=self.friction_model, balance=self.balance)
-            terms.append(step_terms)
-            path.append(state.pos)
-            forces.append(contacts.forces)
-        return terms, path, forces
+                friction_model=self.friction_model, balance=self.balance,
+                passive_table=self.passive_table, gap_gate=gate, face_scale=face,
+                pusher=self.pusher)
+            yield state, contacts, nxt, step_terms
+            state = nxt
+
+    def plan(self, raw: torch.Tensor) -> list:
+        """The rollout of ``raw`` step by step, without gradients: a list of ``(state,
+        contacts, next state)``, batched as the start (the next state's ``qdot`` is the step's
+        joint velocity command)."""
+        self._check(raw)
+        with torch.no_grad():
+            return [(s, c, n) for s, c, n, _ in self._steps(raw)]
 
     def residual(self, raw: torch.Tensor) -> torch.Tensor:
         """The stacked residual (1-D), normalised by ``sqrt(batch * horizon)`` as in training."""
@@ -203,10 +255,13 @@ class OpenLoop:
 
     def optimise(self, raw: torch.Tensor, solver: str = "adam", iterations: int = 300,
                  learning_rate: float = 1e-2, damping: float = 0.1,
-                 cg_iterations: int = 30, callback=None) -> torch.Tensor:
+                 cg_iterations: int = 30, callback=None,
+                 consistency=None) -> torch.Tensor:
         """Minimise the residual over ``raw`` (a copy is optimised and returned): ``adam`` at
         ``learning_rate``, or ``gn``, the trainer's Levenberg-Marquardt with ``damping`` and
-        ``cg_iterations``. ``callback(iteration, raw)`` after each step."""
+        ``cg_iterations``. ``callback(iteration, raw)`` after each step. ``consistency``: a
+        function of the iteration (0-based) giving the consistency weight of that step (a
+        continuation, e.g. :func:`geometric_ramp`); :attr:`consistency` is put back after."""
         from trainers.contact_gn.solver import LevenbergMarquardt
 
         self._check(raw)
@@ -214,19 +269,44 @@ class OpenLoop:
             raise ValueError(f"solver must be adam or gn, got {solver!r}")
         if iterations < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations!r}")
+        if consistency is not None and not callable(consistency):
+            raise TypeError("consistency must be a function of the iteration or None")
         x = raw.detach().clone().requires_grad_(True)
         if solver == "gn":
             opt = LevenbergMarquardt([x], damping=damping, cg_iterations=cg_iterations)
         else:
             opt = torch.optim.Adam([x], lr=learning_rate)
-        for it in range(int(iterations)):
-            if solver == "gn":
-                opt.step(lambda: self.residual(x))
-            else:
-                opt.zero_grad()
-                r = self.residual(x)
-                (0.5 * (r * r).sum()).backward()
-                opt.step()
-            if callback is not None:
-                callback(it + 1, x)
+        kept = self.consistency
+        try:
+            for it in range(int(iterations)):
+                if consistency is not None:
+                    self.consistency = float(consistency(it))
+                if solver == "gn":
+                    opt.step(lambda: self.residual(x))
+                else:
+                    opt.zero_grad()
+                    r = self.residual(x)
+                    (0.5 * (r * r).sum()).backward()
+                    opt.step()
+                if callback is not None:
+                    callback(it + 1, x)
+        finally:
+            self.consistency = kept
         return x.detach()
+
+
+def geometric_ramp(start: float, iterations: int, fraction: float):
+    """The trainer's consistency schedule over ``iterations`` steps: from ``start`` up to 1
+    geometrically over the first ``fraction`` of them, then 1 (a function of the iteration)."""
+    if not 0 < start <= 1:
+        raise ValueError(f"start must be in (0, 1], got {start!r}")
+    if not 0 <= fraction <= 1:
+        raise ValueError(f"fraction must be in [0, 1], got {fraction!r}")
+    ramp = fraction * iterations
+
+    def weight(it: int) -> float:
+        if ramp <= 0 or it >= ramp:
+            return 1.0
+        return float(start ** (1.0 - it / ramp))
+
+    return weight

@@ -1,0 +1,287 @@
+"""Does the contact-proposal residual admit the task from reset, and does MuJoCo follow what it
+admits? Open-loop trajectory optimisation from the frozen seeds' resets, each plan then run in
+MuJoCo.
+
+    python -m leaderboards.plan_search --env CubeTwoFinger-v1 [--frozen 8 | --seeds 0 1] \\
+        [--iterations 600] [--learning-rate 0.01] [--solver adam|gn] [--ramp 0.5] \\
+        [--horizon 20] [--json OUT.json] [key=value ...]
+
+The trailing ``key=value`` pairs are the trainer's config (``dexenvs train --trainer contact_gn
+--help`` lists them: the residual's weights, ``task_scale``, the force model and every option
+of the template). From the reset state of each seed the script minimises that config's
+residual over free outputs, one per step (:class:`trainers.contact_gn.openloop.OpenLoop`, no
+network), starting from what the untrained network proposes there, with the consistency
+weight ramped from the config's ``consistency_start`` to 1 over the first ``--ramp`` of the
+iterations (the trainer's continuation, per iteration instead of per update). Then, per
+seed:
+
+* **plan**: the optimised rollout, each planned state scored with the task's own success
+  rule (the planned joints and object pose written into MuJoCo's data, ``task.evaluate``),
+  the object's peak angular speed, and the links' and the table's positive work on the
+  object (:func:`leaderboards.plan_fidelity.step_work`);
+* **open loop**: the env reset with the same seed and the plan's joint commands and proposed
+  forces executed in MuJoCo without feedback, as a deployed policy turns them into joint
+  targets and force offsets (:meth:`~trainers.contact_gn.trainer.ContactGNPolicy.act`).
+
+It tells apart what training mixes up. If no plan reaches the goal, the residual (with its
+weights and options) does not prefer the task from these starts, or its continuation does not
+find it, whatever a network or its optimiser does. If plans reach it and MuJoCo's open loop does
+not, the template admits what MuJoCo does not do. If both reach it, a network that reproduced
+these plans would succeed, and the training of the network is what fails. Free objects only
+(the cube tasks)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+import time
+
+import numpy as np
+
+
+def prepared_trainer(env_id: str, overrides: dict, seed: int = 0):
+    """A ``contact_gn`` trainer of the config ``overrides``, set up on ``env_id`` (its
+    template, weights and untrained network) without training; demonstration starts off."""
+    import trainers
+
+    overrides = {**overrides, "pool": 1, "test_rollouts": 1, "demo_fraction": 0.0,
+                 "continue_fraction": 0.0}
+    tr = trainers.make("contact_gn", **overrides)
+    if tr.config.contact_model != "proposed":
+        raise ValueError("plan_search optimises proposed contacts; contact_model="
+                         f"{tr.config.contact_model!r} proposes none")
+    tr.env_id, tr.env_kwargs, tr.seed = env_id, {}, seed
+    tr.rng = np.random.default_rng(seed)
+    tr.metrics = {}
+    tr.usage = {"env_steps": 0, "wall_seconds": 0.0, "cpu_threads": 1}
+    tr._budget_seconds = 1.0
+    tr._setup(env_id, seed)
+    if tr.template.hinge:
+        raise ValueError(f"{env_id}'s object turns on a hinge; plan_search scores plans by "
+                         "writing a free object's pose into MuJoCo's data (the cube tasks)")
+    return tr
+
+
+def _slice(contacts, b: int):
+    """Rollout ``b`` of a batch of contacts (float64, as a bound policy's template)."""
+    import torch
+
+    return dataclasses.replace(contacts, **{
+        f.name: getattr(contacts, f.name)[b:b + 1].to(torch.float64)
+        for f in dataclasses.fields(contacts) if getattr(contacts, f.name) is not None})
+
+
+def _angle(a: np.ndarray, b: np.ndarray) -> float:
+    return float(2.0 * np.arccos(np.clip(abs(float(np.dot(a, b))), 0.0, 1.0)))
+
+
+def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
+           learning_rate: float = 1e-2, solver: str = "adam", ramp: float | None = None,
+           horizon: int | None = None, cg_iterations: int = 30, seed: int = 0,
+           progress=None) -> dict:
+    """Optimise one open-loop plan per seed (batched) and score it in the template and in
+    MuJoCo. Returns ``{"loss": {"before", "after"}, "terms": {...}, "seconds": s,
+    "seeds": {seed: {...}}}``; per seed ``plan`` and ``open`` success at the end and once,
+    the object's distance to its goal at the start, at the plan's end and at MuJoCo's end
+    (``goal_pos`` m, ``goal_rot`` rad, the latter where the task has a goal orientation), the
+    open loop's final offset from the plan, the peak angular speeds and the plan's positive
+    work of links and table (J). ``ramp`` defaults to the config's ``consistency_ramp``,
+    ``horizon`` to its ``horizon``."""
+    import torch
+
+    from leaderboards.plan_clearance import reset_bound
+    from leaderboards.plan_fidelity import _run, _score_plan, planned_state, step_work
+    from trainers.contact_gn.openloop import OpenLoop, geometric_ramp
+    from trainers.contact_gn.trainer import encode
+
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("give at least one seed")
+    if isinstance(iterations, bool) or not isinstance(iterations, int) or iterations < 0:
+        raise ValueError(f"iterations must be an int >= 0, got {iterations!r}")
+    tr = prepared_trainer(env_id, overrides, seed)
+    cfg, t = tr.config, tr.template
+    horizon = cfg.horizon if horizon is None else int(horizon)
+    ramp = cfg.consistency_ramp if ramp is None else float(ramp)
+    env = tr.make_env()
+    try:
+        base = env.unwrapped
+        rec = tr._records()
+        for s in seeds:
+            env.reset(seed=s)
+            tr._snapshot(base, rec)
+        pool = tr._pool_arrays(rec)
+        start = tr._initial(pool, np.arange(len(seeds)))
+        gpos = torch.as_tensor(pool["gpos"], dtype=t.dtype)
+        gquat = None if pool["gquat"] is None else torch.as_tensor(pool["gquat"],
+                                                                    dtype=t.dtype)
+        problem = OpenLoop.for_config(t, cfg, start, gpos, gquat, horizon=horizon)
+        with torch.no_grad():
+            first = tr.net(encode(t, start, gpos, gquat)[0])
+        raw = problem.repeat(first)
+        before = problem.evaluate(raw)
+        t0 = time.perf_counter()
+        raw = problem.optimise(raw, solver, iterations, learning_rate=learning_rate,
+                               damping=cfg.damping, cg_iterations=cg_iterations,
+                               callback=progress,
+                               consistency=geometric_ramp(cfg.consistency_start, iterations,
+                                                          ramp))
+        seconds = time.perf_counter() - t0
+        after = problem.evaluate(raw)
+        steps = problem.plan(raw)
+        work = np.stack([step_work(t, st, c, nxt) for st, c, nxt in steps], 1)  # (B, H, K)
+        n_links = len(t.link_names)
+        policy = tr._policy()  # an untrained policy of the config: it executes the plans
+        out = {}
+        for b, s in enumerate(seeds):
+            reset_bound(env, policy, s, env_id)
+            states = [planned_state(t, nxt, b) for _, _, nxt in steps]
+            plan_ok = _score_plan(base, t, states)
+            goal_p = pool["gpos"][b]
+            goal_q = None if pool["gquat"] is None else pool["gquat"][b]
+
+            def to_goal(pos, quat, goal_p=goal_p, goal_q=goal_q):
+                return {"goal_pos": float(np.linalg.norm(pos - goal_p)),
+                        "goal_rot": None if goal_q is None else _angle(quat, goal_q)}
+
+            a = t.object_qpos
+            at_start = to_goal(base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy())
+            policy._plan = [(nxt.qdot[b:b + 1].to(torch.float64), _slice(c, b))
+                            for _, c, nxt in steps]
+            open_ok, (pos, quat), open_peak = _run(env, policy, horizon, plan=False)
+            _, plan_pos, plan_quat, _ = states[len(open_ok) - 1]
+            positive = np.maximum(work[b], 0.0).sum(0)
+            out[s] = {
+                "plan": {"end": plan_ok[-1], "once": any(plan_ok)},
+                "open": {"end": open_ok[-1], "once": any(open_ok)},
+                "start": at_start, "plan_end": to_goal(states[-1][1], states[-1][2]),
+                "open_end": to_goal(pos, quat),
+                "pos_error": float(np.linalg.norm(pos - plan_pos)),
+                "rot_error": _angle(quat, plan_quat),
+                "peak_spin": {"plan": max(st[3] for st in states), "open": open_peak},
+                "link_positive": float(positive[:n_links].sum()),
+                "table_positive": float(positive[n_links:].sum()),
+            }
+    finally:
+        env.close()
+    return {"loss": {"before": before.loss, "after": after.loss},
+            "terms": {k: float(v) for k, v in after.terms.items()},
+            "seconds": seconds, "iterations": iterations, "solver": solver, "horizon": horizon,
+            "seeds": out}
+
+
+def summary(res: dict) -> dict:
+    """Success rates (fractions) of plan and open loop at the end and once; medians over the
+    seeds of the distance to the goal (start, plan's end, MuJoCo's end), of the open loop's
+    offset from the plan, of the plan's peak spin and of the links' and table's positive
+    work."""
+    rows = list(res["seeds"].values())
+    n = len(rows)
+    out = {f"{k}_{w}": sum(r[k][w] for r in rows) / n
+           for k in ("plan", "open") for w in ("end", "once")}
+    for where in ("start", "plan_end", "open_end"):
+        for key in ("goal_pos", "goal_rot"):
+            vals = [r[where][key] for r in rows if r[where][key] is not None]
+            out[f"median_{where}_{key}"] = float(np.median(vals)) if vals else None
+    for key in ("pos_error", "rot_error", "link_positive", "table_positive"):
+        out[f"median_{key}"] = float(np.median([r[key] for r in rows]))
+    out["median_peak_spin_plan"] = float(np.median([r["peak_spin"]["plan"] for r in rows]))
+    out["max_peak_spin_plan"] = float(np.max([r["peak_spin"]["plan"] for r in rows]))
+    out["seeds"] = n
+    return out
+
+
+def _rot(v) -> str:
+    return "—" if v is None else f"{v:.2f} rad"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", default="CubeTwoFinger-v1")
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--seeds", type=int, nargs="+", default=None, help="env reset seeds")
+    which.add_argument("--frozen", type=int, default=None, metavar="N",
+                       help="the first N of the harness's frozen evaluation seeds (default 8)")
+    p.add_argument("--iterations", type=int, default=600)
+    p.add_argument("--learning-rate", type=float, default=1e-2, help="adam's step size")
+    p.add_argument("--solver", default="adam", choices=["adam", "gn"])
+    p.add_argument("--cg-iterations", type=int, default=30, help="gn's CG iterations")
+    p.add_argument("--ramp", type=float, default=None,
+                   help="fraction of the iterations over which the consistency weight ramps "
+                        "to 1 (default: the config's consistency_ramp)")
+    p.add_argument("--horizon", type=int, default=None, help="default: the config's horizon")
+    p.add_argument("--json", default=None, help="also write the per-seed results and summary")
+    p.add_argument("overrides", nargs="*", metavar="key=value",
+                   help="the contact_gn config (dexenvs train --trainer contact_gn --help)")
+    a = p.parse_args(argv)
+    import dexenvs  # noqa: F401
+    from dexenvs.cli import resolve_env_id
+    from dexenvs.harness import EVAL_SEEDS
+    from trainers.api import parse_overrides
+    from trainers.contact_gn.trainer import ContactGNTrainer
+
+    if a.seeds is None:
+        n = 8 if a.frozen is None else a.frozen
+        if not 1 <= n <= len(EVAL_SEEDS):
+            print(f"error: --frozen must be 1..{len(EVAL_SEEDS)}, got {n}", file=sys.stderr)
+            return 2
+        a.seeds = [int(s) for s in EVAL_SEEDS[:n]]
+    if a.ramp is not None and not 0 <= a.ramp <= 1:
+        print(f"error: --ramp must be in [0, 1], got {a.ramp}", file=sys.stderr)
+        return 2
+    if a.horizon is not None and a.horizon < 1:
+        print(f"error: --horizon must be >= 1, got {a.horizon}", file=sys.stderr)
+        return 2
+    try:
+        env_id = resolve_env_id(a.env)
+        overrides = parse_overrides(ContactGNTrainer, a.overrides)
+        tick = max(1, a.iterations // 10)
+        res = search(env_id, a.seeds, overrides, iterations=a.iterations,
+                     learning_rate=a.learning_rate, solver=a.solver, ramp=a.ramp,
+                     horizon=a.horizon, cg_iterations=a.cg_iterations,
+                     progress=lambda it, _x: print(f"  iteration {it}", file=sys.stderr)
+                     if it % tick == 0 else None)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    loss = res["loss"]
+    top = sorted(res["terms"].items(), key=lambda kv: -kv[1])[:5]
+    print(f"{a.env}: {res['solver']} {res['iterations']} iterations over {len(a.seeds)} "
+          f"plans of {res['horizon']} steps in {res['seconds']:.0f} s: loss {loss['before']:.4g}"
+          f" -> {loss['after']:.4g} ({', '.join(f'{k} {v:.3g}' for k, v in top)})")
+    print("per seed: success at end / once (plan = the optimised template rollout; open = it "
+          "executed in MuJoCo), distance to the goal at the start, the plan's end and MuJoCo's "
+          "end, the open loop's offset from the plan, peak spin, positive work (mJ)")
+    for s, r in res["seeds"].items():
+        cells = " ".join(f"{k} {int(r[k]['end'])}/{int(r[k]['once'])}" for k in ("plan", "open"))
+        goal = " ".join(f"{w} {100 * r[w]['goal_pos']:.1f} cm {_rot(r[w]['goal_rot'])}"
+                        for w in ("start", "plan_end", "open_end"))
+        print(f"  seed {s}: {cells}  {goal}  offset {100 * r['pos_error']:.1f} cm "
+              f"{r['rot_error']:.2f} rad  spin {r['peak_spin']['plan']:.1f} | "
+              f"{r['peak_spin']['open']:.1f} rad/s  work links {1000 * r['link_positive']:.2f}"
+              f" table {1000 * r['table_positive']:.2f}")
+    s = summary(res)
+    print(f"over {s['seeds']} seeds: plan {100 * s['plan_end']:.0f} % / "
+          f"{100 * s['plan_once']:.0f} %, open loop {100 * s['open_end']:.0f} % / "
+          f"{100 * s['open_once']:.0f} %; median distance to the goal: start "
+          f"{_rot(s['median_start_goal_rot'])}, plan's end {_rot(s['median_plan_end_goal_rot'])}"
+          f", MuJoCo's end {_rot(s['median_open_end_goal_rot'])} (position "
+          f"{100 * s['median_start_goal_pos']:.1f} / {100 * s['median_plan_end_goal_pos']:.1f} / "
+          f"{100 * s['median_open_end_goal_pos']:.1f} cm); median offset "
+          f"{100 * s['median_pos_error']:.1f} cm {s['median_rot_error']:.2f} rad; peak spin "
+          f"median (largest) {s['median_peak_spin_plan']:.1f} "
+          f"({s['max_peak_spin_plan']:.1f}) rad/s")
+    if a.json:
+        from dexenvs.io import write_json
+
+        write_json(a.json, {"env": env_id, "overrides": a.overrides,
+                            "seeds": {str(k): v for k, v in res["seeds"].items()},
+                            "loss": loss, "terms": res["terms"], "seconds": res["seconds"],
+                            "summary": s})
+    return 0 if all(math.isfinite(v) for v in loss.values()) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,124 @@
+"""The open-loop problem of a full trainer config (``OpenLoop.for_config``), its consistency
+continuation, and ``leaderboards.plan_search``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from trainers.contact_gn.openloop import OpenLoop, geometric_ramp
+
+ENV = "dexenvs/CubeTwoFinger-v1"
+#: the faithful CubeTwoFinger template of the README (its contact_gn section), shortened
+FAITHFUL = dict(horizon=3, force_model="cone", passive_table=True, task_scale=30.0,
+                robot_state="commanded", link_torsion=True, servo_lag=True, gap_gate=0.02,
+                gap_gate_ramp=True, collisions="all", dense_overlap=True, table_torsion=True,
+                passive_face=True, passive_face_ramp=True, friction_model="coulomb",
+                pusher_limit=True, weights={"gap_force": 3000, "slip": 3000, "reach": 300})
+
+
+@pytest.fixture(scope="module")
+def faithful():
+    from leaderboards.plan_search import prepared_trainer
+
+    return prepared_trainer(ENV, {**FAITHFUL, "hidden": (16,), "batch": 3})
+
+
+def test_for_config_reproduces_the_trainers_residual(faithful):
+    """Fed the network's own outputs along the trainer's rollout, the open-loop problem of the
+    trainer's config gives the trainer's residual, bit for bit, at a consistency weight where
+    every ramp (gap gate, passive face) is part-way."""
+    tr = faithful
+    t = tr.template
+    rec = tr._records()
+    env = tr.make_env()
+    try:
+        for s in (11, 12, 13):
+            env.reset(seed=s)
+            tr._snapshot(env.unwrapped, rec)
+    finally:
+        env.close()
+    pool = tr._pool_arrays(rec)
+    idx = np.arange(3)
+    outs = []
+    hook = tr.net.register_forward_hook(lambda _m, _i, o: outs.append(o.detach().clone()))
+    try:
+        c = 0.05
+        want = tr.residual_fn(idx, c, pool=pool)().detach()
+    finally:
+        hook.remove()
+    assert len(outs) == tr.config.horizon
+    start = tr._initial(pool, idx)
+    gpos = torch.as_tensor(pool["gpos"], dtype=t.dtype)
+    gquat = torch.as_tensor(pool["gquat"], dtype=t.dtype)
+    problem = OpenLoop.for_config(t, tr.config, start, gpos, gquat)
+    assert problem.pusher and problem.passive_table and problem.gap_gate_ramp
+    raw = torch.stack(outs, 1)
+    problem.consistency = c
+    got = problem.residual(raw).detach()
+    assert got.shape == want.shape
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    # at full consistency the same outputs weigh differently (the ramps matter)
+    problem.consistency = 1.0
+    assert not torch.equal(problem.residual(raw).detach(), want)
+
+
+def test_geometric_ramp_and_optimise_restore_the_weight(faithful):
+    w = geometric_ramp(0.01, 10, 0.5)
+    assert w(0) == pytest.approx(0.01) and w(5) == 1.0 and w(9) == 1.0
+    assert all(w(i) < w(i + 1) for i in range(4))
+    assert geometric_ramp(0.01, 10, 0.0)(0) == 1.0
+    with pytest.raises(ValueError, match="start"):
+        geometric_ramp(0.0, 10, 0.5)
+    with pytest.raises(ValueError, match="fraction"):
+        geometric_ramp(0.1, 10, 1.5)
+    tr = faithful
+    t = tr.template
+    start = tr._initial(tr._pool, np.array([0]))
+    problem = OpenLoop.for_config(t, tr.config, start,
+                                  torch.as_tensor(tr._pool["gpos"], dtype=t.dtype),
+                                  torch.as_tensor(tr._pool["gquat"], dtype=t.dtype), horizon=2)
+    seen = []
+    raw = torch.zeros(1, 2, problem.n_out, dtype=t.dtype)
+    problem.optimise(raw, iterations=3, consistency=lambda it: 0.1 * (it + 1),
+                     callback=lambda it, x: seen.append(problem.consistency))
+    assert seen == pytest.approx([0.1, 0.2, 0.3])
+    assert problem.consistency == 1.0
+    with pytest.raises(TypeError, match="consistency"):
+        problem.optimise(raw, iterations=1, consistency=0.5)
+
+
+def test_plan_search_script(tmp_path, capsys):
+    """A short search on two frozen seeds: the plans are scored in the template and run in
+    MuJoCo; bad input is refused with a message."""
+    from leaderboards import plan_search
+
+    out = tmp_path / "search.json"
+    rc = plan_search.main(["--env", "CubeTwoFinger-v1", "--frozen", "2", "--iterations", "5",
+                           "--horizon", "3", "--ramp", "0", "--learning-rate", "1e-3",
+                           "--json", str(out),
+                           "hidden=16"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "over 2 seeds: plan" in text
+    res = json.loads(out.read_text())
+    assert len(res["seeds"]) == 2 and res["summary"]["seeds"] == 2
+    for r in res["seeds"].values():
+        assert set(r["plan"]) == {"end", "once"} and set(r["open"]) == {"end", "once"}
+        assert r["start"]["goal_rot"] > 0.1  # the frozen seeds start away from the goal
+        assert np.isfinite(r["pos_error"]) and np.isfinite(r["open_end"]["goal_rot"])
+        # MuJoCo ran the plan: its cube is where a 3-step open loop leaves it, near the start
+        assert abs(r["open_end"]["goal_rot"] - r["start"]["goal_rot"]) < 0.5
+    # with no ramp the search minimises the very loss it reports
+    assert res["loss"]["after"] < res["loss"]["before"]
+    assert plan_search.main(["--frozen", "1", "--ramp", "2"]) == 2
+    assert plan_search.main(["--frozen", "1", "--iterations", "1",
+                             "contact_model=penalty"]) == 2
+    assert plan_search.main(["--env", "WheelTurn-v1", "--frozen", "1",
+                             "--iterations", "1"]) == 2
+    assert plan_search.main(["--frozen", "1", "no_such_option=1"]) == 2
+    err = capsys.readouterr().err
+    assert "ramp" in err and "proposes none" in err and "hinge" in err
