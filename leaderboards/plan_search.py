@@ -73,6 +73,24 @@ def _slice(contacts, b: int):
         for f in dataclasses.fields(contacts) if getattr(contacts, f.name) is not None})
 
 
+def _open_loop(env, policy, steps: int):
+    """Run the plan loaded into ``policy`` (its ``_plan``) for ``steps`` steps of ``env``:
+    the task's success at each step, the object's (pos, quat) after each, its peak angular
+    speed (rad/s)."""
+    base = env.unwrapped
+    t = policy.template
+    a, d = t.object_qpos, t.object_dof
+    success, poses, peak = [], [], 0.0
+    for _ in range(steps):
+        _, _, terminated, truncated, _ = env.step(policy.act(None))
+        success.append(bool(base.task.evaluate(base).success))
+        poses.append((base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy()))
+        peak = max(peak, float(np.linalg.norm(base.data.qvel[d + 3:d + 6])))
+        if terminated or truncated:
+            break
+    return success, poses, peak
+
+
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(2.0 * np.arccos(np.clip(abs(float(np.dot(a, b))), 0.0, 1.0)))
 
@@ -86,13 +104,14 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
     "seeds": {seed: {...}}}``; per seed ``plan`` and ``open`` success at the end and once,
     the object's distance to its goal at the start, at the plan's end and at MuJoCo's end
     (``goal_pos`` m, ``goal_rot`` rad, the latter where the task has a goal orientation), the
-    open loop's final offset from the plan, the peak angular speeds and the plan's positive
-    work of links and table (J). ``ramp`` defaults to the config's ``consistency_ramp``,
+    open loop's final offset from the plan, the peak angular speeds, the plan's positive
+    work of links and table (J), and per step the distance to the goal in the plan and in
+    MuJoCo (``trace``). ``ramp`` defaults to the config's ``consistency_ramp``,
     ``horizon`` to its ``horizon``."""
     import torch
 
     from leaderboards.plan_clearance import reset_bound
-    from leaderboards.plan_fidelity import _run, _score_plan, planned_state, step_work
+    from leaderboards.plan_fidelity import _score_plan, planned_state, step_work
     from trainers.contact_gn.openloop import OpenLoop, geometric_ramp
     from trainers.contact_gn.trainer import encode
 
@@ -150,7 +169,8 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
             at_start = to_goal(base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy())
             policy._plan = [(nxt.qdot[b:b + 1].to(torch.float64), _slice(c, b))
                             for _, c, nxt in steps]
-            open_ok, (pos, quat), open_peak = _run(env, policy, horizon, plan=False)
+            open_ok, open_poses, open_peak = _open_loop(env, policy, horizon)
+            pos, quat = open_poses[-1]
             _, plan_pos, plan_quat, _ = states[len(open_ok) - 1]
             positive = np.maximum(work[b], 0.0).sum(0)
             out[s] = {
@@ -163,6 +183,9 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
                 "peak_spin": {"plan": max(st[3] for st in states), "open": open_peak},
                 "link_positive": float(positive[:n_links].sum()),
                 "table_positive": float(positive[n_links:].sum()),
+                # per step: the object's distance to its goal, in the plan and in MuJoCo
+                "trace": {"plan": [to_goal(st[1], st[2]) for st in states],
+                          "open": [to_goal(p_, q_) for p_, q_ in open_poses]},
             }
     finally:
         env.close()
