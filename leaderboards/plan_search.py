@@ -4,7 +4,8 @@ MuJoCo.
 
     python -m leaderboards.plan_search --env CubeTwoFinger-v1 [--frozen 8 | --seeds 0 1] \\
         [--iterations 600] [--learning-rate 0.01] [--solver adam|gn] [--ramp 0.5] \\
-        [--horizon 20] [--json OUT.json] [key=value ...]
+        [--horizon 20] [--seconds S] [--json OUT.json] [key=value ...]
+    python -m leaderboards.plan_search --ratio ADAM.json GN.json
 
 The trailing ``key=value`` pairs are the trainer's config (``dexenvs train --trainer contact_gn
 --help`` lists them: the residual's weights, ``task_scale``, the force model and every option
@@ -98,7 +99,7 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
 def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
            learning_rate: float = 1e-2, solver: str = "adam", ramp: float | None = None,
            horizon: int | None = None, cg_iterations: int = 30, seed: int = 0,
-           progress=None) -> dict:
+           progress=None, seconds: float | None = None) -> dict:
     """Optimise one open-loop plan per seed (batched) and score it in the template and in
     MuJoCo. Returns ``{"loss": {"before", "after"}, "terms": {...}, "seconds": s,
     "seeds": {seed: {...}}}``; per seed ``plan`` and ``open`` success at the end and once,
@@ -107,7 +108,10 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
     open loop's final offset from the plan, the peak angular speeds, the plan's positive
     work of links and table (J), and per step the distance to the goal in the plan and in
     MuJoCo (``trace``). ``ramp`` defaults to the config's ``consistency_ramp``,
-    ``horizon`` to its ``horizon``."""
+    ``horizon`` to its ``horizon``. ``seconds``: a wall-clock budget for the optimisation
+    (``iterations`` is then a cap; it needs ``ramp=0``, the ramp being counted in
+    iterations); ``history`` holds the loss against the seconds spent
+    (:meth:`~trainers.contact_gn.openloop.OpenLoop.optimise`)."""
     import torch
 
     from leaderboards.plan_clearance import reset_bound
@@ -124,6 +128,9 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
     cfg, t = tr.config, tr.template
     horizon = cfg.horizon if horizon is None else int(horizon)
     ramp = cfg.consistency_ramp if ramp is None else float(ramp)
+    if seconds is not None and ramp > 0:
+        raise ValueError("a time budget (seconds) needs ramp=0: the consistency ramp is "
+                         "counted in iterations")
     env = tr.make_env()
     try:
         base = env.unwrapped
@@ -142,12 +149,14 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
         raw = problem.repeat(first)
         before = problem.evaluate(raw)
         t0 = time.perf_counter()
+        history: list = []
         raw = problem.optimise(raw, solver, iterations, learning_rate=learning_rate,
                                damping=cfg.damping, cg_iterations=cg_iterations,
                                callback=progress,
                                consistency=geometric_ramp(cfg.consistency_start, iterations,
-                                                          ramp))
-        seconds = time.perf_counter() - t0
+                                                          ramp),
+                               history=history, seconds=seconds)
+        spent = time.perf_counter() - t0
         after = problem.evaluate(raw)
         steps = problem.plan(raw)
         work = np.stack([step_work(t, st, c, nxt) for st, c, nxt in steps], 1)  # (B, H, K)
@@ -191,8 +200,8 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
         env.close()
     return {"loss": {"before": before.loss, "after": after.loss},
             "terms": {k: float(v) for k, v in after.terms.items()},
-            "seconds": seconds, "iterations": iterations, "solver": solver, "horizon": horizon,
-            "seeds": out}
+            "seconds": spent, "iterations": problem.iterations_done, "solver": solver,
+            "horizon": horizon, "history": history, "seeds": out}
 
 
 def summary(res: dict) -> dict:
@@ -216,6 +225,24 @@ def summary(res: dict) -> dict:
     return out
 
 
+def speed_ratio(adam: dict, gn: dict) -> dict:
+    """The issue's ratio on two searches' JSON (``--json``) of one problem: Adam's time to its
+    best loss over Gauss-Newton's time to that loss, and the same at GN's best
+    (:func:`leaderboards.bench_contact_gn.speed_ratio` on the ``history`` curves)."""
+    from leaderboards.bench_contact_gn import speed_ratio as ratio
+
+    def curve(res):
+        return [{"wall_seconds": t, "test_loss": loss} for t, loss in res["history"]]
+
+    for name, res in (("adam", adam), ("gn", gn)):
+        if not res.get("history"):
+            raise ValueError(f"the {name} search has no loss history")
+    if adam.get("problem") != gn.get("problem"):
+        raise ValueError(f"the searches solved different problems: {adam.get('problem')} and "
+                         f"{gn.get('problem')}")
+    return ratio(curve(gn), curve(adam))
+
+
 def _rot(v) -> str:
     return "—" if v is None else f"{v:.2f} rad"
 
@@ -235,10 +262,30 @@ def main(argv=None) -> int:
                    help="fraction of the iterations over which the consistency weight ramps "
                         "to 1 (default: the config's consistency_ramp)")
     p.add_argument("--horizon", type=int, default=None, help="default: the config's horizon")
+    p.add_argument("--seconds", type=float, default=None,
+                   help="wall-clock budget of the optimisation (--iterations is then a cap; "
+                        "needs --ramp 0)")
     p.add_argument("--json", default=None, help="also write the per-seed results and summary")
+    p.add_argument("--ratio", nargs=2, default=None, metavar=("ADAM.json", "GN.json"),
+                   help="instead of a search: Adam's time to its best loss over Gauss-Newton's "
+                        "time to it, from two searches' --json of one problem")
     p.add_argument("overrides", nargs="*", metavar="key=value",
                    help="the contact_gn config (dexenvs train --trainer contact_gn --help)")
     a = p.parse_args(argv)
+    if a.ratio:
+        import json
+
+        try:
+            adam, gn = (json.loads(open(f).read()) for f in a.ratio)
+            r = speed_ratio(adam, gn)
+        except (OSError, ValueError, KeyError) as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+        gn_time = "never" if r["gn_seconds"] is None else f"{r['gn_seconds']:.1f} s"
+        ratio = "—" if r["ratio"] is None else f"{r['ratio']:.2f}"
+        print(f"Adam's best {r['adam_best']:.4g} at {r['adam_seconds']:.1f} s; Gauss-Newton "
+              f"reaches it: {gn_time}; ratio {ratio} (GN's best {r['gn_best']:.4g})")
+        return 0
     import dexenvs  # noqa: F401
     from dexenvs.cli import resolve_env_id
     from dexenvs.harness import EVAL_SEEDS
@@ -263,7 +310,7 @@ def main(argv=None) -> int:
         tick = max(1, a.iterations // 10)
         res = search(env_id, a.seeds, overrides, iterations=a.iterations,
                      learning_rate=a.learning_rate, solver=a.solver, ramp=a.ramp,
-                     horizon=a.horizon, cg_iterations=a.cg_iterations,
+                     horizon=a.horizon, cg_iterations=a.cg_iterations, seconds=a.seconds,
                      progress=lambda it, _x: print(f"  iteration {it}", file=sys.stderr)
                      if it % tick == 0 else None)
     except (ValueError, FileNotFoundError) as e:
@@ -299,10 +346,15 @@ def main(argv=None) -> int:
     if a.json:
         from dexenvs.io import write_json
 
-        write_json(a.json, {"env": env_id, "overrides": a.overrides,
-                            "seeds": {str(k): v for k, v in res["seeds"].items()},
-                            "loss": loss, "terms": res["terms"], "seconds": res["seconds"],
-                            "summary": s})
+        write_json(a.json, {
+            "env": env_id, "overrides": a.overrides,
+            # what two searches must share for their speeds to compare (--ratio)
+            "problem": {"env": env_id, "overrides": sorted(a.overrides), "seeds": a.seeds,
+                        "horizon": res["horizon"], "ramp": a.ramp},
+            "solver": res["solver"], "iterations": res["iterations"],
+            "seeds": {str(k): v for k, v in res["seeds"].items()},
+            "loss": loss, "terms": res["terms"], "seconds": res["seconds"],
+            "history": res["history"], "summary": s})
     return 0 if all(math.isfinite(v) for v in loss.values()) else 1
 
 

@@ -87,6 +87,22 @@ def test_geometric_ramp_and_optimise_restore_the_weight(faithful):
                      callback=lambda it, x: seen.append(problem.consistency))
     assert seen == pytest.approx([0.1, 0.2, 0.3])
     assert problem.consistency == 1.0
+    # the loss history: adam's of each step's outputs, gn's at the start and after each step
+    for solver, n in (("adam", 3), ("gn", 4)):
+        history: list = []
+        x = problem.optimise(raw, solver, iterations=3, learning_rate=1e-3, cg_iterations=3,
+                             history=history)
+        assert len(history) == n and problem.iterations_done == 3
+        times = [h[0] for h in history]
+        assert times == sorted(times)
+        assert history[0][1] == pytest.approx(problem.evaluate(raw).loss)
+        if solver == "gn":  # Levenberg-Marquardt keeps only what lowers the loss
+            assert history[-1][1] == pytest.approx(problem.evaluate(x).loss)
+            assert all(b[1] <= a[1] for a, b in zip(history, history[1:], strict=False))
+    problem.optimise(raw, iterations=1000, seconds=0.2)
+    assert 0 < problem.iterations_done < 1000
+    with pytest.raises(ValueError, match="seconds"):
+        problem.optimise(raw, iterations=1, seconds=0)
     with pytest.raises(TypeError, match="consistency"):
         problem.optimise(raw, iterations=1, consistency=0.5)
 
@@ -116,6 +132,20 @@ def test_plan_search_script(tmp_path, capsys):
         assert r["trace"]["open"][-1] == r["open_end"] and r["trace"]["plan"][-1] == r["plan_end"]
     # with no ramp the search minimises the very loss it reports
     assert res["loss"]["after"] < res["loss"]["before"]
+    # the speed ratio of two searches of one problem
+    other = tmp_path / "gn.json"
+    assert plan_search.main(["--env", "CubeTwoFinger-v1", "--frozen", "2", "--iterations", "2",
+                             "--horizon", "3", "--ramp", "0", "--solver", "gn",
+                             "--cg-iterations", "3", "--json", str(other), "hidden=16"]) == 0
+    capsys.readouterr()
+    assert plan_search.main(["--ratio", str(out), str(other)]) == 0
+    assert "Adam's best" in capsys.readouterr().out
+    r = plan_search.speed_ratio(res, json.loads(other.read_text()))
+    assert r["adam_best"] == min(loss for _, loss in res["history"])
+    different = {**res, "problem": {**res["problem"], "horizon": 4}}
+    with pytest.raises(ValueError, match="different problems"):
+        plan_search.speed_ratio(different, json.loads(other.read_text()))
+    assert plan_search.main(["--frozen", "1", "--seconds", "5"]) == 2  # the ramp counts steps
     assert plan_search.main(["--frozen", "1", "--ramp", "2"]) == 2
     assert plan_search.main(["--frozen", "1", "--iterations", "1",
                              "contact_model=penalty"]) == 2
@@ -123,4 +153,4 @@ def test_plan_search_script(tmp_path, capsys):
                              "--iterations", "1"]) == 2
     assert plan_search.main(["--frozen", "1", "no_such_option=1"]) == 2
     err = capsys.readouterr().err
-    assert "ramp" in err and "proposes none" in err and "hinge" in err
+    assert "ramp" in err and "proposes none" in err and "hinge" in err and "seconds" in err

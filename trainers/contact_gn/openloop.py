@@ -256,12 +256,20 @@ class OpenLoop:
     def optimise(self, raw: torch.Tensor, solver: str = "adam", iterations: int = 300,
                  learning_rate: float = 1e-2, damping: float = 0.1,
                  cg_iterations: int = 30, callback=None,
-                 consistency=None) -> torch.Tensor:
+                 consistency=None, history: list | None = None,
+                 seconds: float | None = None) -> torch.Tensor:
         """Minimise the residual over ``raw`` (a copy is optimised and returned): ``adam`` at
         ``learning_rate``, or ``gn``, the trainer's Levenberg-Marquardt with ``damping`` and
         ``cg_iterations``. ``callback(iteration, raw)`` after each step. ``consistency``: a
         function of the iteration (0-based) giving the consistency weight of that step (a
-        continuation, e.g. :func:`geometric_ramp`); :attr:`consistency` is put back after."""
+        continuation, e.g. :func:`geometric_ramp`); :attr:`consistency` is put back after.
+        ``history`` (a list) receives ``(seconds since the start, loss)`` pairs as the losses
+        become known, weighed as the step weighs them: adam's of the outputs before each step
+        (the last step's result is not evaluated), gn's at the start and after each step (of
+        the outputs it keeps). ``seconds``: stop once that much wall time is spent (then
+        ``iterations`` is a cap); :attr:`iterations_done` says how many steps ran."""
+        import time
+
         from trainers.contact_gn.solver import LevenbergMarquardt
 
         self._check(raw)
@@ -271,23 +279,37 @@ class OpenLoop:
             raise ValueError(f"iterations must be >= 0, got {iterations!r}")
         if consistency is not None and not callable(consistency):
             raise TypeError("consistency must be a function of the iteration or None")
+        if seconds is not None and not seconds > 0:
+            raise ValueError(f"seconds must be > 0 or None, got {seconds!r}")
         x = raw.detach().clone().requires_grad_(True)
         if solver == "gn":
             opt = LevenbergMarquardt([x], damping=damping, cg_iterations=cg_iterations)
         else:
             opt = torch.optim.Adam([x], lr=learning_rate)
         kept = self.consistency
+        t0 = time.perf_counter()
+        self.iterations_done = 0
         try:
             for it in range(int(iterations)):
+                if seconds is not None and time.perf_counter() - t0 >= seconds:
+                    break
                 if consistency is not None:
                     self.consistency = float(consistency(it))
                 if solver == "gn":
-                    opt.step(lambda: self.residual(x))
+                    info = opt.step(lambda: self.residual(x))
+                    if history is not None:
+                        if it == 0:
+                            history.append((0.0, info.loss))
+                        history.append((time.perf_counter() - t0, info.new_loss))
                 else:
                     opt.zero_grad()
                     r = self.residual(x)
-                    (0.5 * (r * r).sum()).backward()
+                    loss = 0.5 * (r * r).sum()
+                    if history is not None:  # the loss of the outputs so far, known now
+                        history.append((time.perf_counter() - t0, float(loss.detach())))
+                    loss.backward()
                     opt.step()
+                self.iterations_done = it + 1
                 if callback is not None:
                     callback(it + 1, x)
         finally:
