@@ -76,20 +76,21 @@ def _slice(contacts, b: int):
 
 def _open_loop(env, policy, steps: int):
     """Run the plan loaded into ``policy`` (its ``_plan``) for ``steps`` steps of ``env``:
-    the task's success at each step, the object's (pos, quat) after each, its peak angular
-    speed (rad/s)."""
+    the task's success at each step, the object's (pos, quat) and the full qpos after each,
+    the object's peak angular speed (rad/s)."""
     base = env.unwrapped
     t = policy.template
     a, d = t.object_qpos, t.object_dof
-    success, poses, peak = [], [], 0.0
+    success, poses, joints, peak = [], [], [], 0.0
     for _ in range(steps):
         _, _, terminated, truncated, _ = env.step(policy.act(None))
         success.append(bool(base.task.evaluate(base).success))
         poses.append((base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy()))
+        joints.append(base.data.qpos.copy())
         peak = max(peak, float(np.linalg.norm(base.data.qvel[d + 3:d + 6])))
         if terminated or truncated:
             break
-    return success, poses, peak
+    return success, poses, joints, peak
 
 
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
@@ -107,7 +108,8 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
     (``goal_pos`` m, ``goal_rot`` rad, the latter where the task has a goal orientation), the
     open loop's final offset from the plan, the peak angular speeds, the plan's positive
     work of links and table (J), and per step the distance to the goal in the plan and in
-    MuJoCo (``trace``). ``ramp`` defaults to the config's ``consistency_ramp``,
+    MuJoCo and the largest gap between MuJoCo's joints and the plan's (rad; ``trace``, its
+    largest ``max_joint_error``). ``ramp`` defaults to the config's ``consistency_ramp``,
     ``horizon`` to its ``horizon``. ``seconds``: a wall-clock budget for the optimisation
     (``iterations`` is then a cap; it needs ``ramp=0``, the ramp being counted in
     iterations); ``history`` holds the loss against the seconds spent
@@ -178,7 +180,11 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
             at_start = to_goal(base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy())
             policy._plan = [(nxt.qdot[b:b + 1].to(torch.float64), _slice(c, b))
                             for _, c, nxt in steps]
-            open_ok, open_poses, open_peak = _open_loop(env, policy, horizon)
+            open_ok, open_poses, open_q, open_peak = _open_loop(env, policy, horizon)
+            qi = t.qpos_index.numpy()
+            # how far MuJoCo's joints are from the plan's, per step (the largest, rad)
+            joint_error = [float(np.abs(q_[qi] - st[0][qi]).max())
+                           for q_, st in zip(open_q, states, strict=False)]
             pos, quat = open_poses[-1]
             _, plan_pos, plan_quat, _ = states[len(open_ok) - 1]
             positive = np.maximum(work[b], 0.0).sum(0)
@@ -194,7 +200,9 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
                 "table_positive": float(positive[n_links:].sum()),
                 # per step: the object's distance to its goal, in the plan and in MuJoCo
                 "trace": {"plan": [to_goal(st[1], st[2]) for st in states],
-                          "open": [to_goal(p_, q_) for p_, q_ in open_poses]},
+                          "open": [to_goal(p_, q_) for p_, q_ in open_poses],
+                          "joint_error": joint_error},
+                "max_joint_error": max(joint_error),
             }
     finally:
         env.close()
@@ -323,7 +331,8 @@ def main(argv=None) -> int:
           f" -> {loss['after']:.4g} ({', '.join(f'{k} {v:.3g}' for k, v in top)})")
     print("per seed: success at end / once (plan = the optimised template rollout; open = it "
           "executed in MuJoCo), distance to the goal at the start, the plan's end and MuJoCo's "
-          "end, the open loop's offset from the plan, peak spin, positive work (mJ)")
+          "end, the open loop's offset from the plan, peak spin, positive work (mJ), MuJoCo's "
+          "joints' largest gap from the plan's")
     for s, r in res["seeds"].items():
         cells = " ".join(f"{k} {int(r[k]['end'])}/{int(r[k]['once'])}" for k in ("plan", "open"))
         goal = " ".join(f"{w} {100 * r[w]['goal_pos']:.1f} cm {_rot(r[w]['goal_rot'])}"
@@ -331,7 +340,8 @@ def main(argv=None) -> int:
         print(f"  seed {s}: {cells}  {goal}  offset {100 * r['pos_error']:.1f} cm "
               f"{r['rot_error']:.2f} rad  spin {r['peak_spin']['plan']:.1f} | "
               f"{r['peak_spin']['open']:.1f} rad/s  work links {1000 * r['link_positive']:.2f}"
-              f" table {1000 * r['table_positive']:.2f}")
+              f" table {1000 * r['table_positive']:.2f}  joints off by {r['max_joint_error']:.2f}"
+              " rad")
     s = summary(res)
     print(f"over {s['seeds']} seeds: plan {100 * s['plan_end']:.0f} % / "
           f"{100 * s['plan_once']:.0f} %, open loop {100 * s['open_end']:.0f} % / "

@@ -129,6 +129,8 @@ def test_plan_search_script(tmp_path, capsys):
         # MuJoCo ran the plan: its cube is where a 3-step open loop leaves it, near the start
         assert abs(r["open_end"]["goal_rot"] - r["start"]["goal_rot"]) < 0.5
         assert len(r["trace"]["plan"]) == len(r["trace"]["open"]) == 3
+        # MuJoCo's servos follow the plan's joints, with a lag of a fraction of a radian
+        assert 0 < r["max_joint_error"] < 0.5
         assert r["trace"]["open"][-1] == r["open_end"] and r["trace"]["plan"][-1] == r["plan_end"]
     # with no ramp the search minimises the very loss it reports
     assert res["loss"]["after"] < res["loss"]["before"]
