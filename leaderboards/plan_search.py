@@ -24,6 +24,13 @@ seed:
   forces executed in MuJoCo without feedback, as a deployed policy turns them into joint
   targets and force offsets (:meth:`~trainers.contact_gn.trainer.ContactGNPolicy.act`).
 
+* **forces applied**: the env reset once more, the hand held at its reset targets, and the
+  plan's link forces and moments applied to MuJoCo's object directly (``xfrc_applied``, at
+  their proposed points), MuJoCo's table in place of the template's: the template's object
+  and support without its fingers. Where the plan turns the object and this does too, the
+  template's fingers are what MuJoCo does not reproduce; where this does not, its object or
+  table is.
+
 It tells apart what training mixes up. If no plan reaches the goal, the residual (with its
 weights and options) does not prefer the task from these starts, or its continuation does not
 find it, whatever a network or its optimiser does. If plans reach it and MuJoCo's open loop does
@@ -93,6 +100,40 @@ def _open_loop(env, policy, steps: int):
     return success, poses, joints, peak
 
 
+def _applied(env, t, plan, hold: np.ndarray):
+    """MuJoCo's object under the plan's link forces and moments applied to it directly
+    (``xfrc_applied``, each force at its proposed point on the object, its lever taken at
+    MuJoCo's pose), the hand held at ``hold`` (the reset targets) and MuJoCo's own table: the
+    template's object and table without its fingers. The success at each step and the
+    object's (pos, quat) after each."""
+    import mujoco
+
+    base = env.unwrapped
+    m, d = base.model, base.data
+    body = int(m.body(t.object_body).id)
+    a, n_links = t.object_qpos, len(t.link_names)
+    rot = np.empty(9)
+    success, poses = [], []
+    try:
+        for _, c in plan:
+            mujoco.mju_quat2Mat(rot, d.qpos[a + 3:a + 7])
+            lever = c.obj_points[0, :n_links].numpy() @ rot.reshape(3, 3).T
+            f = c.forces[0, :n_links].numpy()
+            torque = np.cross(lever, f).sum(0)
+            if c.link_torsion is not None:
+                torque += (c.link_torsion[0].numpy()[:, None] * c.link_axes[0].numpy()).sum(0)
+            d.xfrc_applied[body, :3] = f.sum(0)
+            d.xfrc_applied[body, 3:] = torque
+            _, _, terminated, truncated, _ = env.step(hold)
+            success.append(bool(base.task.evaluate(base).success))
+            poses.append((d.qpos[a:a + 3].copy(), d.qpos[a + 3:a + 7].copy()))
+            if terminated or truncated:
+                break
+    finally:
+        d.xfrc_applied[body] = 0.0
+    return success, poses
+
+
 def _angle(a: np.ndarray, b: np.ndarray) -> float:
     return float(2.0 * np.arccos(np.clip(abs(float(np.dot(a, b))), 0.0, 1.0)))
 
@@ -109,11 +150,12 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
     open loop's final offset from the plan, the peak angular speeds, the plan's positive
     work of links and table (J), and per step the distance to the goal in the plan and in
     MuJoCo and the largest gap between MuJoCo's joints and the plan's (rad; ``trace``, its
-    largest ``max_joint_error``). ``ramp`` defaults to the config's ``consistency_ramp``,
-    ``horizon`` to its ``horizon``. ``seconds``: a wall-clock budget for the optimisation
-    (``iterations`` is then a cap; it needs ``ramp=0``, the ramp being counted in
-    iterations); ``history`` holds the loss against the seconds spent
-    (:meth:`~trainers.contact_gn.openloop.OpenLoop.optimise`)."""
+    largest ``max_joint_error``); ``forced`` and ``forced_end``: the same with the plan's
+    link forces applied to MuJoCo's object, the hand still (:func:`_applied`). ``ramp``
+    defaults to the config's ``consistency_ramp``, ``horizon`` to its ``horizon``.
+    ``seconds``: a wall-clock budget for the optimisation (``iterations`` is then a cap; it
+    needs ``ramp=0``, the ramp being counted in iterations); ``history`` holds the loss
+    against the seconds spent (:meth:`~trainers.contact_gn.openloop.OpenLoop.optimise`)."""
     import torch
 
     from leaderboards.plan_clearance import reset_bound
@@ -178,8 +220,8 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
 
             a = t.object_qpos
             at_start = to_goal(base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy())
-            policy._plan = [(nxt.qdot[b:b + 1].to(torch.float64), _slice(c, b))
-                            for _, c, nxt in steps]
+            plan = [(nxt.qdot[b:b + 1].to(torch.float64), _slice(c, b)) for _, c, nxt in steps]
+            policy._plan = list(plan)
             open_ok, open_poses, open_q, open_peak = _open_loop(env, policy, horizon)
             qi = t.qpos_index.numpy()
             # how far MuJoCo's joints are from the plan's, per step (the largest, rad)
@@ -187,12 +229,20 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
                            for q_, st in zip(open_q, states, strict=False)]
             pos, quat = open_poses[-1]
             _, plan_pos, plan_quat, _ = states[len(open_ok) - 1]
+            env.reset(seed=s)
+            pt = policy.template
+            ctrl = base.data.ctrl[base.active_actuators]
+            hold = (2.0 * (ctrl - pt.act_low) / (pt.act_high - pt.act_low) - 1.0).astype(
+                np.float32)
+            forced_ok, forced_poses = _applied(env, t, plan, hold)
             positive = np.maximum(work[b], 0.0).sum(0)
             out[s] = {
                 "plan": {"end": plan_ok[-1], "once": any(plan_ok)},
                 "open": {"end": open_ok[-1], "once": any(open_ok)},
                 "start": at_start, "plan_end": to_goal(states[-1][1], states[-1][2]),
                 "open_end": to_goal(pos, quat),
+                "forced": {"end": forced_ok[-1], "once": any(forced_ok)},
+                "forced_end": to_goal(*forced_poses[-1]),
                 "pos_error": float(np.linalg.norm(pos - plan_pos)),
                 "rot_error": _angle(quat, plan_quat),
                 "peak_spin": {"plan": max(st[3] for st in states), "open": open_peak},
@@ -201,6 +251,7 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
                 # per step: the object's distance to its goal, in the plan and in MuJoCo
                 "trace": {"plan": [to_goal(st[1], st[2]) for st in states],
                           "open": [to_goal(p_, q_) for p_, q_ in open_poses],
+                          "forced": [to_goal(p_, q_) for p_, q_ in forced_poses],
                           "joint_error": joint_error},
                 "max_joint_error": max(joint_error),
             }
@@ -220,8 +271,8 @@ def summary(res: dict) -> dict:
     rows = list(res["seeds"].values())
     n = len(rows)
     out = {f"{k}_{w}": sum(r[k][w] for r in rows) / n
-           for k in ("plan", "open") for w in ("end", "once")}
-    for where in ("start", "plan_end", "open_end"):
+           for k in ("plan", "open", "forced") for w in ("end", "once")}
+    for where in ("start", "plan_end", "open_end", "forced_end"):
         for key in ("goal_pos", "goal_rot"):
             vals = [r[where][key] for r in rows if r[where][key] is not None]
             out[f"median_{where}_{key}"] = float(np.median(vals)) if vals else None
@@ -330,13 +381,15 @@ def main(argv=None) -> int:
           f"plans of {res['horizon']} steps in {res['seconds']:.0f} s: loss {loss['before']:.4g}"
           f" -> {loss['after']:.4g} ({', '.join(f'{k} {v:.3g}' for k, v in top)})")
     print("per seed: success at end / once (plan = the optimised template rollout; open = it "
-          "executed in MuJoCo), distance to the goal at the start, the plan's end and MuJoCo's "
+          "executed in MuJoCo; forced = its link forces applied to MuJoCo's cube, the hand "
+          "still), distance to the goal at the start, the plan's end and MuJoCo's "
           "end, the open loop's offset from the plan, peak spin, positive work (mJ), MuJoCo's "
           "joints' largest gap from the plan's")
     for s, r in res["seeds"].items():
-        cells = " ".join(f"{k} {int(r[k]['end'])}/{int(r[k]['once'])}" for k in ("plan", "open"))
+        cells = " ".join(f"{k} {int(r[k]['end'])}/{int(r[k]['once'])}"
+                         for k in ("plan", "open", "forced"))
         goal = " ".join(f"{w} {100 * r[w]['goal_pos']:.1f} cm {_rot(r[w]['goal_rot'])}"
-                        for w in ("start", "plan_end", "open_end"))
+                        for w in ("start", "plan_end", "open_end", "forced_end"))
         print(f"  seed {s}: {cells}  {goal}  offset {100 * r['pos_error']:.1f} cm "
               f"{r['rot_error']:.2f} rad  spin {r['peak_spin']['plan']:.1f} | "
               f"{r['peak_spin']['open']:.1f} rad/s  work links {1000 * r['link_positive']:.2f}"
@@ -345,9 +398,11 @@ def main(argv=None) -> int:
     s = summary(res)
     print(f"over {s['seeds']} seeds: plan {100 * s['plan_end']:.0f} % / "
           f"{100 * s['plan_once']:.0f} %, open loop {100 * s['open_end']:.0f} % / "
-          f"{100 * s['open_once']:.0f} %; median distance to the goal: start "
+          f"{100 * s['open_once']:.0f} %, forces applied {100 * s['forced_end']:.0f} % / "
+          f"{100 * s['forced_once']:.0f} %; median distance to the goal: start "
           f"{_rot(s['median_start_goal_rot'])}, plan's end {_rot(s['median_plan_end_goal_rot'])}"
-          f", MuJoCo's end {_rot(s['median_open_end_goal_rot'])} (position "
+          f", MuJoCo's end {_rot(s['median_open_end_goal_rot'])}, with the forces applied "
+          f"{_rot(s['median_forced_end_goal_rot'])} (position "
           f"{100 * s['median_start_goal_pos']:.1f} / {100 * s['median_plan_end_goal_pos']:.1f} / "
           f"{100 * s['median_open_end_goal_pos']:.1f} cm); median offset "
           f"{100 * s['median_pos_error']:.1f} cm {s['median_rot_error']:.2f} rad; peak spin "

@@ -128,7 +128,8 @@ def test_plan_search_script(tmp_path, capsys):
         assert np.isfinite(r["pos_error"]) and np.isfinite(r["open_end"]["goal_rot"])
         # MuJoCo ran the plan: its cube is where a 3-step open loop leaves it, near the start
         assert abs(r["open_end"]["goal_rot"] - r["start"]["goal_rot"]) < 0.5
-        assert len(r["trace"]["plan"]) == len(r["trace"]["open"]) == 3
+        assert len(r["trace"]["plan"]) == len(r["trace"]["open"]) == len(r["trace"]["forced"]) == 3
+        assert set(r["forced"]) == {"end", "once"} and r["trace"]["forced"][-1] == r["forced_end"]
         # MuJoCo's servos follow the plan's joints, with a lag of a fraction of a radian
         assert 0 < r["max_joint_error"] < 0.5
         assert r["trace"]["open"][-1] == r["open_end"] and r["trace"]["plan"][-1] == r["plan_end"]
