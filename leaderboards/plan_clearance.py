@@ -54,6 +54,23 @@ def load_plan_policy(policy_dir: str):
     return policy
 
 
+def frozen_seeds(seeds, frozen: int | None, default: list[int] | int) -> list[int]:
+    """The seeds a study runs: ``seeds`` if given, else the first ``frozen`` of the harness's
+    frozen evaluation seeds, else ``default`` (a list of seeds, or a count of frozen ones).
+    ``frozen`` out of range is a ValueError."""
+    from dexenvs.harness import EVAL_SEEDS
+
+    if seeds is not None:
+        return [int(s) for s in seeds]
+    if frozen is None:
+        if not isinstance(default, int):
+            return [int(s) for s in default]
+        frozen = default
+    if not 1 <= frozen <= len(EVAL_SEEDS):
+        raise ValueError(f"--frozen must be 1..{len(EVAL_SEEDS)}, got {frozen}")
+    return [int(s) for s in EVAL_SEEDS[:frozen]]
+
+
 def reset_bound(env, policy, seed: int, env_id: str):
     """Reset ``env`` with ``seed``, bind and reset ``policy`` to it, and return its template;
     a hinged object is refused (its plan's pose cannot be written into MuJoCo's data)."""
@@ -142,17 +159,8 @@ def main(argv=None) -> int:
     p.add_argument("--within", type=float, default=0.01, help="m; bodies farther are left out")
     p.add_argument("--json", default=None, help="also write the per-step distances here")
     a = p.parse_args(argv)
-    if a.frozen is not None:
-        from dexenvs.harness import EVAL_SEEDS
-
-        if not 1 <= a.frozen <= len(EVAL_SEEDS):
-            print(f"error: --frozen must be 1..{len(EVAL_SEEDS)}, got {a.frozen}",
-                  file=sys.stderr)
-            return 2
-        a.seeds = [int(s) for s in EVAL_SEEDS[:a.frozen]]
-    elif a.seeds is None:
-        a.seeds = [0]
     try:
+        a.seeds = frozen_seeds(a.seeds, a.frozen, [0])
         res = measure(a.policy, a.env, a.seeds, a.steps, a.within)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)

@@ -224,15 +224,10 @@ def main(argv=None) -> int:
                    help="plan and run this many steps (default: the env's episode length)")
     p.add_argument("--json", default=None, help="also write the per-seed results and summary")
     a = p.parse_args(argv)
-    from dexenvs.harness import EVAL_SEEDS
+    from leaderboards.plan_clearance import frozen_seeds
 
-    if a.seeds is None:
-        n = 20 if a.frozen is None else a.frozen
-        if not 1 <= n <= len(EVAL_SEEDS):
-            print(f"error: --frozen must be 1..{len(EVAL_SEEDS)}, got {n}", file=sys.stderr)
-            return 2
-        a.seeds = [int(s) for s in EVAL_SEEDS[:n]]
     try:
+        a.seeds = frozen_seeds(a.seeds, a.frozen, 20)
         res = measure(a.policy, a.env, a.seeds, a.steps)
     except (ValueError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)

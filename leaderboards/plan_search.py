@@ -347,16 +347,15 @@ def main(argv=None) -> int:
         return 0
     import dexenvs  # noqa: F401
     from dexenvs.cli import resolve_env_id
-    from dexenvs.harness import EVAL_SEEDS
+    from leaderboards.plan_clearance import frozen_seeds
     from trainers.api import parse_overrides
     from trainers.contact_gn.trainer import ContactGNTrainer
 
-    if a.seeds is None:
-        n = 8 if a.frozen is None else a.frozen
-        if not 1 <= n <= len(EVAL_SEEDS):
-            print(f"error: --frozen must be 1..{len(EVAL_SEEDS)}, got {n}", file=sys.stderr)
-            return 2
-        a.seeds = [int(s) for s in EVAL_SEEDS[:n]]
+    try:
+        a.seeds = frozen_seeds(a.seeds, a.frozen, 8)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     if a.ramp is not None and not 0 <= a.ramp <= 1:
         print(f"error: --ramp must be in [0, 1], got {a.ramp}", file=sys.stderr)
         return 2

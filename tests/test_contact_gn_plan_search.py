@@ -150,6 +150,7 @@ def test_plan_search_script(tmp_path, capsys):
         plan_search.speed_ratio(different, json.loads(other.read_text()))
     assert plan_search.main(["--frozen", "1", "--seconds", "5"]) == 2  # the ramp counts steps
     assert plan_search.main(["--frozen", "1", "--ramp", "2"]) == 2
+    assert plan_search.main(["--frozen", "0"]) == 2
     assert plan_search.main(["--frozen", "1", "--iterations", "1",
                              "contact_model=penalty"]) == 2
     assert plan_search.main(["--env", "WheelTurn-v1", "--frozen", "1",
@@ -157,3 +158,4 @@ def test_plan_search_script(tmp_path, capsys):
     assert plan_search.main(["--frozen", "1", "no_such_option=1"]) == 2
     err = capsys.readouterr().err
     assert "ramp" in err and "proposes none" in err and "hinge" in err and "seconds" in err
+    assert "--frozen must be 1.." in err
