@@ -4,7 +4,8 @@ MuJoCo.
 
     python -m leaderboards.plan_search --env CubeTwoFinger-v1 [--frozen 8 | --seeds 0 1] \\
         [--iterations 600] [--learning-rate 0.01] [--solver adam|gn] [--ramp 0.5] \\
-        [--horizon 20] [--seconds S] [--json OUT.json] [key=value ...]
+        [--horizon 20] [--seconds S] [--json OUT.json] [--save-plans P.npz | --load-plans P.npz] \
+        [key=value ...]
     python -m leaderboards.plan_search --ratio ADAM.json GN.json
 
 The trailing ``key=value`` pairs are the trainer's config (``dexenvs train --trainer contact_gn
@@ -141,7 +142,8 @@ def _angle(a: np.ndarray, b: np.ndarray) -> float:
 def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
            learning_rate: float = 1e-2, solver: str = "adam", ramp: float | None = None,
            horizon: int | None = None, cg_iterations: int = 30, seed: int = 0,
-           progress=None, seconds: float | None = None) -> dict:
+           progress=None, seconds: float | None = None, start_raw=None,
+           plans_out: dict | None = None) -> dict:
     """Optimise one open-loop plan per seed (batched) and score it in the template and in
     MuJoCo. Returns ``{"loss": {"before", "after"}, "terms": {...}, "seconds": s,
     "seeds": {seed: {...}}}``; per seed ``plan`` and ``open`` success at the end and once,
@@ -155,7 +157,10 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
     defaults to the config's ``consistency_ramp``, ``horizon`` to its ``horizon``.
     ``seconds``: a wall-clock budget for the optimisation (``iterations`` is then a cap; it
     needs ``ramp=0``, the ramp being counted in iterations); ``history`` holds the loss
-    against the seconds spent (:meth:`~trainers.contact_gn.openloop.OpenLoop.optimise`)."""
+    against the seconds spent (:meth:`~trainers.contact_gn.openloop.OpenLoop.optimise`).
+    ``start_raw`` (B, horizon, outputs): start from these outputs (e.g. saved plans) instead of
+    the untrained network's; ``plans_out`` (a dict) receives the optimised ones under
+    ``"raw"``."""
     import torch
 
     from leaderboards.plan_clearance import reset_bound
@@ -190,7 +195,14 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
         problem = OpenLoop.for_config(t, cfg, start, gpos, gquat, horizon=horizon)
         with torch.no_grad():
             first = tr.net(encode(t, start, gpos, gquat)[0])
-        raw = problem.repeat(first)
+        if start_raw is None:
+            raw = problem.repeat(first)
+        else:
+            raw = torch.as_tensor(np.asarray(start_raw), dtype=t.dtype)
+            want = (len(seeds), horizon, problem.n_out)
+            if tuple(raw.shape) != want:
+                raise ValueError(f"the saved plans have shape {tuple(raw.shape)}; these seeds, "
+                                 f"horizon and config need {want}")
         before = problem.evaluate(raw)
         t0 = time.perf_counter()
         history: list = []
@@ -202,6 +214,8 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
                                history=history, seconds=seconds)
         spent = time.perf_counter() - t0
         after = problem.evaluate(raw)
+        if plans_out is not None:
+            plans_out["raw"] = raw.numpy().copy()
         steps = problem.plan(raw)
         work = np.stack([step_work(t, st, c, nxt) for st, c, nxt in steps], 1)  # (B, H, K)
         n_links = len(t.link_names)
@@ -325,6 +339,11 @@ def main(argv=None) -> int:
                    help="wall-clock budget of the optimisation (--iterations is then a cap; "
                         "needs --ramp 0)")
     p.add_argument("--json", default=None, help="also write the per-seed results and summary")
+    p.add_argument("--save-plans", default=None, metavar="FILE.npz",
+                   help="write the optimised plans (outputs per seed and step) here")
+    p.add_argument("--load-plans", default=None, metavar="FILE.npz",
+                   help="start from plans saved with --save-plans (same seeds, horizon and "
+                        "config; --iterations 0 scores them as they are)")
     p.add_argument("--ratio", nargs=2, default=None, metavar=("ADAM.json", "GN.json"),
                    help="instead of a search: Adam's time to its best loss over Gauss-Newton's "
                         "time to it, from two searches' --json of one problem")
@@ -366,14 +385,31 @@ def main(argv=None) -> int:
         env_id = resolve_env_id(a.env)
         overrides = parse_overrides(ContactGNTrainer, a.overrides)
         tick = max(1, a.iterations // 10)
+        start_raw = None
+        if a.load_plans:
+            with np.load(a.load_plans, allow_pickle=False) as saved:
+                if [int(x) for x in saved["seeds"]] != a.seeds:
+                    raise ValueError(f"{a.load_plans} holds plans of seeds "
+                                     f"{[int(x) for x in saved['seeds']]}, not {a.seeds}")
+                start_raw = saved["raw"]
+        plans: dict = {}
         res = search(env_id, a.seeds, overrides, iterations=a.iterations,
                      learning_rate=a.learning_rate, solver=a.solver, ramp=a.ramp,
                      horizon=a.horizon, cg_iterations=a.cg_iterations, seconds=a.seconds,
+                     start_raw=start_raw, plans_out=plans,
                      progress=lambda it, _x: print(f"  iteration {it}", file=sys.stderr)
                      if it % tick == 0 else None)
-    except (ValueError, FileNotFoundError) as e:
+    except (ValueError, FileNotFoundError, KeyError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    if a.save_plans:
+        from dexenvs.io import atomic_write
+
+        def write(path):
+            with open(path, "wb") as f:  # a file object: np.savez adds no suffix
+                np.savez(f, raw=plans["raw"], seeds=np.array(a.seeds))
+
+        atomic_write(a.save_plans, write)
     loss = res["loss"]
     top = sorted(res["terms"].items(), key=lambda kv: -kv[1])[:5]
     print(f"{a.env}: {res['solver']} {res['iterations']} iterations over {len(a.seeds)} "

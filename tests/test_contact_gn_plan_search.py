@@ -159,3 +159,41 @@ def test_plan_search_script(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "ramp" in err and "proposes none" in err and "hinge" in err and "seconds" in err
     assert "--frozen must be 1.." in err
+
+
+def test_offset_rate_limit_lets_the_force_offsets_jump(faithful, tmp_path):
+    """Deployed, a proposed force becomes a joint offset ``f / stiffness``: by default it
+    grows by at most half the acceleration limit's step, with ``offset_rate_limit=false`` at
+    once; the option is saved with the policy."""
+    import dataclasses
+
+    import trainers
+    from leaderboards.plan_clearance import reset_bound
+
+    tr = faithful
+    env = tr.make_env()
+    try:
+        offsets = {}
+        for limited in (True, False):
+            policy = tr._policy()
+            policy.offset_rate_limit = limited
+            reset_bound(env, policy, 5, ENV)
+            t = policy.template
+            state, _, _ = policy._observe(torch.zeros(1, t.n_joints, dtype=t.dtype))
+            _, contacts = policy._decide(state, *policy._observe(state.qdot)[1:])
+            force = torch.zeros_like(contacts.forces)
+            force[0, 0] = torch.tensor([0.0, 2.0, 0.0], dtype=t.dtype)  # 2 N on the first link
+            contacts = dataclasses.replace(contacts, forces=force)
+            policy._plan = [(torch.zeros(1, t.n_joints, dtype=t.dtype), contacts)]
+            full = policy._force_offsets(state, contacts)
+            policy.act(None)
+            offsets[limited] = (policy._offset.copy(), full)
+        step = 0.5 * t.acc_limit.numpy() * t.dt ** 2
+        limited, full = offsets[True]
+        assert np.abs(full).max() > step.max()  # 2 cm at 100 N/m: more than one step allows
+        assert np.all(np.abs(limited) <= step + 1e-12)
+        np.testing.assert_allclose(offsets[False][0], offsets[False][1])
+        policy.save(tmp_path / "p")
+        assert trainers.load_policy(tmp_path / "p").offset_rate_limit is False
+    finally:
+        env.close()

@@ -147,6 +147,10 @@ class ContactGNConfig:
     (``torch.func.jvp``), since double backward does not go through compiled code."""
     stiffness: float = 100.0
     """Deployment: N/m turning a proposed force into a position offset of the link."""
+    offset_rate_limit: bool = True
+    """Deployment: let the force offsets change by at most half of what the acceleration
+    limits allow per step (the default); ``false`` lets them jump to each step's ``f /
+    stiffness`` at once (the template's proposed forces act at once; saved with the policy)."""
     command_margin: float = COMMAND_MARGIN
     """Fraction of the harness's joint speed and acceleration limits the commands may use, in
     training and deployment alike (:func:`limit_command`). The template's joints follow their
@@ -1350,8 +1354,10 @@ class ContactGNPolicy(BasePolicy):
                  passive_table: bool = False, robot_state: str = "measured",
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
                  servo_lag: bool = False, gap_gate: float = 0.0,
-                 passive_face: bool = False, pusher_limit: bool = False, **info) -> None:
+                 passive_face: bool = False, pusher_limit: bool = False,
+                 offset_rate_limit: bool = True, **info) -> None:
         super().__init__(**info)
+        self.offset_rate_limit = bool(offset_rate_limit)
         self.passive_face = bool(passive_face)
         self.pusher_limit = bool(pusher_limit)
         if not (isinstance(gap_gate, int | float) and math.isfinite(gap_gate) and gap_gate >= 0):
@@ -1485,8 +1491,8 @@ class ContactGNPolicy(BasePolicy):
         if contacts is not None:
             self.last_forces = contacts.forces[0].numpy().copy()
             # the push into the object, changing by no more than half the acceleration limit
-            # allows per step
-            step = 0.5 * t.acc_limit.numpy() * t.dt ** 2
+            # allows per step (offset_rate_limit), or at once
+            step = 0.5 * t.acc_limit.numpy() * t.dt ** 2 if self.offset_rate_limit else np.inf
             self._offset += np.clip(self._force_offsets(state, contacts) - self._offset, -step,
                                     step)
         target = np.clip(self._targets + self._offset, t.act_low, t.act_high)
@@ -1625,7 +1631,7 @@ class ContactGNPolicy(BasePolicy):
                 "robot_state": self.robot_state, "link_torsion": self.link_torsion,
                 "command_margin": self.command_margin, "servo_lag": self.servo_lag,
                 "gap_gate": self.gap_gate, "passive_face": self.passive_face,
-                "pusher_limit": self.pusher_limit}
+                "pusher_limit": self.pusher_limit, "offset_rate_limit": self.offset_rate_limit}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1658,7 +1664,8 @@ class ContactGNPolicy(BasePolicy):
                    servo_lag=bool(extra.get("servo_lag", False)),
                    gap_gate=extra.get("gap_gate", 0.0),
                    passive_face=bool(extra.get("passive_face", False)),
-                   pusher_limit=bool(extra.get("pusher_limit", False)), **kw,
+                   pusher_limit=bool(extra.get("pusher_limit", False)),
+                   offset_rate_limit=bool(extra.get("offset_rate_limit", True)), **kw,
                    **cls._common(manifest))
 
 
@@ -2284,6 +2291,8 @@ class ContactGNTrainer(Trainer):
                                robot_state=cfg.robot_state, link_torsion=cfg.link_torsion,
                                command_margin=cfg.command_margin, servo_lag=cfg.servo_lag,
                                gap_gate=cfg.gap_gate, passive_face=cfg.passive_face,
-                               pusher_limit=cfg.pusher_limit, output_scale=cfg.output_scale,
+                               pusher_limit=cfg.pusher_limit,
+                               offset_rate_limit=cfg.offset_rate_limit,
+                               output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
