@@ -122,21 +122,29 @@ def _run(env, policy, steps: int, plan: bool):
     """MuJoCo from the bound env's state: ``steps`` steps of the policy (``plan``: its template
     plan, open loop). Returns the success at each step, the object's last (pos, quat) and its
     peak angular speed (rad/s)."""
-    base = env.unwrapped
-    t = policy.template
     if plan:
         policy.follow_plan(steps)
-    success, peak = [], 0.0
-    d = t.object_dof
+    success, poses, _, peak = run_steps(env, policy, steps)
+    return success, poses[-1], peak
+
+
+def run_steps(env, policy, steps: int):
+    """``steps`` steps of ``policy`` in ``env`` (a plan loaded into it runs open loop): the
+    task's success at each step, the object's (pos, quat) and the full qpos after each, and
+    the object's peak angular speed (rad/s). Stops early where the episode ends."""
+    base = env.unwrapped
+    t = policy.template
+    a, d = t.object_qpos, t.object_dof
+    success, poses, joints, peak = [], [], [], 0.0
     for _ in range(steps):
         _, _, terminated, truncated, _ = env.step(policy.act(None))
         success.append(bool(base.task.evaluate(base).success))
+        poses.append((base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy()))
+        joints.append(base.data.qpos.copy())
         peak = max(peak, float(np.linalg.norm(base.data.qvel[d + 3:d + 6])))
         if terminated or truncated:
             break
-    a = t.object_qpos
-    return (success, (base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy()),
-            peak)
+    return success, poses, joints, peak
 
 
 def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),

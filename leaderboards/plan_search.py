@@ -82,25 +82,6 @@ def _slice(contacts, b: int):
         for f in dataclasses.fields(contacts) if getattr(contacts, f.name) is not None})
 
 
-def _open_loop(env, policy, steps: int):
-    """Run the plan loaded into ``policy`` (its ``_plan``) for ``steps`` steps of ``env``:
-    the task's success at each step, the object's (pos, quat) and the full qpos after each,
-    the object's peak angular speed (rad/s)."""
-    base = env.unwrapped
-    t = policy.template
-    a, d = t.object_qpos, t.object_dof
-    success, poses, joints, peak = [], [], [], 0.0
-    for _ in range(steps):
-        _, _, terminated, truncated, _ = env.step(policy.act(None))
-        success.append(bool(base.task.evaluate(base).success))
-        poses.append((base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy()))
-        joints.append(base.data.qpos.copy())
-        peak = max(peak, float(np.linalg.norm(base.data.qvel[d + 3:d + 6])))
-        if terminated or truncated:
-            break
-    return success, poses, joints, peak
-
-
 def _applied(env, t, plan, hold: np.ndarray):
     """MuJoCo's object under the plan's link forces and moments applied to it directly
     (``xfrc_applied``, each force at its proposed point on the object, its lever taken at
@@ -135,10 +116,6 @@ def _applied(env, t, plan, hold: np.ndarray):
     return success, poses
 
 
-def _angle(a: np.ndarray, b: np.ndarray) -> float:
-    return float(2.0 * np.arccos(np.clip(abs(float(np.dot(a, b))), 0.0, 1.0)))
-
-
 def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
            learning_rate: float = 1e-2, solver: str = "adam", ramp: float | None = None,
            horizon: int | None = None, cg_iterations: int = 30, seed: int = 0,
@@ -164,7 +141,13 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
     import torch
 
     from leaderboards.plan_clearance import reset_bound
-    from leaderboards.plan_fidelity import _score_plan, planned_state, step_work
+    from leaderboards.plan_fidelity import (
+        _quat_angle,
+        _score_plan,
+        planned_state,
+        run_steps,
+        step_work,
+    )
     from trainers.contact_gn.openloop import OpenLoop, geometric_ramp
     from trainers.contact_gn.trainer import encode
 
@@ -230,13 +213,13 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
 
             def to_goal(pos, quat, goal_p=goal_p, goal_q=goal_q):
                 return {"goal_pos": float(np.linalg.norm(pos - goal_p)),
-                        "goal_rot": None if goal_q is None else _angle(quat, goal_q)}
+                        "goal_rot": None if goal_q is None else _quat_angle(quat, goal_q)}
 
             a = t.object_qpos
             at_start = to_goal(base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy())
             plan = [(nxt.qdot[b:b + 1].to(torch.float64), _slice(c, b)) for _, c, nxt in steps]
             policy._plan = list(plan)
-            open_ok, open_poses, open_q, open_peak = _open_loop(env, policy, horizon)
+            open_ok, open_poses, open_q, open_peak = run_steps(env, policy, horizon)
             qi = t.qpos_index.numpy()
             # how far MuJoCo's joints are from the plan's, per step (the largest, rad)
             joint_error = [float(np.abs(q_[qi] - st[0][qi]).max())
@@ -258,7 +241,7 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
                 "forced": {"end": forced_ok[-1], "once": any(forced_ok)},
                 "forced_end": to_goal(*forced_poses[-1]),
                 "pos_error": float(np.linalg.norm(pos - plan_pos)),
-                "rot_error": _angle(quat, plan_quat),
+                "rot_error": _quat_angle(quat, plan_quat),
                 "peak_spin": {"plan": max(st[3] for st in states), "open": open_peak},
                 "link_positive": float(positive[:n_links].sum()),
                 "table_positive": float(positive[n_links:].sum()),
