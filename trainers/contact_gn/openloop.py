@@ -152,13 +152,12 @@ class OpenLoop:
 
     def _steps(self, raw: torch.Tensor):
         """Yield ``(state, contacts, next state, terms)`` of each step of the rollout."""
-        from trainers.contact_gn.trainer import encode, proposed_step
+        from trainers.contact_gn.trainer import encode, proposed_step, step_ramps
 
         t = self.template
         raw = raw * self._mask
         c = float(self.consistency)
-        gate = self.gap_gate / max(c, 1e-6) if self.gap_gate_ramp else self.gap_gate
-        face = c if self.passive_face_ramp else 1.0
+        gate, face = step_ramps(self.gap_gate, self.gap_gate_ramp, self.passive_face_ramp, c)
         state = self.start
         poses = t.body_poses(state.q)
         for h in range(self.horizon):
@@ -324,11 +323,9 @@ def geometric_ramp(start: float, iterations: int, fraction: float):
         raise ValueError(f"start must be in (0, 1], got {start!r}")
     if not 0 <= fraction <= 1:
         raise ValueError(f"fraction must be in [0, 1], got {fraction!r}")
-    ramp = fraction * iterations
+    from trainers.contact_gn.trainer import consistency_weight
 
     def weight(it: int) -> float:
-        if ramp <= 0 or it >= ramp:
-            return 1.0
-        return float(start ** (1.0 - it / ramp))
+        return consistency_weight(start, it / iterations if iterations else 1.0, fraction)
 
     return weight

@@ -1293,6 +1293,23 @@ def initial_network(template, config, dtype):
     return net
 
 
+def consistency_weight(start: float, frac: float, ramp: float) -> float:
+    """The continuation's consistency weight at ``frac`` of the run: geometric from ``start``
+    to 1 over the first ``ramp`` of it, then 1 (the trainer's and the open-loop study's)."""
+    if ramp <= 0 or frac >= ramp:
+        return 1.0
+    return float(start ** (1.0 - frac / ramp))
+
+
+def step_ramps(gap_gate: float, gap_gate_ramp: bool, passive_face_ramp: bool,
+               consistency: float) -> tuple[float, float]:
+    """``(gap gate, face scale)`` of a step at the consistency weight ``consistency``: the
+    gate widened by 1 / consistency with ``gap_gate_ramp``, the face scaled by it with
+    ``passive_face_ramp`` (:class:`ContactGNConfig`)."""
+    gate = gap_gate / max(consistency, 1e-6) if gap_gate_ramp else gap_gate
+    return gate, (consistency if passive_face_ramp else 1.0)
+
+
 def residual_weights(config):
     """The :class:`~trainers.contact_gn.residuals.Weights` of ``config``: the defaults, its
     ``weights`` over them, the task weights times its ``task_scale``."""
@@ -1878,10 +1895,7 @@ class ContactGNTrainer(Trainer):
             frac = 0.0
         else:
             frac = (time.perf_counter() - self._ramp_clock[0]) / self._ramp_clock[1]
-        if cfg.consistency_ramp <= 0 or frac >= cfg.consistency_ramp:
-            return 1.0
-        # geometric ramp from consistency_start to 1
-        return float(cfg.consistency_start ** (1.0 - frac / cfg.consistency_ramp))
+        return consistency_weight(cfg.consistency_start, frac, cfg.consistency_ramp)
 
     def learning_rate_now(self) -> float:
         """The adam / gd step size of the next step (:attr:`ContactGNConfig.lr_decay`)."""
@@ -1944,8 +1958,8 @@ class ContactGNTrainer(Trainer):
                     continue
                 state, poses, step_terms = self._advance(
                     None, state, poses, gpos, gquat, consistency,
-                    cfg.gap_gate / max(consistency, 1e-6) if cfg.gap_gate_ramp
-                    else cfg.gap_gate, consistency if cfg.passive_face_ramp else 1.0)
+                    *step_ramps(cfg.gap_gate, cfg.gap_gate_ramp, cfg.passive_face_ramp,
+                                consistency))
                 if imitate is not None and not terms:
                     rows, rate, valid = imitate
                     step_terms["imitate"] = (self.weights.imitate * valid) * (
