@@ -278,3 +278,22 @@ def test_overlap_margin_forgives_that_depth_of_the_links(parts):
         w.overlap * 0.5 * deepest, rel=1e-9)
     deep = dataclasses.replace(w, overlap_margin=1.01 * deepest)
     assert _norms(_terms(t, state, contacts, qdot, weights=deep))["overlap"] == 0.0
+
+
+def test_the_spin_term_is_off_by_default_and_counts_only_speed_above_its_limit(parts):
+    """``spin`` is the object's angular speed at the step reached, less ``spin_limit``, where
+    positive: absent by default, zero for a slow turn, the excess (times the weight) for a
+    fast one."""
+    t, q0, link_pos = parts
+    state, contacts, qdot = _resting(t, q0, link_pos)
+    assert "spin" not in _terms(t, state, contacts, qdot)
+    w = dataclasses.replace(DEFAULT, spin=10.0, spin_limit=3.0)
+
+    def spin(omega):
+        turning = dataclasses.replace(state, omega=torch.tensor([omega], dtype=F64))
+        return float(_terms(t, turning, contacts, qdot, weights=w)["spin"].abs().max())
+
+    assert spin([0.0, 0.0, 0.0]) == 0.0
+    assert spin([0.0, 2.0, 2.0]) == 0.0            # 2.83 rad/s: under the limit
+    # 5 rad/s about z (the table's friction torque and gravity change it by far less in a step)
+    assert spin([0.0, 0.0, 5.0]) == pytest.approx(10.0 * 2.0, rel=1e-2)

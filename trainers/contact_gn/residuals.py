@@ -124,6 +124,14 @@ class Weights:
     """Distance from each contact link to the object (per metre; off by default): a task
     shaping term that draws the links to the object, where a short rollout would otherwise
     see no gain in moving them there before it ends."""
+    spin: float = 0.0
+    """If > 0: the object's angular speed above ``spin_limit`` at each step reached (per
+    rad/s; off by default). A kinematic template finger can flick the light cube to 12-23
+    rad/s within one or two steps, and MuJoCo's servoed fingers do not deliver such a flick
+    (README, contact_gn section); this term asks for a slower turn, made by a push that the
+    fingers keep up."""
+    spin_limit: float = 3.0
+    """Angular speed (rad/s) the object may reach before ``spin`` counts it (not a weight)."""
     friction: float = 0.8
     """Friction coefficient of the cone (not a weight)."""
     overlap_margin: float = 0.0
@@ -568,6 +576,10 @@ def task_residuals(template: TemplateModel, nxt: State, qdot: torch.Tensor,
         out["task_pos"] = w.task_pos * (nxt.pos - goal_pos)
     if goal_quat is not None:
         out["task_rot"] = w.task_rot * orientation_error(nxt.quat, goal_quat)
+    if w.spin > 0:
+        # smooth at rest (a plain norm has no derivative at zero, which forward mode needs)
+        speed = torch.sqrt(nxt.omega.pow(2).sum(-1, keepdim=True) + 1e-12)
+        out["spin"] = w.spin * torch.relu(speed - w.spin_limit)
     return out
 
 
