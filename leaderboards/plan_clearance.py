@@ -44,6 +44,32 @@ def _distances(m, d, hand, obj_geoms, within: float) -> dict[str, float]:
     return best
 
 
+def planned_clearance(base, t, states, within: float = 0.01) -> dict[str, float]:
+    """Per hand body (named ``rh_...``) the least signed distance (m; negative: overlap) of its
+    collision geoms to the object's over the planned ``states`` (full qpos, object position,
+    object quaternion, ...; :func:`~leaderboards.plan_fidelity.planned_state`), by MuJoCo's
+    ``mj_geomDistance`` on a scratch copy of ``base``'s data; bodies never within ``within``
+    of the object are left out."""
+    import mujoco
+
+    m = base.model
+    obj = m.body(t.object_body).id
+    robot = {int(m.geom_bodyid[g]) for g in range(m.ngeom)
+             if m.body(int(m.geom_bodyid[g])).name.startswith("rh_")}
+    hand, obj_geoms = _geoms(m, robot - {obj}), _geoms(m, {obj})
+    d = mujoco.MjData(m)
+    d.qpos[:] = base.data.qpos
+    a = t.object_qpos
+    least: dict[str, float] = {}
+    for qpos, pos, quat, *_ in states:
+        d.qpos[:] = qpos
+        d.qpos[a:a + 3] = pos
+        d.qpos[a + 3:a + 7] = quat
+        for body, dist in _distances(m, d, hand, obj_geoms, within).items():
+            least[body] = min(least.get(body, within), dist)
+    return {b: float(v) for b, v in sorted(least.items(), key=lambda kv: kv[1]) if v < within}
+
+
 def load_plan_policy(policy_dir: str):
     """The saved ``contact_gn`` policy at ``policy_dir`` (one with a template plan)."""
     import trainers

@@ -128,13 +128,18 @@ def _run(env, policy, steps: int, plan: bool):
     return success, poses[-1], peak
 
 
-def run_steps(env, policy, steps: int):
+def run_steps(env, policy, steps: int, pair_forces: list | None = None):
     """``steps`` steps of ``policy`` in ``env`` (a plan loaded into it runs open loop): the
     task's success at each step, the object's (pos, quat) and the full qpos after each, and
-    the object's peak angular speed (rad/s). Stops early where the episode ends."""
+    the object's peak angular speed (rad/s). Stops early where the episode ends. With
+    ``pair_forces`` (a list), each step appends MuJoCo's force magnitudes on the object (N)
+    from each of :func:`hand_groups`' groups: the policy's pairs, then the rest of the hand."""
     base = env.unwrapped
     t = policy.template
     a, d = t.object_qpos, t.object_dof
+    if pair_forces is not None:
+        from trainers.contact_gn.agreement import mujoco_pair_forces
+        groups = hand_groups(policy, base.model)
     success, poses, joints, peak = [], [], [], 0.0
     for _ in range(steps):
         _, _, terminated, truncated, _ = env.step(policy.act(None))
@@ -142,9 +147,25 @@ def run_steps(env, policy, steps: int):
         poses.append((base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy()))
         joints.append(base.data.qpos.copy())
         peak = max(peak, float(np.linalg.norm(base.data.qvel[d + 3:d + 6])))
+        if pair_forces is not None:
+            f = mujoco_pair_forces(base.model, base.data, t.object_geoms, groups)
+            pair_forces.append([float(x) for x in np.linalg.norm(f, axis=-1)])
         if terminated or truncated:
             break
     return success, poses, joints, peak
+
+
+def hand_groups(policy, model) -> list[list[int]]:
+    """The body groups of :func:`trainers.contact_gn.agreement.pair_groups` (each contact
+    link, the table) and one more: every other body of the hand (named ``rh_...``), which
+    proposes no force in the template."""
+    from trainers.contact_gn.agreement import pair_groups
+
+    groups, _ = pair_groups(policy, model)
+    taken = {b for g in groups for b in g}
+    rest = [b for b in range(model.nbody)
+            if model.body(b).name.startswith("rh_") and b not in taken]
+    return groups + [rest]
 
 
 def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),

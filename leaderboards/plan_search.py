@@ -129,7 +129,13 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
     open loop's final offset from the plan, the peak angular speeds, the plan's positive
     work of links and table (J), and per step the distance to the goal in the plan and in
     MuJoCo and the largest gap between MuJoCo's joints and the plan's (rad; ``trace``, its
-    largest ``max_joint_error``); ``forced`` and ``forced_end``: the same with the plan's
+    largest ``max_joint_error``; ``plan_forces`` and ``open_forces``, the force magnitudes on
+    the object per pair, proposed and MuJoCo's, the latter with one more group for the rest of
+    the hand, :func:`~leaderboards.plan_fidelity.hand_groups`); ``clearance``: per hand body
+    within 1 cm of the object in the plan, its least signed distance to it by MuJoCo's own
+    geometry (:func:`~leaderboards.plan_clearance.planned_clearance`; negative: the plan's
+    hand inside the object, which MuJoCo answers with a push the plan never made), and
+    ``deepest`` the least of them (or 0.01); ``forced`` and ``forced_end``: the same with the plan's
     link forces applied to MuJoCo's object, the hand still (:func:`_applied`). ``ramp``
     defaults to the config's ``consistency_ramp``, ``horizon`` to its ``horizon``.
     ``seconds``: a wall-clock budget for the optimisation (``iterations`` is then a cap; it
@@ -140,7 +146,7 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
     ``"raw"``."""
     import torch
 
-    from leaderboards.plan_clearance import reset_bound
+    from leaderboards.plan_clearance import planned_clearance, reset_bound
     from leaderboards.plan_fidelity import (
         _quat_angle,
         _score_plan,
@@ -208,6 +214,7 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
             reset_bound(env, policy, s, env_id)
             states = [planned_state(t, nxt, b) for _, _, nxt in steps]
             plan_ok = _score_plan(base, t, states)
+            clearance = planned_clearance(base, t, states)
             goal_p = pool["gpos"][b]
             goal_q = None if pool["gquat"] is None else pool["gquat"][b]
 
@@ -219,7 +226,9 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
             at_start = to_goal(base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy())
             plan = [(nxt.qdot[b:b + 1].to(torch.float64), _slice(c, b)) for _, c, nxt in steps]
             policy._plan = list(plan)
-            open_ok, open_poses, open_q, open_peak = run_steps(env, policy, horizon)
+            open_forces: list = []
+            open_ok, open_poses, open_q, open_peak = run_steps(env, policy, horizon,
+                                                               open_forces)
             qi = t.qpos_index.numpy()
             # how far MuJoCo's joints are from the plan's, per step (the largest, rad)
             joint_error = [float(np.abs(q_[qi] - st[0][qi]).max())
@@ -249,8 +258,16 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
                 "trace": {"plan": [to_goal(st[1], st[2]) for st in states],
                           "open": [to_goal(p_, q_) for p_, q_ in open_poses],
                           "forced": [to_goal(p_, q_) for p_, q_ in forced_poses],
-                          "joint_error": joint_error},
+                          "joint_error": joint_error,
+                          # per step, N: the plan's proposed force magnitude per pair (links,
+                          # then table pairs) and MuJoCo's per pair plus the rest of the hand
+                          "plan_forces": [[float(x) for x in c.forces[0].norm(dim=-1)]
+                                          for _, c in plan],
+                          "open_forces": open_forces},
                 "max_joint_error": max(joint_error),
+                # per hand body within 1 cm of the object in the plan: its least distance (m)
+                "clearance": clearance,
+                "deepest": min(list(clearance.values()) + [0.01]),
             }
     finally:
         env.close()
@@ -263,8 +280,8 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
 def summary(res: dict) -> dict:
     """Success rates (fractions) of plan and open loop at the end and once; medians over the
     seeds of the distance to the goal (start, plan's end, MuJoCo's end), of the open loop's
-    offset from the plan, of the plan's peak spin and of the links' and table's positive
-    work."""
+    offset from the plan, of the plan's peak spin, of the links' and table's positive
+    work and of the plan's deepest overlap of the hand into the object."""
     rows = list(res["seeds"].values())
     n = len(rows)
     out = {f"{k}_{w}": sum(r[k][w] for r in rows) / n
@@ -273,7 +290,7 @@ def summary(res: dict) -> dict:
         for key in ("goal_pos", "goal_rot"):
             vals = [r[where][key] for r in rows if r[where][key] is not None]
             out[f"median_{where}_{key}"] = float(np.median(vals)) if vals else None
-    for key in ("pos_error", "rot_error", "link_positive", "table_positive"):
+    for key in ("pos_error", "rot_error", "link_positive", "table_positive", "deepest"):
         out[f"median_{key}"] = float(np.median([r[key] for r in rows]))
     out["median_peak_spin_plan"] = float(np.median([r["peak_spin"]["plan"] for r in rows]))
     out["max_peak_spin_plan"] = float(np.max([r["peak_spin"]["plan"] for r in rows]))
@@ -297,6 +314,14 @@ def speed_ratio(adam: dict, gn: dict) -> dict:
         raise ValueError(f"the searches solved different problems: {adam.get('problem')} and "
                          f"{gn.get('problem')}")
     return ratio(curve(gn), curve(adam))
+
+
+def _depth(r: dict) -> str:
+    """A seed's deepest planned overlap as text (the body; "none" beyond 1 cm)."""
+    if not r["clearance"]:
+        return "none"
+    body, dist = next(iter(r["clearance"].items()))
+    return f"{1000 * dist:.1f} mm ({body})"
 
 
 def _rot(v) -> str:
@@ -402,7 +427,8 @@ def main(argv=None) -> int:
           "executed in MuJoCo; forced = its link forces applied to MuJoCo's cube, the hand "
           "still), distance to the goal at the start, the plan's end and MuJoCo's "
           "end, the open loop's offset from the plan, peak spin, positive work (mJ), MuJoCo's "
-          "joints' largest gap from the plan's")
+          "joints' largest gap from the plan's, the plan's deepest overlap of a hand body into the "
+          "object (MuJoCo's geometry)")
     for s, r in res["seeds"].items():
         cells = " ".join(f"{k} {int(r[k]['end'])}/{int(r[k]['once'])}"
                          for k in ("plan", "open", "forced"))
@@ -412,7 +438,7 @@ def main(argv=None) -> int:
               f"{r['rot_error']:.2f} rad  spin {r['peak_spin']['plan']:.1f} | "
               f"{r['peak_spin']['open']:.1f} rad/s  work links {1000 * r['link_positive']:.2f}"
               f" table {1000 * r['table_positive']:.2f}  joints off by {r['max_joint_error']:.2f}"
-              " rad")
+              f" rad  deepest {_depth(r)}")
     s = summary(res)
     print(f"over {s['seeds']} seeds: plan {100 * s['plan_end']:.0f} % / "
           f"{100 * s['plan_once']:.0f} %, open loop {100 * s['open_end']:.0f} % / "
@@ -425,7 +451,8 @@ def main(argv=None) -> int:
           f"{100 * s['median_open_end_goal_pos']:.1f} cm); median offset "
           f"{100 * s['median_pos_error']:.1f} cm {s['median_rot_error']:.2f} rad; peak spin "
           f"median (largest) {s['median_peak_spin_plan']:.1f} "
-          f"({s['max_peak_spin_plan']:.1f}) rad/s")
+          f"({s['max_peak_spin_plan']:.1f}) rad/s; deepest overlap median "
+          f"{1000 * s['median_deepest']:.1f} mm")
     if a.json:
         from dexenvs.io import write_json
 

@@ -133,6 +133,14 @@ def test_plan_search_script(tmp_path, capsys):
         # MuJoCo's servos follow the plan's joints, with a lag of a fraction of a radian
         assert 0 < r["max_joint_error"] < 0.5
         assert r["trace"]["open"][-1] == r["open_end"] and r["trace"]["plan"][-1] == r["plan_end"]
+        # per step the forces per pair: proposed (2 links, 1 table pair) and MuJoCo's (those
+        # and the rest of the hand); the table carries the resting cube's 0.35 N in both
+        plan_f, open_f = r["trace"]["plan_forces"], r["trace"]["open_forces"]
+        assert len(plan_f) == len(open_f) == 3
+        assert all(len(p) == 3 for p in plan_f) and all(len(f) == 4 for f in open_f)
+        assert 0.2 < open_f[0][2] < 0.5
+        assert r["deepest"] == min(list(r["clearance"].values()) + [0.01])
+        assert all(-0.05 < v < 0.01 for v in r["clearance"].values())
     # with no ramp the search minimises the very loss it reports
     assert res["loss"]["after"] < res["loss"]["before"]
     # the speed ratio of two searches of one problem
@@ -195,5 +203,30 @@ def test_offset_rate_limit_lets_the_force_offsets_jump(faithful, tmp_path):
         np.testing.assert_allclose(offsets[False][0], offsets[False][1])
         policy.save(tmp_path / "p")
         assert trainers.load_policy(tmp_path / "p").offset_rate_limit is False
+    finally:
+        env.close()
+
+
+def test_planned_clearance_measures_a_hand_body_inside_the_cube(faithful):
+    """MuJoCo's own distances over planned states: the reset hand is clear of the cube; with
+    the cube moved onto the first fingertip, that body is reported inside it."""
+    from leaderboards.plan_clearance import planned_clearance
+
+    tr = faithful
+    env = tr.make_env()
+    try:
+        env.reset(seed=3)
+        base = env.unwrapped
+        t = tr.template
+        a = t.object_qpos
+        qpos = base.data.qpos.copy()
+        resting = (qpos, qpos[a:a + 3].copy(), qpos[a + 3:a + 7].copy())
+        assert all(v > -0.002 for v in planned_clearance(base, t, [resting]).values())
+        tip = base.data.xpos[base.model.body("rh_ffdistal").id].copy()
+        inside = (qpos, tip, qpos[a + 3:a + 7].copy())
+        got = planned_clearance(base, t, [resting, inside])
+        assert got["rh_ffdistal"] < -0.005
+        assert list(got.values()) == sorted(got.values())  # deepest first
+        np.testing.assert_array_equal(base.data.qpos, qpos)  # the env's data is untouched
     finally:
         env.close()
