@@ -147,6 +147,15 @@ class ContactGNConfig:
     (``torch.func.jvp``), since double backward does not go through compiled code."""
     stiffness: float = 100.0
     """Deployment: N/m turning a proposed force into a position offset of the link."""
+    target_limit: bool = False
+    """Keep each joint's target (position plus servo lag) inside its actuator's control range:
+    a command is cut where it would carry the target past it within the step
+    (:func:`limit_command`; in training and deployment alike, saved with the policy). MuJoCo
+    clips the targets there and its joints stop at their ranges, which the template's
+    kinematic joints otherwise pass at the ``joint_limit`` weight's price: the CubeTwoFinger
+    plans that turned the cube in an open-loop search took the thumb's THJ2 0.09-0.10 rad
+    past its 0.21 rad limit, and MuJoCo's thumb, held there, never delivered the turn
+    (README, contact_gn section)."""
     offset_rate_limit: bool = True
     """Deployment: let the force offsets change by at most half of what the acceleration
     limits allow per step (the default); ``false`` lets them jump to each step's ``f /
@@ -512,7 +521,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                  table_corners: bool = False, table_torsion: bool = False,
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
                  servo_lag: bool = False, self_collision: bool = False,
-                 dense_overlap: bool = False, passive_face: bool = False):
+                 dense_overlap: bool = False, passive_face: bool = False,
+                 target_limit: bool = False):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
@@ -524,7 +534,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     limits the commands may use; ``servo_lag``: the joints lag their targets as MuJoCo's
     servos do; ``self_collision``: the arm's links must keep apart; ``dense_overlap``: the
     overlap residual's denser samples; ``passive_face``: the table face's friction and
-    moments are passive (all three: see :class:`ContactGNConfig`)."""
+    moments are passive; ``target_limit``: the commands keep the joints' targets inside the
+    actuators' ranges (all four: see :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -603,6 +614,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
         t.servo_tau = t._t(servo_time_constants(env))
     t.act_low = env.ctrl_low[env.active_actuators].copy()
     t.act_high = env.ctrl_high[env.active_actuators].copy()
+    #: (low, high) tensors of the targets' range where the commands keep them inside it
+    t.target_range = (t._t(t.act_low), t._t(t.act_high)) if target_limit else None
     # the harness's speed and acceleration rules, with a margin for the actuators' lag: the
     # commands are limited to these in training and deployment alike (limit_command)
     mount = set(env.mount_info.joints)
@@ -662,15 +675,26 @@ def servo_time_constants(env) -> np.ndarray:
     return np.array(tau)
 
 
-def limit_command(template, qdot, previous):
+def limit_command(template, qdot, previous, q=None, lag=None):
     """Joint velocity commands within the speed limits and changing by at most the
-    acceleration limits times ``dt`` from ``previous`` (the last command)."""
+    acceleration limits times ``dt`` from ``previous`` (the last command). Where the template
+    has a ``target_range`` (``target_limit``) and the joints ``q`` (and their servo ``lag``,
+    None: none) are given, a command is further cut so that the target ``q + lag`` stays in
+    that range over the step (MuJoCo clips the targets there); this last cut may exceed the
+    acceleration limit, as the range's edge stops MuJoCo's joint."""
     import torch
 
     v = template.vel_limit
     qdot = torch.maximum(torch.minimum(qdot, v), -v)
     step = template.acc_limit * template.dt
-    return previous + torch.maximum(torch.minimum(qdot - previous, step), -step)
+    qdot = previous + torch.maximum(torch.minimum(qdot - previous, step), -step)
+    bounds = getattr(template, "target_range", None)
+    if bounds is None or q is None:
+        return qdot
+    target = q if lag is None else q + lag
+    low = torch.minimum((bounds[0] - target) / template.dt, torch.zeros_like(target))
+    high = torch.maximum((bounds[1] - target) / template.dt, torch.zeros_like(target))
+    return torch.maximum(torch.minimum(qdot, high), low)
 
 
 def goal_of(task, env, template=None) -> tuple[np.ndarray | None, np.ndarray | None]:
@@ -1196,7 +1220,7 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
 
     n, k = template.n_joints, template.n_pairs
     n_links = len(template.link_names)
-    qdot = limit_command(template, velocity_scale * out[:, :n], state.qdot)
+    qdot = limit_command(template, velocity_scale * out[:, :n], state.qdot, state.q, state.lag)
     c = output_scale * out[:, n:n + 9 * k].reshape(-1, k, 9)
     torsion = None
     if n_torsions(template):  # in units of the force's unit times the lever
@@ -1372,9 +1396,11 @@ class ContactGNPolicy(BasePolicy):
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
                  servo_lag: bool = False, gap_gate: float = 0.0,
                  passive_face: bool = False, pusher_limit: bool = False,
-                 offset_rate_limit: bool = True, **info) -> None:
+                 offset_rate_limit: bool = True, target_limit: bool = False,
+                 **info) -> None:
         super().__init__(**info)
         self.offset_rate_limit = bool(offset_rate_limit)
+        self.target_limit = bool(target_limit)
         self.passive_face = bool(passive_face)
         self.pusher_limit = bool(pusher_limit)
         if not (isinstance(gap_gate, int | float) and math.isfinite(gap_gate) and gap_gate >= 0):
@@ -1433,7 +1459,8 @@ class ContactGNPolicy(BasePolicy):
                                          link_torsion=self.link_torsion,
                                          command_margin=self.command_margin,
                                          servo_lag=self.servo_lag,
-                                         passive_face=self.passive_face)
+                                         passive_face=self.passive_face,
+                                         target_limit=self.target_limit)
         except ValueError as e:
             raise CheckpointError(f"this contact_gn policy does not fit "
                                   f"{env.spec.id if env.spec else env}: {e}") from None
@@ -1526,7 +1553,7 @@ class ContactGNPolicy(BasePolicy):
             out = self.net(x)
             if self.contact_model == "penalty":  # joint velocities only; MuJoCo does contact
                 return limit_command(t, self.velocity_scale * out[:, :t.n_joints],
-                                     state.qdot), None
+                                     state.qdot, state.q, state.lag), None
             n = len(t.link_names)
             return decode(t, out, state, self.output_scale, self.velocity_scale, anchors,
                           force_model=self.force_model, friction=self.friction,
@@ -1648,7 +1675,8 @@ class ContactGNPolicy(BasePolicy):
                 "robot_state": self.robot_state, "link_torsion": self.link_torsion,
                 "command_margin": self.command_margin, "servo_lag": self.servo_lag,
                 "gap_gate": self.gap_gate, "passive_face": self.passive_face,
-                "pusher_limit": self.pusher_limit, "offset_rate_limit": self.offset_rate_limit}
+                "pusher_limit": self.pusher_limit, "offset_rate_limit": self.offset_rate_limit,
+                "target_limit": self.target_limit}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1682,7 +1710,8 @@ class ContactGNPolicy(BasePolicy):
                    gap_gate=extra.get("gap_gate", 0.0),
                    passive_face=bool(extra.get("passive_face", False)),
                    pusher_limit=bool(extra.get("pusher_limit", False)),
-                   offset_rate_limit=bool(extra.get("offset_rate_limit", True)), **kw,
+                   offset_rate_limit=bool(extra.get("offset_rate_limit", True)),
+                   target_limit=bool(extra.get("target_limit", False)), **kw,
                    **cls._common(manifest))
 
 
@@ -1730,7 +1759,7 @@ class ContactGNTrainer(Trainer):
                                          cfg.table_torsion, cfg.link_torsion,
                                          cfg.command_margin, cfg.servo_lag,
                                          cfg.self_collision, cfg.dense_overlap,
-                                         cfg.passive_face)
+                                         cfg.passive_face, cfg.target_limit)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -1947,7 +1976,8 @@ class ContactGNTrainer(Trainer):
                 if penalty:
                     x, _ = encode(t, state, gpos, gquat, poses)
                     out = self.net(x)
-                    qdot = limit_command(t, cfg.velocity_scale * out, state.qdot)
+                    qdot = limit_command(t, cfg.velocity_scale * out, state.qdot, state.q,
+                                         state.lag)
                     poses_next = t.body_poses(state.q + t.dt * qdot)
                     nxt = penalty_step(t, state, qdot, (poses[0][:, :n_links],
                                                         poses[1][:, :n_links]),
@@ -2307,6 +2337,7 @@ class ContactGNTrainer(Trainer):
                                gap_gate=cfg.gap_gate, passive_face=cfg.passive_face,
                                pusher_limit=cfg.pusher_limit,
                                offset_rate_limit=cfg.offset_rate_limit,
+                               target_limit=cfg.target_limit,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
