@@ -30,6 +30,15 @@ def _geoms(model, body_ids):
             and (model.geom_contype[g] or model.geom_conaffinity[g])]
 
 
+def _hand_and_object(m, t) -> tuple[list[int], list[int]]:
+    """The colliding geoms of the hand's bodies (named ``rh_...``) and of the template's
+    object."""
+    obj = m.body(t.object_body).id
+    robot = {int(m.geom_bodyid[g]) for g in range(m.ngeom)
+             if m.body(int(m.geom_bodyid[g])).name.startswith("rh_")}
+    return _geoms(m, robot - {obj}), _geoms(m, {obj})
+
+
 def _distances(m, d, hand, obj_geoms, within: float) -> dict[str, float]:
     """The least signed distance of each hand body's geoms (``hand``) to the object's at the
     joint positions of ``d`` (beyond ``within``: ``within``)."""
@@ -53,10 +62,7 @@ def planned_clearance(base, t, states, within: float = 0.01) -> dict[str, float]
     import mujoco
 
     m = base.model
-    obj = m.body(t.object_body).id
-    robot = {int(m.geom_bodyid[g]) for g in range(m.ngeom)
-             if m.body(int(m.geom_bodyid[g])).name.startswith("rh_")}
-    hand, obj_geoms = _geoms(m, robot - {obj}), _geoms(m, {obj})
+    hand, obj_geoms = _hand_and_object(m, t)
     d = mujoco.MjData(m)
     d.qpos[:] = base.data.qpos
     a = t.object_qpos
@@ -131,11 +137,7 @@ def measure(policy_dir: str, env_id: str = "CubeGrasp-v2", seeds=(0,), steps: in
         m = base.model
         for seed in seeds:
             t = reset_bound(env, policy, seed, env_id)
-            obj = m.body(t.object_body).id
-            obj_geoms = _geoms(m, {obj})
-            robot = {int(m.geom_bodyid[g]) for g in range(m.ngeom)
-                     if m.body(int(m.geom_bodyid[g])).name.startswith("rh_")}
-            hand = _geoms(m, robot - {obj})
+            hand, obj_geoms = _hand_and_object(m, t)
 
             plan_data = mujoco.MjData(m)
             plan_data.qpos[:] = base.data.qpos

@@ -127,9 +127,8 @@ class Weights:
     spin: float = 0.0
     """If > 0: the object's angular speed above ``spin_limit`` at each step reached (per
     rad/s; off by default). A kinematic template finger can flick the light cube to 12-23
-    rad/s within one or two steps, and MuJoCo's servoed fingers do not deliver such a flick
-    (README, contact_gn section); this term asks for a slower turn, made by a push that the
-    fingers keep up."""
+    rad/s within one or two steps, and MuJoCo's open loop did not follow such flicks (README,
+    contact_gn section); this term asks for a slower turn instead."""
     spin_limit: float = 3.0
     """Angular speed (rad/s) the object may reach before ``spin`` counts it (not a weight)."""
     friction: float = 0.8
