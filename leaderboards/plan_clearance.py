@@ -30,13 +30,15 @@ def _geoms(model, body_ids):
             and (model.geom_contype[g] or model.geom_conaffinity[g])]
 
 
+def hand_bodies(m) -> set[int]:
+    """The ids of the hand's bodies (named ``rh_...``)."""
+    return {b for b in range(m.nbody) if m.body(b).name.startswith("rh_")}
+
+
 def _hand_and_object(m, t) -> tuple[list[int], list[int]]:
-    """The colliding geoms of the hand's bodies (named ``rh_...``) and of the template's
-    object."""
+    """The colliding geoms of the hand's bodies and of the template's object."""
     obj = m.body(t.object_body).id
-    robot = {int(m.geom_bodyid[g]) for g in range(m.ngeom)
-             if m.body(int(m.geom_bodyid[g])).name.startswith("rh_")}
-    return _geoms(m, robot - {obj}), _geoms(m, {obj})
+    return _geoms(m, hand_bodies(m) - {obj}), _geoms(m, {obj})
 
 
 def _distances(m, d, hand, obj_geoms, within: float) -> dict[str, float]:

@@ -159,13 +159,12 @@ def hand_groups(policy, model) -> list[list[int]]:
     """The body groups of :func:`trainers.contact_gn.agreement.pair_groups` (each contact
     link, the table) and one more: every other body of the hand (named ``rh_...``), which
     proposes no force in the template."""
+    from leaderboards.plan_clearance import hand_bodies
     from trainers.contact_gn.agreement import pair_groups
 
     groups, _ = pair_groups(policy, model)
     taken = {b for g in groups for b in g}
-    rest = [b for b in range(model.nbody)
-            if model.body(b).name.startswith("rh_") and b not in taken]
-    return groups + [rest]
+    return groups + [sorted(hand_bodies(model) - taken)]
 
 
 def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),
