@@ -5,7 +5,10 @@
   (:class:`dexenvs.kinematics.TorchKinematics`). Nothing pushes back on it. With
   ``servo_tau`` set, the commands integrate into joint *targets* instead, which the joints
   follow with a first-order lag of time constant ``tau`` per joint (a position servo's
-  ``damping / kp``; :meth:`TemplateModel.robot_step`).
+  ``damping / kp``; :meth:`TemplateModel.robot_step`). With ``servo_kp`` set as well (the
+  servos' stiffness, ``servo_load``), the proposed forces push back on the joints through the
+  links' Jacobians (:meth:`TemplateModel.contact_load`): a blocked servo's joint stays
+  behind its target by ``J^T f / kp``, so a force needs a target pushed into the object.
 * The **object is a rigid body** with the model's mass and inertia, moved only by gravity and the
   proposed contact forces: semi-implicit Euler on the linear and angular velocity (world frame,
   with the gyroscopic term), then the position, and a first-order quaternion update followed by
@@ -364,6 +367,9 @@ class TemplateModel:
         #: (n,) s: the joints' first-order lag behind their targets, or None (no lag; set by
         #: the trainer, :func:`trainers.contact_gn.trainer.servo_time_constants`)
         self.servo_tau: torch.Tensor | None = None
+        #: (n,) N·m/rad: the servos' stiffness, or None (the robot feels no contact force; set
+        #: by the trainer with ``servo_load``, :meth:`contact_load`)
+        self.servo_kp: torch.Tensor | None = None
         jids = [model.joint(j).id for j in robot_joints]
         self.joint_names = tuple(robot_joints)
         self.qpos_index = torch.as_tensor([int(model.jnt_qposadr[j]) for j in jids])
@@ -393,6 +399,11 @@ class TemplateModel:
         #: the self-collision geom pairs (:func:`_self_pairs`), as tensors
         self.self_pairs = {k: v if k in ("body", "geoms") else torch.as_tensor(v, dtype=dtype)
                            for k, v in pairs.items()}
+        # the dofs of the commanded joints and of the coupled followers (contact_load)
+        self._dof_index = torch.as_tensor([int(model.jnt_dofadr[j]) for j in jids])
+        self._coupled_dof = torch.as_tensor(
+            [int(model.jnt_dofadr[model.joint(f).id]) for f, _, _ in couplings], dtype=torch.long)
+        self._link_kin = TorchKinematics(model, bodies=list(links), sites=[], dtype=dtype)
         self.kin = TorchKinematics(model, bodies=list(links) + list(extra_bodies)
                                    + list(self.collision_names) + list(self.self_names),
                                    sites=[], dtype=dtype)
@@ -533,20 +544,56 @@ class TemplateModel:
         """The lag of a robot at rest on its targets: zeros with ``servo_tau``, else None."""
         return None if self.servo_tau is None else torch.zeros_like(q)
 
+    def contact_load(self, q: torch.Tensor, points: torch.Tensor, forces: torch.Tensor,
+                     moments: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, n) the generalized forces on the commanded joints of forces ``forces`` (B, L, 3;
+        world, *on* each contact link) acting at world ``points`` (B, L, 3), plus pure
+        ``moments`` (B, L, 3; world) on the links: ``J_p^T f + J_r^T m`` with each link's
+        point Jacobian ``J_p = J_o - [p - o]_x J_r`` at ``q``. A coupled follower's share goes
+        to its driver (``ratio`` times), as its equality constraint passes it on."""
+        fk, jac = self._link_kin.forward_jacobian(self.full_qpos(q))
+        lever = points - fk.body_pos
+        # J_p^T f = J_o^T f + J_r^T (lever x f)
+        moment = torch.linalg.cross(lever, forces, dim=-1)
+        if moments is not None:
+            moment = moment + moments
+        gen = (torch.einsum("blin,bli->bn", jac.body_jacp, forces)
+               + torch.einsum("blin,bli->bn", jac.body_jacr, moment))
+        load = gen[:, self._dof_index]
+        if len(self._coupled_dof):
+            load = load.index_add(1, self.coupled_driver,
+                                  gen[:, self._coupled_dof] * self.coupled_ratio)
+        return load
+
     def robot_step(self, q: torch.Tensor, lag: torch.Tensor | None, qdot: torch.Tensor,
-                   dt: float | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+                   dt: float | None = None, load: torch.Tensor | None = None
+                   ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The joints ``(q', lag')`` one step of ``dt`` after ``(q, lag)`` under the command
         ``qdot``. Without ``servo_tau``, ``q' = q + dt * qdot`` (lag None). With it, the target
         ``r = q + lag`` ramps at ``qdot`` over the step and each joint follows it with
         ``tau dq/dt = r - q``, integrated exactly: ``lag' = a lag + qdot tau (1 - a)``,
-        ``a = exp(-dt / tau)``, so a constant command settles at ``lag = qdot tau``."""
+        ``a = exp(-dt / tau)``, so a constant command settles at ``lag = qdot tau``.
+
+        ``load`` (B, n): generalized forces of the contacts on the joints (needs ``servo_kp``;
+        :meth:`contact_load`), held over the step. The servo's balance ``kp (r - q) - (kv +
+        damping) dq/dt + load = 0`` gives ``tau dq/dt = r - q + load / kp``: the same
+        exact integration of ``e = lag + load / kp``, and ``lag' = e' - load / kp``. A joint
+        held still against a load lags its target by ``-load / kp``."""
         dt = self.dt if dt is None else float(dt)
         if self.servo_tau is None:
+            if load is not None:
+                raise ValueError("a contact load needs the servo model (servo_tau)")
             return q + dt * qdot, None
         if lag is None:
             lag = torch.zeros_like(q)
         a = torch.exp(-dt / self.servo_tau)
-        new_lag = a * lag + qdot * self.servo_tau * (1.0 - a)
+        if load is None:
+            new_lag = a * lag + qdot * self.servo_tau * (1.0 - a)
+        else:
+            if self.servo_kp is None:
+                raise ValueError("a contact load needs the servos' stiffness (servo_kp)")
+            shift = load / self.servo_kp
+            new_lag = a * (lag + shift) + qdot * self.servo_tau * (1.0 - a) - shift
         return q + lag + dt * qdot - new_lag, new_lag
 
     def self_distances(self, pos: torch.Tensor, mat: torch.Tensor) -> torch.Tensor:
@@ -570,15 +617,16 @@ class TemplateModel:
     # ------------------------------------------------------------------ dynamics
     def step(self, state: State, qdot: torch.Tensor, points: torch.Tensor,
              forces: torch.Tensor, dt: float | None = None,
-             torque: torch.Tensor | None = None) -> State:
+             torque: torch.Tensor | None = None, load: torch.Tensor | None = None) -> State:
         """One template step of length ``dt`` (default ``self.dt``).
 
         ``qdot`` (B, n): commanded joint velocities; ``points`` (B, K, 3): world points on the
         object where the forces act; ``forces`` (B, K, 3): world forces *on the object*;
         ``torque`` (B, 3): a pure moment on the free object besides the forces' (the table's
-        torsional friction, world frame)."""
+        torsional friction, world frame); ``load`` (B, n): the contacts' generalized forces on
+        the robot's joints (:meth:`robot_step`)."""
         dt = self.dt if dt is None else float(dt)
-        q, lag = self.robot_step(state.q, state.lag, qdot, dt)
+        q, lag = self.robot_step(state.q, state.lag, qdot, dt, load)
         if self.hinge:
             if torque is not None:
                 raise ValueError("a hinged object takes no extra torque")

@@ -156,6 +156,14 @@ class ContactGNConfig:
     plans that turned the cube in an open-loop search took the thumb's THJ2 0.09-0.10 rad
     past its 0.21 rad limit, and MuJoCo's thumb, held there, never delivered the turn
     (README, contact_gn section)."""
+    servo_load: bool = False
+    """The proposed link forces push back on the template's joints (needs ``servo_lag``): each
+    joint follows its target against the servo's stiffness ``kp``, so a joint held by a
+    contact lags its target by ``J^T f / kp`` (:meth:`TemplateModel.robot_step`). A force then
+    needs a target pushed into the object, as in MuJoCo, and a finger that arrives at speed
+    carries its lag (``qdot tau``) into the contact, where MuJoCo's servo turns it into force:
+    the template sees that force only if it proposes it. In deployment the targets are the
+    template's, with no force offset (``stiffness`` unused). Saved with the policy."""
     offset_rate_limit: bool = True
     """Deployment: let the force offsets change by at most half of what the acceleration
     limits allow per step (the default); ``false`` lets them jump to each step's ``f /
@@ -487,6 +495,9 @@ class ContactGNConfig:
         if self.gap_gate_ramp and self.gap_gate <= 0:
             raise ValueError("gap_gate_ramp narrows the gap gate over training: set "
                              "gap_gate > 0 (m) too")
+        if self.servo_load and not self.servo_lag:
+            raise ValueError("servo_load lets the contacts push back on the servos that "
+                             "servo_lag models: set servo_lag=true too")
         if self.contact_model != "proposed":  # the options of the proposed-contact template
             for on, why in ((self.gap_gate > 0, "gap_gate scales proposed forces"),
                             (self.self_collision, "self_collision is a residual of the "
@@ -495,6 +506,8 @@ class ContactGNConfig:
                              "template's overlap residual"),
                             (self.servo_lag, "servo_lag models the joints of the "
                              "proposed-contact template"),
+                            (self.servo_load, "servo_load loads the joints with proposed "
+                             "forces"),
                             (self.link_torsion, "link_torsion adds proposed moments"),
                             (self.balance, "balance corrects proposed forces")):
                 if on:
@@ -522,7 +535,7 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
                  servo_lag: bool = False, self_collision: bool = False,
                  dense_overlap: bool = False, passive_face: bool = False,
-                 target_limit: bool = False):
+                 target_limit: bool = False, servo_load: bool = False):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
@@ -535,7 +548,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     servos do; ``self_collision``: the arm's links must keep apart; ``dense_overlap``: the
     overlap residual's denser samples; ``passive_face``: the table face's friction and
     moments are passive; ``target_limit``: the commands keep the joints' targets inside the
-    actuators' ranges (all four: see :class:`ContactGNConfig`)."""
+    actuators' ranges; ``servo_load``: the proposed forces load the servos (needs
+    ``servo_lag``; all five: see :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -612,6 +626,10 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     t.dt = float(env.control_dt)
     if servo_lag:
         t.servo_tau = t._t(servo_time_constants(env))
+    if servo_load:
+        if not servo_lag:
+            raise ValueError("servo_load needs servo_lag (the servos it loads)")
+        t.servo_kp = t._t(m.actuator_gainprm[env.active_actuators, 0])
     t.act_low = env.ctrl_low[env.active_actuators].copy()
     t.act_high = env.ctrl_high[env.active_actuators].copy()
     #: (low, high) tensors of the targets' range where the commands keep them inside it
@@ -1344,6 +1362,24 @@ def residual_weights(config):
                                task_rot=w.task_rot * config.task_scale)
 
 
+def link_load(template, q, link_poses, contacts):
+    """(B, n) the generalized forces the proposed link contacts put on the robot's joints at
+    ``q`` (the reactions of their forces and torsional moments on the links, acting at the
+    links' proposed points; ``link_poses``: the links' world positions and rotations at
+    ``q``), or None where the template's servos feel no load (no ``servo_load``)."""
+    if template.servo_kp is None:
+        return None
+    from trainers.contact_gn.template import rotate
+
+    n = len(template.link_names)
+    pos, mat = link_poses
+    points = pos + rotate(mat, contacts.partner_points[:, :n])
+    moments = None
+    if contacts.link_torsion is not None:
+        moments = -contacts.link_torsion.unsqueeze(-1) * contacts.link_axes
+    return template.contact_load(q, points, -contacts.forces[:, :n], moments)
+
+
 def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, weights,
                   consistency: float, *, output_scale: float, velocity_scale: float,
                   force_model: str = "free", friction_model: str = "stick",
@@ -1370,7 +1406,9 @@ def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, wei
                             link_poses=(poses[0][:, :n_links], poses[1][:, :n_links]))
     world = state.pos.unsqueeze(1) + torch.einsum(
         "bij,bkj->bki", quat_to_mat(state.quat), contacts.obj_points)
-    nxt = t.step(state, qdot, world, contacts.forces, torque=contacts.torque())
+    nxt = t.step(state, qdot, world, contacts.forces, torque=contacts.torque(),
+                 load=link_load(t, state.q, (poses[0][:, :n_links], poses[1][:, :n_links]),
+                                contacts))
     poses_next = t.body_poses(nxt.q)
     terms = step_residuals(
         t, state, nxt, qdot, contacts, goal_pos, goal_quat, weights, consistency,
@@ -1397,9 +1435,12 @@ class ContactGNPolicy(BasePolicy):
                  servo_lag: bool = False, gap_gate: float = 0.0,
                  passive_face: bool = False, pusher_limit: bool = False,
                  offset_rate_limit: bool = True, target_limit: bool = False,
-                 **info) -> None:
+                 servo_load: bool = False, **info) -> None:
         super().__init__(**info)
         self.offset_rate_limit = bool(offset_rate_limit)
+        if servo_load and not servo_lag:
+            raise CheckpointError("servo_load needs servo_lag (the servos it loads)")
+        self.servo_load = bool(servo_load)
         self.target_limit = bool(target_limit)
         self.passive_face = bool(passive_face)
         self.pusher_limit = bool(pusher_limit)
@@ -1460,7 +1501,8 @@ class ContactGNPolicy(BasePolicy):
                                          command_margin=self.command_margin,
                                          servo_lag=self.servo_lag,
                                          passive_face=self.passive_face,
-                                         target_limit=self.target_limit)
+                                         target_limit=self.target_limit,
+                                         servo_load=self.servo_load)
         except ValueError as e:
             raise CheckpointError(f"this contact_gn policy does not fit "
                                   f"{env.spec.id if env.spec else env}: {e}") from None
@@ -1530,9 +1572,11 @@ class ContactGNPolicy(BasePolicy):
         # the template's kinematic robot: its joints integrate the commands (with servo_lag,
         # they follow the integrated targets with the servos' lag)
         if self.robot_state == "commanded":
-            q, self._lag = t.robot_step(self._q, self._lag, qdot)
+            load = (None if contacts is None
+                    else link_load(t, state.q, t.link_poses(state.q), contacts))
+            q, self._lag = t.robot_step(self._q, self._lag, qdot, load=load)
             self._q = torch.minimum(torch.maximum(q, t.q_low), t.q_high)
-        if contacts is not None:
+        if contacts is not None and not self.servo_load:
             self.last_forces = contacts.forces[0].numpy().copy()
             # the push into the object, changing by no more than half the acceleration limit
             # allows per step (offset_rate_limit), or at once
@@ -1627,7 +1671,8 @@ class ContactGNPolicy(BasePolicy):
                                  link_poses=(poses[0][:, :n], poses[1][:, :n]))
                 world = state.pos.unsqueeze(1) + torch.einsum(
                     "bij,bkj->bki", quat_to_mat(state.quat), c.obj_points)
-                nxt = t.step(state, qdot, world, c.forces, torque=c.torque())
+                nxt = t.step(state, qdot, world, c.forces, torque=c.torque(),
+                             load=link_load(t, state.q, (poses[0][:, :n], poses[1][:, :n]), c))
                 yield state, anchors, c, nxt
                 state = nxt
 
@@ -1676,7 +1721,7 @@ class ContactGNPolicy(BasePolicy):
                 "command_margin": self.command_margin, "servo_lag": self.servo_lag,
                 "gap_gate": self.gap_gate, "passive_face": self.passive_face,
                 "pusher_limit": self.pusher_limit, "offset_rate_limit": self.offset_rate_limit,
-                "target_limit": self.target_limit}
+                "target_limit": self.target_limit, "servo_load": self.servo_load}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1711,7 +1756,8 @@ class ContactGNPolicy(BasePolicy):
                    passive_face=bool(extra.get("passive_face", False)),
                    pusher_limit=bool(extra.get("pusher_limit", False)),
                    offset_rate_limit=bool(extra.get("offset_rate_limit", True)),
-                   target_limit=bool(extra.get("target_limit", False)), **kw,
+                   target_limit=bool(extra.get("target_limit", False)),
+                   servo_load=bool(extra.get("servo_load", False)), **kw,
                    **cls._common(manifest))
 
 
@@ -1759,7 +1805,8 @@ class ContactGNTrainer(Trainer):
                                          cfg.table_torsion, cfg.link_torsion,
                                          cfg.command_margin, cfg.servo_lag,
                                          cfg.self_collision, cfg.dense_overlap,
-                                         cfg.passive_face, cfg.target_limit)
+                                         cfg.passive_face, cfg.target_limit,
+                                         cfg.servo_load)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -2337,7 +2384,7 @@ class ContactGNTrainer(Trainer):
                                gap_gate=cfg.gap_gate, passive_face=cfg.passive_face,
                                pusher_limit=cfg.pusher_limit,
                                offset_rate_limit=cfg.offset_rate_limit,
-                               target_limit=cfg.target_limit,
+                               target_limit=cfg.target_limit, servo_load=cfg.servo_load,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
