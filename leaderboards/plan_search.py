@@ -5,7 +5,7 @@ MuJoCo.
     python -m leaderboards.plan_search --env CubeTwoFinger-v1 [--frozen 8 | --seeds 0 1] \\
         [--iterations 600] [--learning-rate 0.01] [--solver adam|gn] [--ramp 0.5] \\
         [--horizon 20] [--seconds S] [--json OUT.json] [--save-plans P.npz | --load-plans P.npz] \
-        [key=value ...]
+        [--expert-start] [--hold-commands] [key=value ...]
     python -m leaderboards.plan_search --ratio ADAM.json GN.json
 
 The trailing ``key=value`` pairs are the trainer's config (``dexenvs train --trainer contact_gn
@@ -37,7 +37,13 @@ weights and options) does not prefer the task from these starts, or its continua
 find it, whatever a network or its optimiser does. If plans reach it and MuJoCo's open loop does
 not, the template admits what MuJoCo does not do. If both reach it, a network that reproduced
 these plans would succeed, and the training of the network is what fails. Free objects only
-(the cube tasks)."""
+(the cube tasks).
+
+``--expert-start`` starts each plan from the task's scripted expert's joint commands (the
+rate of its servo targets over the horizon, :func:`expert_commands`), the contacts still the
+untrained network's, and reports how the expert itself did in MuJoCo. ``--hold-commands``
+then optimises the contacts only: the residual's price of the expert's motion, and the
+contacts it asks for along it (:meth:`~trainers.contact_gn.openloop.OpenLoop.hold_commands`)."""
 
 from __future__ import annotations
 
@@ -120,7 +126,8 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
            learning_rate: float = 1e-2, solver: str = "adam", ramp: float | None = None,
            horizon: int | None = None, cg_iterations: int = 30, seed: int = 0,
            progress=None, seconds: float | None = None, start_raw=None,
-           plans_out: dict | None = None) -> dict:
+           plans_out: dict | None = None, expert_start: bool = False,
+           hold_commands: bool = False) -> dict:
     """Optimise one open-loop plan per seed (batched) and score it in the template and in
     MuJoCo. Returns ``{"loss": {"before", "after"}, "terms": {...}, "seconds": s,
     "seeds": {seed: {...}}}``; per seed ``plan`` and ``open`` success at the end and once,
@@ -142,8 +149,12 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
     needs ``ramp=0``, the ramp being counted in iterations); ``history`` holds the loss
     against the seconds spent (:meth:`~trainers.contact_gn.openloop.OpenLoop.optimise`).
     ``start_raw`` (B, horizon, outputs): start from these outputs (e.g. saved plans) instead of
-    the untrained network's; ``plans_out`` (a dict) receives the optimised ones under
-    ``"raw"``."""
+    the untrained network's; ``expert_start``: start from the untrained network's outputs with
+    the joint commands of the task's scripted expert in their place (:func:`expert_commands`;
+    per seed ``expert`` then says how the expert itself did in MuJoCo over the horizon);
+    ``hold_commands``: optimise the contacts only, the joint commands held at their start
+    (with ``expert_start``, what contacts the residual asks for along the expert's motion);
+    ``plans_out`` (a dict) receives the optimised ones under ``"raw"``."""
     import torch
 
     from leaderboards.plan_clearance import planned_clearance, reset_bound
@@ -184,14 +195,23 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
         problem = OpenLoop.for_config(t, cfg, start, gpos, gquat, horizon=horizon)
         with torch.no_grad():
             first = tr.net(encode(t, start, gpos, gquat)[0])
+        expert = None
+        if start_raw is not None and expert_start:
+            raise ValueError("start from saved plans or from the expert, not both")
         if start_raw is None:
             raw = problem.repeat(first)
+            if expert_start:
+                rates, expert = expert_commands(env, t, seeds, horizon)
+                raw[:, :, :t.n_joints] = torch.as_tensor(rates / cfg.velocity_scale,
+                                                         dtype=t.dtype)
         else:
             raw = torch.as_tensor(np.asarray(start_raw), dtype=t.dtype)
             want = (len(seeds), horizon, problem.n_out)
             if tuple(raw.shape) != want:
                 raise ValueError(f"the saved plans have shape {tuple(raw.shape)}; these seeds, "
                                  f"horizon and config need {want}")
+        if hold_commands:
+            problem.hold_commands(raw)
         before = problem.evaluate(raw)
         t0 = time.perf_counter()
         history: list = []
@@ -265,6 +285,7 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
                                           for _, c in plan],
                           "open_forces": open_forces},
                 "max_joint_error": max(joint_error),
+                **({} if expert is None else {"expert": expert[b]}),
                 # per hand body within 1 cm of the object in the plan: its least distance (m)
                 "clearance": clearance,
                 "deepest": min(list(clearance.values()) + [0.01]),
@@ -275,6 +296,51 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
             "terms": {k: float(v) for k, v in after.terms.items()},
             "seconds": spent, "iterations": problem.iterations_done, "solver": solver,
             "horizon": horizon, "history": history, "seeds": out}
+
+
+def expert_commands(env, template, seeds, horizon: int) -> tuple[np.ndarray, list[dict]]:
+    """The joint commands of the task's scripted expert (:class:`dexenvs.experts.Expert`) from
+    each seed's reset: ``(B, horizon, n)`` rad/s, the rate of what the template's commands
+    integrate (the servo targets with ``servo_lag``, else the joints), zero after an episode
+    ends; and per seed how the expert did in MuJoCo: ``end`` and ``once`` (the task's success
+    at the horizon's last step and at any step) and ``goal_rot``/``goal_pos``, its distance
+    to the goal then. The plan that starts from them has the expert's motion and the
+    untrained network's contacts; whether the residual keeps that motion is the question."""
+    from dexenvs.experts import Expert
+    from leaderboards.plan_fidelity import _quat_angle
+    from trainers.contact_gn.trainer import goal_of
+
+    base = env.unwrapped
+    expert = Expert(base)
+    qidx = template.qpos_index.numpy()
+    lagging = template.servo_tau is not None
+    rates = np.zeros((len(seeds), horizon, template.n_joints))
+    runs = []
+    for b, s in enumerate(seeds):
+        env.reset(seed=int(s))
+        expert.reset()
+        goal_p, goal_q = goal_of(base.task, base, template)
+
+        def path():
+            d = base.data
+            return (d.ctrl[base.active_actuators] if lagging else d.qpos[qidx]).copy()
+
+        prev, ok = path(), []
+        for h in range(horizon):
+            _, _, terminated, truncated, info = env.step(expert.act())
+            now = path()
+            rates[b, h] = (now - prev) / base.control_dt
+            prev = now
+            ok.append(bool(info.get("is_success", False)))
+            if terminated or truncated:
+                break
+        a = template.object_qpos
+        qpos = base.data.qpos
+        runs.append({"end": ok[-1], "once": any(ok),
+                     "goal_pos": float(np.linalg.norm(qpos[a:a + 3] - goal_p)),
+                     "goal_rot": None if goal_q is None else _quat_angle(qpos[a + 3:a + 7],
+                                                                         goal_q)})
+    return rates, runs
 
 
 def summary(res: dict) -> dict:
@@ -292,6 +358,9 @@ def summary(res: dict) -> dict:
             out[f"median_{where}_{key}"] = float(np.median(vals)) if vals else None
     for key in ("pos_error", "rot_error", "link_positive", "table_positive", "deepest"):
         out[f"median_{key}"] = float(np.median([r[key] for r in rows]))
+    if all("expert" in r for r in rows):
+        out.update({f"expert_{w}": sum(r["expert"][w] for r in rows) / n
+                    for w in ("end", "once")})
     out["median_peak_spin_plan"] = float(np.median([r["peak_spin"]["plan"] for r in rows]))
     out["max_peak_spin_plan"] = float(np.max([r["peak_spin"]["plan"] for r in rows]))
     out["seeds"] = n
@@ -352,6 +421,13 @@ def main(argv=None) -> int:
     p.add_argument("--load-plans", default=None, metavar="FILE.npz",
                    help="start from plans saved with --save-plans (same seeds, horizon and "
                         "config; --iterations 0 scores them as they are)")
+    p.add_argument("--expert-start", action="store_true",
+                   help="start each plan from the task's scripted expert's joint commands "
+                        "(its contacts: the untrained network's) and report how the expert "
+                        "itself did over the horizon")
+    p.add_argument("--hold-commands", action="store_true",
+                   help="optimise the contacts only, the joint commands held at their start "
+                        "(with --expert-start: the expert's)")
     p.add_argument("--ratio", nargs=2, default=None, metavar=("ADAM.json", "GN.json"),
                    help="instead of a search: Adam's time to its best loss over Gauss-Newton's "
                         "time to it, from two searches' --json of one problem")
@@ -404,7 +480,8 @@ def main(argv=None) -> int:
         res = search(env_id, a.seeds, overrides, iterations=a.iterations,
                      learning_rate=a.learning_rate, solver=a.solver, ramp=a.ramp,
                      horizon=a.horizon, cg_iterations=a.cg_iterations, seconds=a.seconds,
-                     start_raw=start_raw, plans_out=plans,
+                     start_raw=start_raw, plans_out=plans, expert_start=a.expert_start,
+                     hold_commands=a.hold_commands,
                      progress=lambda it, _x: print(f"  iteration {it}", file=sys.stderr)
                      if it % tick == 0 else None)
     except (ValueError, FileNotFoundError, KeyError) as e:
@@ -438,7 +515,10 @@ def main(argv=None) -> int:
               f"{r['rot_error']:.2f} rad  spin {r['peak_spin']['plan']:.1f} | "
               f"{r['peak_spin']['open']:.1f} rad/s  work links {1000 * r['link_positive']:.2f}"
               f" table {1000 * r['table_positive']:.2f}  joints off by {r['max_joint_error']:.2f}"
-              f" rad  deepest {_depth(r)}")
+              f" rad  deepest {_depth(r)}"
+              + ("" if "expert" not in r else
+                 f"  expert {int(r['expert']['end'])}/{int(r['expert']['once'])} "
+                 f"{_rot(r['expert']['goal_rot'])}"))
     s = summary(res)
     print(f"over {s['seeds']} seeds: plan {100 * s['plan_end']:.0f} % / "
           f"{100 * s['plan_once']:.0f} %, open loop {100 * s['open_end']:.0f} % / "
@@ -452,7 +532,10 @@ def main(argv=None) -> int:
           f"{100 * s['median_pos_error']:.1f} cm {s['median_rot_error']:.2f} rad; peak spin "
           f"median (largest) {s['median_peak_spin_plan']:.1f} "
           f"({s['max_peak_spin_plan']:.1f}) rad/s; deepest overlap median "
-          f"{1000 * s['median_deepest']:.1f} mm")
+          f"{1000 * s['median_deepest']:.1f} mm"
+          + ("" if "expert_end" not in s else
+             f"; the expert over the horizon {100 * s['expert_end']:.0f} % / "
+             f"{100 * s['expert_once']:.0f} %"))
     if a.json:
         from dexenvs.io import write_json
 

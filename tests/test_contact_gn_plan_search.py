@@ -230,3 +230,65 @@ def test_planned_clearance_measures_a_hand_body_inside_the_cube(faithful):
         np.testing.assert_array_equal(base.data.qpos, qpos)  # the env's data is untouched
     finally:
         env.close()
+
+
+def test_plan_search_from_the_experts_commands(tmp_path, capsys):
+    """``--expert-start``: the plans start from the scripted expert's joint commands (the rate
+    of its servo targets), and each seed reports how the expert itself did."""
+    from leaderboards import plan_search
+    from leaderboards.plan_search import expert_commands, prepared_trainer
+
+    out, plans = tmp_path / "expert.json", tmp_path / "expert.npz"
+    args = ["--env", "CubeTwoFinger-v1", "--frozen", "1", "--iterations", "0", "--horizon",
+            "3", "hidden=16", "servo_lag=true"]
+    assert plan_search.main(args + ["--expert-start", "--json", str(out),
+                                    "--save-plans", str(plans)]) == 0
+    assert "the expert over the horizon 0 % / 0 %" in capsys.readouterr().out
+    res = json.loads(out.read_text())
+    ((seed, r),) = res["seeds"].items()
+    assert set(r["expert"]) == {"end", "once", "goal_pos", "goal_rot"}
+    assert not r["expert"]["once"] and r["expert"]["goal_rot"] > 0.1  # 3 steps turn nothing
+    tr = prepared_trainer(ENV, {"hidden": (16,), "servo_lag": True})
+    t = tr.template
+    env = tr.make_env()
+    try:
+        base = env.unwrapped
+        env.reset(seed=int(seed))
+        ctrl0 = base.data.ctrl[base.active_actuators].copy()
+        rates, runs = expert_commands(env, t, [int(seed)], 3)
+        # the commands integrate to the expert's servo targets
+        np.testing.assert_allclose(ctrl0 + base.control_dt * rates[0].sum(0),
+                                   base.data.ctrl[base.active_actuators], atol=1e-9)
+    finally:
+        env.close()
+    assert np.abs(rates).max() > 0.1 and runs[0] == r["expert"]
+    with np.load(plans) as saved:
+        np.testing.assert_allclose(saved["raw"][0, :, :t.n_joints] * tr.config.velocity_scale,
+                                   rates[0], atol=1e-9)
+    assert plan_search.main(args + ["--expert-start", "--load-plans", str(plans)]) == 2
+    assert "not both" in capsys.readouterr().err
+
+
+def test_held_commands_stay_and_the_contacts_move(faithful):
+    """``OpenLoop.hold_commands``: the rollouts use the held joint velocities whatever outputs
+    they get, so both solvers move only the contacts; ``hold(None)`` frees them again."""
+    tr = faithful
+    t = tr.template
+    start = tr._initial(tr._pool, np.array([0]))
+    problem = OpenLoop.for_config(t, tr.config, start,
+                                  torch.as_tensor(tr._pool["gpos"], dtype=t.dtype),
+                                  torch.as_tensor(tr._pool["gquat"], dtype=t.dtype), horizon=2)
+    gen = torch.Generator().manual_seed(0)
+    raw = 0.1 * torch.randn(1, 2, problem.n_out, dtype=t.dtype, generator=gen)
+    n = t.n_joints
+    problem.hold_commands(raw)
+    other = raw.clone()
+    other[..., :n] += 0.5  # other commands: ignored while held
+    torch.testing.assert_close(problem.residual(other), problem.residual(raw))
+    for solver in ("adam", "gn"):
+        x = problem.optimise(raw, solver, iterations=3, learning_rate=1e-2, cg_iterations=3)
+        torch.testing.assert_close(x[..., :n], raw[..., :n], rtol=0, atol=0)
+        assert (x[..., n:] - raw[..., n:]).abs().max() > 1e-6
+        assert problem.evaluate(x).loss < problem.evaluate(raw).loss
+    problem.hold(None)
+    assert not torch.equal(problem.residual(other), problem.residual(raw))

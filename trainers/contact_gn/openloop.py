@@ -117,6 +117,26 @@ class OpenLoop:
             for i in range(len(template.link_names), k):
                 mask[n + 9 * i + 6:n + 9 * i + 9] = 0.0
         self._mask = mask
+        self._held = None  # (values, mask) of outputs held fixed (:meth:`hold`)
+
+    def hold(self, raw: torch.Tensor | None, which: torch.Tensor | None = None) -> None:
+        """Hold the outputs where ``which`` (broadcasting to (B, horizon, n_outputs); bool) is
+        true at their values in ``raw``: the rollouts use those whatever outputs they are given,
+        so the optimiser moves only the others (their gradient is zero). ``hold(None)`` frees
+        them all again. :meth:`hold_commands` holds the joint velocities."""
+        if raw is None:
+            self._held = None
+            return
+        self._check(raw)
+        which = torch.as_tensor(which, dtype=torch.bool).expand(raw.shape)
+        self._held = (raw.detach().clone(), which.clone())
+
+    def hold_commands(self, raw: torch.Tensor) -> None:
+        """Hold the joint velocity outputs at their values in ``raw`` (e.g. an expert's
+        motion), so that only the contacts are optimised."""
+        which = torch.zeros(self.n_out, dtype=torch.bool)
+        which[:self.template.n_joints] = True
+        self.hold(raw, which)
 
     @classmethod
     def for_config(cls, template: TemplateModel, config, start: State,
@@ -155,6 +175,8 @@ class OpenLoop:
         from trainers.contact_gn.trainer import encode, proposed_step, step_ramps
 
         t = self.template
+        if self._held is not None:
+            raw = torch.where(self._held[1], self._held[0], raw)
         raw = raw * self._mask
         c = float(self.consistency)
         gate, face = step_ramps(self.gap_gate, self.gap_gate_ramp, self.passive_face_ramp, c)
