@@ -1572,8 +1572,8 @@ class ContactGNPolicy(BasePolicy):
         # the template's kinematic robot: its joints integrate the commands (with servo_lag,
         # they follow the integrated targets with the servos' lag)
         if self.robot_state == "commanded":
-            load = (None if contacts is None
-                    else link_load(t, state.q, t.link_poses(state.q), contacts))
+            load = (link_load(t, state.q, t.link_poses(state.q), contacts)
+                    if self.servo_load and contacts is not None else None)
             q, self._lag = t.robot_step(self._q, self._lag, qdot, load=load)
             self._q = torch.minimum(torch.maximum(q, t.q_low), t.q_high)
         if contacts is not None and not self.servo_load:
