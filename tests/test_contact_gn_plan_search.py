@@ -66,6 +66,15 @@ def test_for_config_reproduces_the_trainers_residual(faithful):
     assert not torch.equal(problem.residual(raw).detach(), want)
 
 
+def _two_step_problem(tr) -> OpenLoop:
+    """The open-loop problem of ``tr``'s config from its first pool state, 2 steps long."""
+    t = tr.template
+    start = tr._initial(tr._pool, np.array([0]))
+    return OpenLoop.for_config(t, tr.config, start,
+                               torch.as_tensor(tr._pool["gpos"], dtype=t.dtype),
+                               torch.as_tensor(tr._pool["gquat"], dtype=t.dtype), horizon=2)
+
+
 def test_geometric_ramp_and_optimise_restore_the_weight(faithful):
     w = geometric_ramp(0.01, 10, 0.5)
     assert w(0) == pytest.approx(0.01) and w(5) == 1.0 and w(9) == 1.0
@@ -77,10 +86,7 @@ def test_geometric_ramp_and_optimise_restore_the_weight(faithful):
         geometric_ramp(0.1, 10, 1.5)
     tr = faithful
     t = tr.template
-    start = tr._initial(tr._pool, np.array([0]))
-    problem = OpenLoop.for_config(t, tr.config, start,
-                                  torch.as_tensor(tr._pool["gpos"], dtype=t.dtype),
-                                  torch.as_tensor(tr._pool["gquat"], dtype=t.dtype), horizon=2)
+    problem = _two_step_problem(tr)
     seen = []
     raw = torch.zeros(1, 2, problem.n_out, dtype=t.dtype)
     problem.optimise(raw, iterations=3, consistency=lambda it: 0.1 * (it + 1),
@@ -274,10 +280,7 @@ def test_held_commands_stay_and_the_contacts_move(faithful):
     they get, so both solvers move only the contacts; ``hold(None)`` frees them again."""
     tr = faithful
     t = tr.template
-    start = tr._initial(tr._pool, np.array([0]))
-    problem = OpenLoop.for_config(t, tr.config, start,
-                                  torch.as_tensor(tr._pool["gpos"], dtype=t.dtype),
-                                  torch.as_tensor(tr._pool["gquat"], dtype=t.dtype), horizon=2)
+    problem = _two_step_problem(tr)
     gen = torch.Generator().manual_seed(0)
     raw = 0.1 * torch.randn(1, 2, problem.n_out, dtype=t.dtype, generator=gen)
     n = t.n_joints
