@@ -316,15 +316,15 @@ def expert_commands(env, template, seeds, horizon: int) -> tuple[np.ndarray, lis
     lagging = template.servo_tau is not None
     rates = np.zeros((len(seeds), horizon, template.n_joints))
     runs = []
+
+    def path():
+        d = base.data
+        return (d.ctrl[base.active_actuators] if lagging else d.qpos[qidx]).copy()
+
     for b, s in enumerate(seeds):
         env.reset(seed=int(s))
         expert.reset()
         goal_p, goal_q = goal_of(base.task, base, template)
-
-        def path():
-            d = base.data
-            return (d.ctrl[base.active_actuators] if lagging else d.qpos[qidx]).copy()
-
         prev, ok = path(), []
         for h in range(horizon):
             _, _, terminated, truncated, info = env.step(expert.act())
