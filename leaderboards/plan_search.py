@@ -127,7 +127,7 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
            horizon: int | None = None, cg_iterations: int = 30, seed: int = 0,
            progress=None, seconds: float | None = None, start_raw=None,
            plans_out: dict | None = None, expert_start: bool = False,
-           hold_commands: bool = False) -> dict:
+           hold_commands: bool = False, track_expert: float = 0.0) -> dict:
     """Optimise one open-loop plan per seed (batched) and score it in the template and in
     MuJoCo. Returns ``{"loss": {"before", "after"}, "terms": {...}, "seconds": s,
     "seeds": {seed: {...}}}``; per seed ``plan`` and ``open`` success at the end and once,
@@ -154,6 +154,8 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
     per seed ``expert`` then says how the expert itself did in MuJoCo over the horizon);
     ``hold_commands``: optimise the contacts only, the joint commands held at their start
     (with ``expert_start``, what contacts the residual asks for along the expert's motion);
+    ``track_expert`` (with ``expert_start``): weigh the template object's offset from the
+    expert's MuJoCo object at each step by this much (:meth:`OpenLoop.track`; per m and rad);
     ``plans_out`` (a dict) receives the optimised ones under ``"raw"``."""
     import torch
 
@@ -198,12 +200,16 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
         expert = None
         if start_raw is not None and expert_start:
             raise ValueError("start from saved plans or from the expert, not both")
+        if track_expert and not expert_start:
+            raise ValueError("track_expert follows the expert's object: it needs expert_start")
         if start_raw is None:
             raw = problem.repeat(first)
             if expert_start:
-                rates, expert = expert_commands(env, t, seeds, horizon)
+                rates, expert, path = expert_commands(env, t, seeds, horizon)
                 raw[:, :, :t.n_joints] = torch.as_tensor(rates / cfg.velocity_scale,
                                                          dtype=t.dtype)
+                if track_expert:
+                    problem.track(path[..., :3], path[..., 3:], track_expert)
         else:
             raw = torch.as_tensor(np.asarray(start_raw), dtype=t.dtype)
             want = (len(seeds), horizon, problem.n_out)
@@ -298,14 +304,17 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
             "horizon": horizon, "history": history, "seeds": out}
 
 
-def expert_commands(env, template, seeds, horizon: int) -> tuple[np.ndarray, list[dict]]:
+def expert_commands(env, template, seeds,
+                    horizon: int) -> tuple[np.ndarray, list[dict], np.ndarray]:
     """The joint commands of the task's scripted expert (:class:`dexenvs.experts.Expert`) from
     each seed's reset: ``(B, horizon, n)`` rad/s, the rate of what the template's commands
     integrate (the servo targets with ``servo_lag``, else the joints), zero after an episode
     ends; and per seed how the expert did in MuJoCo: ``end`` and ``once`` (the task's success
     at the horizon's last step and at any step) and ``goal_rot``/``goal_pos``, its distance
-    to the goal then. The plan that starts from them has the expert's motion and the
-    untrained network's contacts; whether the residual keeps that motion is the question."""
+    to the goal then; and ``(B, horizon + 1, 7)`` the object's pose (position, quaternion) in
+    MuJoCo at the start and after each step (held after an episode ends). The plan that
+    starts from them has the expert's motion and the untrained network's contacts; whether
+    the residual keeps that motion is the question."""
     from dexenvs.experts import Expert
     from leaderboards.plan_fidelity import _quat_angle
     from trainers.contact_gn.trainer import goal_of
@@ -315,6 +324,8 @@ def expert_commands(env, template, seeds, horizon: int) -> tuple[np.ndarray, lis
     qidx = template.qpos_index.numpy()
     lagging = template.servo_tau is not None
     rates = np.zeros((len(seeds), horizon, template.n_joints))
+    a = template.object_qpos
+    poses = np.zeros((len(seeds), horizon + 1, 7))
     runs = []
 
     def path():
@@ -326,21 +337,22 @@ def expert_commands(env, template, seeds, horizon: int) -> tuple[np.ndarray, lis
         expert.reset()
         goal_p, goal_q = goal_of(base.task, base, template)
         prev, ok = path(), []
+        poses[b] = base.data.qpos[a:a + 7]
         for h in range(horizon):
             _, _, terminated, truncated, info = env.step(expert.act())
             now = path()
             rates[b, h] = (now - prev) / base.control_dt
             prev = now
+            poses[b, h + 1:] = base.data.qpos[a:a + 7]
             ok.append(bool(info.get("is_success", False)))
             if terminated or truncated:
                 break
-        a = template.object_qpos
         qpos = base.data.qpos
         runs.append({"end": ok[-1], "once": any(ok),
                      "goal_pos": float(np.linalg.norm(qpos[a:a + 3] - goal_p)),
                      "goal_rot": None if goal_q is None else _quat_angle(qpos[a + 3:a + 7],
                                                                          goal_q)})
-    return rates, runs
+    return rates, runs, poses
 
 
 def summary(res: dict) -> dict:
@@ -428,6 +440,9 @@ def main(argv=None) -> int:
     p.add_argument("--hold-commands", action="store_true",
                    help="optimise the contacts only, the joint commands held at their start "
                         "(with --expert-start: the expert's)")
+    p.add_argument("--track-expert", type=float, default=0.0, metavar="W",
+                   help="with --expert-start: weigh the template object's offset from the "
+                        "expert's MuJoCo object at each step by W (per m and per rad)")
     p.add_argument("--ratio", nargs=2, default=None, metavar=("ADAM.json", "GN.json"),
                    help="instead of a search: Adam's time to its best loss over Gauss-Newton's "
                         "time to it, from two searches' --json of one problem")
@@ -481,7 +496,7 @@ def main(argv=None) -> int:
                      learning_rate=a.learning_rate, solver=a.solver, ramp=a.ramp,
                      horizon=a.horizon, cg_iterations=a.cg_iterations, seconds=a.seconds,
                      start_raw=start_raw, plans_out=plans, expert_start=a.expert_start,
-                     hold_commands=a.hold_commands,
+                     hold_commands=a.hold_commands, track_expert=a.track_expert,
                      progress=lambda it, _x: print(f"  iteration {it}", file=sys.stderr)
                      if it % tick == 0 else None)
     except (ValueError, FileNotFoundError, KeyError) as e:

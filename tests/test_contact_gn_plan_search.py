@@ -261,18 +261,23 @@ def test_plan_search_from_the_experts_commands(tmp_path, capsys):
         base = env.unwrapped
         env.reset(seed=int(seed))
         ctrl0 = base.data.ctrl[base.active_actuators].copy()
-        rates, runs = expert_commands(env, t, [int(seed)], 3)
+        rates, runs, poses = expert_commands(env, t, [int(seed)], 3)
         # the commands integrate to the expert's servo targets
         np.testing.assert_allclose(ctrl0 + base.control_dt * rates[0].sum(0),
                                    base.data.ctrl[base.active_actuators], atol=1e-9)
     finally:
         env.close()
     assert np.abs(rates).max() > 0.1 and runs[0] == r["expert"]
+    # the object's path: its pose at the start and after each of the 3 steps, unit quaternions
+    assert poses.shape == (1, 4, 7)
+    np.testing.assert_allclose(np.linalg.norm(poses[0, :, 3:], axis=-1), 1.0, atol=1e-9)
     with np.load(plans) as saved:
         np.testing.assert_allclose(saved["raw"][0, :, :t.n_joints] * tr.config.velocity_scale,
                                    rates[0], atol=1e-9)
     assert plan_search.main(args + ["--expert-start", "--load-plans", str(plans)]) == 2
-    assert "not both" in capsys.readouterr().err
+    assert plan_search.main(args + ["--track-expert", "10"]) == 2
+    err = capsys.readouterr().err
+    assert "not both" in err and "needs expert_start" in err
 
 
 def test_held_commands_stay_and_the_contacts_move(faithful):
@@ -295,3 +300,31 @@ def test_held_commands_stay_and_the_contacts_move(faithful):
         assert problem.evaluate(x).loss < problem.evaluate(raw).loss
     problem.hold(None)
     assert not torch.equal(problem.residual(other), problem.residual(raw))
+
+
+def test_track_weighs_the_offset_from_a_reference_path(faithful):
+    """``OpenLoop.track``: a ``track`` term per step, the weighted offset (m) and rotation
+    vector (rad) of the template's object from a reference path: zero along its own rollout,
+    the weight times the offset and the turn otherwise."""
+    from dexenvs.core.rotations import quat_from_axis_angle, quat_mul
+
+    tr = faithful
+    problem = _two_step_problem(tr)
+    raw = torch.zeros(1, 2, problem.n_out, dtype=tr.template.dtype)
+    states = [problem.start] + [nxt for _, _, nxt in problem.plan(raw)]
+    pos = np.stack([s.pos[0].numpy() for s in states])[None]
+    quat = np.stack([s.quat[0].numpy() for s in states])[None]
+    problem.track(pos, quat, 10.0)
+    assert problem.evaluate(raw).terms["track"] < 1e-20
+    # the reference 1 cm higher and turned 0.1 rad about the vertical: per step
+    # 0.5 (10 * 0.01)^2 + 0.5 (10 * 0.1)^2, the terms averaged over the 2 steps
+    turn = quat_from_axis_angle(np.array([0.0, 0.0, 1.0]), 0.1)
+    ref = np.stack([quat_mul(turn, q) for q in quat[0]])[None]
+    problem.track(pos + [0.0, 0.0, 0.01], ref, 10.0)
+    assert problem.evaluate(raw).terms["track"] == pytest.approx(0.505, rel=1e-6)
+    problem.track(pos, quat, 0.0)
+    assert "track" not in problem.evaluate(raw).terms
+    with pytest.raises(ValueError, match="reference path"):
+        problem.track(pos[:, :2], quat[:, :2], 1.0)
+    with pytest.raises(ValueError, match="weight"):
+        problem.track(pos, quat, -1.0)

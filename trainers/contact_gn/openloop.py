@@ -118,6 +118,24 @@ class OpenLoop:
                 mask[n + 9 * i + 6:n + 9 * i + 9] = 0.0
         self._mask = mask
         self._held = None  # (values, mask) of outputs held fixed (:meth:`hold`)
+        self._track = None  # (positions, quaternions, weight) to follow (:meth:`track`)
+
+    def track(self, pos, quat, weight: float) -> None:
+        """Add a ``track`` term to every step: ``weight`` times the object's offset (m) and
+        rotation (rad, the rotation vector) from a reference path, ``pos`` (B, horizon + 1,
+        3) and ``quat`` (B, horizon + 1, 4), index 0 the start (e.g. MuJoCo's object under
+        the same commands, to ask whether contacts the residual accepts can move the
+        template's object that way). ``weight`` 0 removes it."""
+        if not (math.isfinite(weight) and weight >= 0):
+            raise ValueError(f"weight must be a finite number >= 0, got {weight!r}")
+        pos = torch.as_tensor(np.asarray(pos, dtype=float), dtype=self.template.dtype)
+        quat = torch.as_tensor(np.asarray(quat, dtype=float), dtype=self.template.dtype)
+        want = (self.batch, self.horizon + 1)
+        if tuple(pos.shape) != (*want, 3) or tuple(quat.shape) != (*want, 4):
+            raise ValueError(f"the reference path needs positions {(*want, 3)} and "
+                             f"quaternions {(*want, 4)}, got {tuple(pos.shape)} and "
+                             f"{tuple(quat.shape)}")
+        self._track = None if weight == 0 else (pos, quat, float(weight))
 
     def hold(self, raw: torch.Tensor | None, which: torch.Tensor | None = None) -> None:
         """Hold the outputs where ``which`` (broadcasting to (B, horizon, n_outputs); bool) is
@@ -191,8 +209,27 @@ class OpenLoop:
                 friction_model=self.friction_model, balance=self.balance,
                 passive_table=self.passive_table, gap_gate=gate, face_scale=face,
                 pusher=self.pusher)
+            if self._track is not None:
+                step_terms = {**step_terms, "track": self._track_term(nxt, h + 1)}
             yield state, contacts, nxt, step_terms
             state = nxt
+
+    def _track_term(self, state: State, k: int) -> torch.Tensor:
+        """(B, 6) the weighted offset and rotation vector of ``state``'s object from the
+        reference path's pose ``k``."""
+        from trainers.contact_gn.template import quat_mul
+
+        pos, quat, w = self._track
+        ref = quat[:, k]
+        conj = torch.cat([ref[:, :1], -ref[:, 1:]], -1)
+        d = quat_mul(state.quat, conj)  # world-frame rotation from the reference
+        d = d * torch.where(d[:, :1] < 0, -1.0, 1.0)  # the short way round
+        vec = d[:, 1:]
+        norm = vec.norm(dim=-1, keepdim=True)
+        angle = 2.0 * torch.atan2(norm, d[:, :1])
+        # angle * axis, smooth at zero (sin(a/2) ~ a/2)
+        rotvec = vec * torch.where(norm > 1e-9, angle / norm.clamp_min(1e-12), 2.0)
+        return w * torch.cat([state.pos - pos[:, k], rotvec], -1)
 
     def plan(self, raw: torch.Tensor) -> list:
         """The rollout of ``raw`` step by step, without gradients: a list of ``(state,
