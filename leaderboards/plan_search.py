@@ -5,7 +5,7 @@ MuJoCo.
     python -m leaderboards.plan_search --env CubeTwoFinger-v1 [--frozen 8 | --seeds 0 1] \\
         [--iterations 600] [--learning-rate 0.01] [--solver adam|gn] [--ramp 0.5] \\
         [--horizon 20] [--seconds S] [--json OUT.json] [--save-plans P.npz | --load-plans P.npz] \
-        [--expert-start] [--hold-commands] [key=value ...]
+        [--expert-start [--hold-commands] [--track-expert W]] [key=value ...]
     python -m leaderboards.plan_search --ratio ADAM.json GN.json
 
 The trailing ``key=value`` pairs are the trainer's config (``dexenvs train --trainer contact_gn
@@ -43,7 +43,10 @@ these plans would succeed, and the training of the network is what fails. Free o
 rate of its servo targets over the horizon, :func:`expert_commands`), the contacts still the
 untrained network's, and reports how the expert itself did in MuJoCo. ``--hold-commands``
 then optimises the contacts only: the residual's price of the expert's motion, and the
-contacts it asks for along it (:meth:`~trainers.contact_gn.openloop.OpenLoop.hold_commands`)."""
+contacts it asks for along it (:meth:`~trainers.contact_gn.openloop.OpenLoop.hold_commands`).
+``--track-expert W`` adds a term per step, ``W`` times the template object's offset from where
+the expert's MuJoCo object was (:meth:`~trainers.contact_gn.openloop.OpenLoop.track`): can
+contacts the residual accepts move the template's object the way MuJoCo's fingers moved it?"""
 
 from __future__ import annotations
 
