@@ -217,17 +217,14 @@ class OpenLoop:
     def _track_term(self, state: State, k: int) -> torch.Tensor:
         """(B, 6) the weighted offset and rotation vector of ``state``'s object from the
         reference path's pose ``k``."""
-        from trainers.contact_gn.template import quat_mul
+        from trainers.contact_gn.residuals import orientation_error
 
         pos, quat, w = self._track
-        ref = quat[:, k]
-        conj = torch.cat([ref[:, :1], -ref[:, 1:]], -1)
-        d = quat_mul(state.quat, conj)  # world-frame rotation from the reference
-        d = d * torch.where(d[:, :1] < 0, -1.0, 1.0)  # the short way round
-        vec = d[:, 1:]
+        # the task term's error quaternion (body frame, the short way round): its vector part
+        # is sin(angle / 2) times the axis; scaled to angle times the axis, smooth at zero
+        vec = orientation_error(state.quat, quat[:, k])
         norm = vec.norm(dim=-1, keepdim=True)
-        angle = 2.0 * torch.atan2(norm, d[:, :1])
-        # angle * axis, smooth at zero (sin(a/2) ~ a/2)
+        angle = 2.0 * torch.asin(norm.clamp(max=1.0))
         rotvec = vec * torch.where(norm > 1e-9, angle / norm.clamp_min(1e-12), 2.0)
         return w * torch.cat([state.pos - pos[:, k], rotvec], -1)
 
