@@ -216,3 +216,35 @@ def test_a_passive_face_policy_trains_saves_and_acts(tmp_path):
         obs, *_ = env.step(loaded.act(obs))
     assert np.all(np.isfinite(obs))
     env.close()
+
+
+def test_link_torsion_outputs_are_not_read_as_the_table_torsion():
+    """With ``table_torsion`` and ``link_torsion`` both on (and no passive face to replace
+    the table's moment), each group of outputs drives its own moment: a link's torsion
+    output once also turned the table's torsion, as the latter read every output after the
+    pairs' nine."""
+    from trainers.contact_gn.trainer import decode, encode, n_outputs, n_torsions
+
+    env = gym.make(ENV)
+    try:
+        env.reset(seed=3)
+        u = env.unwrapped
+        t = template_for(u, LINKS["CubeTwoFinger"], "float64", table_torsion=True,
+                         link_torsion=True)
+        state = t.initial_state(u.data.qpos[None], u.data.qvel[None])
+    finally:
+        env.close()
+    n, k = t.n_joints, t.n_pairs
+    _, anchors = encode(t, state, torch.zeros(1, 3, dtype=F64), torch.tensor([[1.0, 0, 0, 0]],
+                                                                             dtype=F64))
+    out = torch.zeros(1, n_outputs(t, "proposed"), dtype=F64)
+    first_link = n + 9 * k + n_torsions(t)
+    out[0, first_link:] = 1.0  # every link's torsion, no table torsion
+    _, c = decode(t, out, state, 0.1, 2.0, anchors)
+    assert c.torsion.shape == (1, t.table_pairs)
+    assert float(c.torsion.abs().max()) == 0.0
+    assert float(c.link_torsion.abs().min()) > 0.0
+    out[0, first_link:] = 0.0
+    out[0, n + 9 * k] = 1.0  # the table's torsion alone
+    _, c = decode(t, out, state, 0.1, 2.0, anchors)
+    assert float(c.torsion[0, 0]) > 0.0 and float(c.link_torsion.abs().max()) == 0.0

@@ -1243,7 +1243,7 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
     torsion = None
     if n_torsions(template):  # in units of the force's unit times the lever
         torsion = (output_scale * force_unit(template) * template.torsion_radius) * \
-            out[:, n + 9 * k:]
+            out[:, n + 9 * k:n + 9 * k + n_torsions(template)]
     obj, partner, force = c[..., 0:3], c[..., 3:6], c[..., 6:9] * force_unit(template)
     obj_anchor, link_anchor = anchors
     table_obj = obj[:, n_links:]
