@@ -182,11 +182,81 @@ def test_openloop_refuses_bad_input(resting):
                          "lbfgs", 1)
     with pytest.raises(ValueError, match="forces and points must have shape"):
         problem.expert_outputs(np.zeros((2, 3, 3)), np.zeros((2, 3, 3)), np.zeros((2, 3)))
-    push = OpenLoop(t, Weights(), problem.start, problem.goal_pos, None, horizon=3,
-                    output_scale=0.1, velocity_scale=2.0, force_model="push")
     k = t.n_pairs
-    with pytest.raises(ValueError, match="force_model='free'"):
-        push.expert_outputs(np.zeros((2, k, 3)), np.zeros((2, k, 3)), np.zeros((2, k), bool))
+    with pytest.raises(ValueError, match="moments must have shape"):
+        problem.expert_outputs(np.zeros((2, k, 3)), np.zeros((2, k, 3)), np.zeros((2, k), bool),
+                               moments=np.zeros((2, 3)))
     with pytest.raises(ValueError, match="horizon"):
         OpenLoop(t, Weights(), problem.start, None, None, horizon=0, output_scale=0.1,
                  velocity_scale=2.0)
+
+
+@pytest.fixture(scope="module")
+def two_finger():
+    """CubeTwoFinger's reset, its template with both torsions."""
+    env = gym.make("dexenvs/CubeTwoFinger-v1")
+    env.reset(seed=3)
+    u = env.unwrapped
+    t = template_for(u, LINKS["CubeTwoFinger"], "float64", link_torsion=True,
+                     table_torsion=True)
+    yield u, t
+    env.close()
+
+
+def _side_contacts(t, start, mu):
+    """World points and forces: the first link at the cube's +x face (a push inside the cone),
+    the second at its -x face (a push with twice the cone's friction), the table under the
+    bottom face's centre (carrying a little more than the weight), and pure moments: the first
+    link's about its face's normal and across it, the table's about the vertical."""
+    from trainers.contact_gn.template import quat_to_mat
+
+    rot = quat_to_mat(start.quat)[0].numpy()
+    c, half = start.pos[0].numpy(), t.object_half.numpy()
+    x, z = rot[:, 0], rot[:, 2]
+    points = np.stack([c + half[0] * x, c - half[0] * x, c - half[2] * z])[None]
+    y = rot[:, 1]
+    forces = np.stack([-0.2 * x + 0.5 * mu * 0.2 * y, 0.1 * x + 2.0 * mu * 0.1 * z,
+                       0.4 * z + 0.01 * y])[None]
+    moments = np.stack([1e-3 * -x + 5e-4 * y, np.zeros(3), 2e-3 * z])[None]
+    return points, forces, moments
+
+
+@pytest.mark.parametrize("force_model", ["cone", "push"])
+def test_expert_outputs_of_cone_and_push_decode_to_mujocos_forces(two_finger, force_model):
+    """Under the ``cone`` and ``push`` force models the expert's forces are written as the
+    numbers that decode to them: a force inside the cone exactly; under ``cone`` a force
+    outside it keeps its normal part and gets the cone's edge (``push`` keeps it whole); a
+    pull becomes no force. A link's moment about its contact normal becomes its torsion and the
+    table's vertical one the table's; the rest of a moment is dropped."""
+    u, t = two_finger
+    mu = Weights().friction
+    start = t.initial_state(u.data.qpos[None], u.data.qvel[None])
+    problem = OpenLoop(t, Weights(), start, start.pos.clone(), None, horizon=1,
+                       output_scale=0.1, velocity_scale=2.0, force_model=force_model)
+    points, forces, moments = _side_contacts(t, start, mu)
+    k = t.n_pairs
+    out = problem.expert_outputs(forces, points, np.ones((1, k), bool), moments=moments)
+    (_, c, _), = problem.plan(out.unsqueeze(1))
+    got = c.forces[0].numpy()
+    np.testing.assert_allclose(got[0], forces[0, 0], atol=1e-12)
+    np.testing.assert_allclose(got[2], forces[0, 2], atol=1e-12)
+    n1 = c.link_axes[0, 1].numpy()  # the second link's inward normal: the cube's +x
+    np.testing.assert_allclose(np.dot(got[1], n1), np.dot(forces[0, 1], n1), atol=1e-12)
+    tangential = got[1] - np.dot(got[1], n1) * n1
+    want = forces[0, 1] - np.dot(forces[0, 1], n1) * n1
+    if force_model == "cone":  # on the cone's edge, in the force's own direction
+        np.testing.assert_allclose(np.linalg.norm(tangential), 0.999 * mu * 0.1, rtol=1e-9)
+        np.testing.assert_allclose(tangential / np.linalg.norm(tangential),
+                                   want / np.linalg.norm(want), atol=1e-9)
+    else:
+        np.testing.assert_allclose(tangential, want, atol=1e-12)
+    n0 = c.link_axes[0, 0].numpy()
+    np.testing.assert_allclose(c.link_torsion[0].numpy(), [np.dot(moments[0, 0], n0), 0.0],
+                               atol=1e-15)
+    np.testing.assert_allclose(float(c.torsion.sum()), 2e-3, atol=1e-15)
+    # a pull: no force
+    pulled = forces.copy()
+    pulled[0, 0] = -0.2 * n0
+    out = problem.expert_outputs(pulled, points, np.ones((1, k), bool))
+    (_, c, _), = problem.plan(out.unsqueeze(1))
+    np.testing.assert_allclose(c.forces[0, 0].numpy(), 0.0, atol=1e-12)

@@ -260,39 +260,56 @@ class OpenLoop:
         return out.detach().unsqueeze(1).repeat(1, self.horizon, 1).clone()
 
     def expert_outputs(self, forces: np.ndarray, points: np.ndarray,
-                       active: np.ndarray) -> torch.Tensor:
+                       active: np.ndarray, moments: np.ndarray | None = None) -> torch.Tensor:
         """(B, n_outputs) outputs proposing, for each pair, the world ``forces`` (B, K, 3) at
         the world ``points`` (B, K, 3) on both bodies, where ``active`` (B, K); inactive pairs
         get no force and their anchors' points; joint velocities 0. A table pair's point is
         the object's point (its partner point on the table plane is derived from it, as in
-        training). Only ``force_model="free"`` takes a world force as it is. With ``balance``
-        the proposed contact wrench is the forces' own (so the correction leaves them be)."""
-        from trainers.contact_gn.trainer import encode, force_unit, wrench_index
+        training). ``force_model="free"`` takes a world force as it is; ``"cone"`` and
+        ``"push"`` take the numbers that map to it (:func:`~trainers.contact_gn.trainer.
+        cone_outputs`: a pull becomes no force, and under ``cone`` a force outside the cone
+        moves onto its edge; the decoded forces say what was kept).
 
-        if self.force_model != "free":
-            raise ValueError("expert_outputs writes world forces into the outputs, which only "
-                             f"force_model='free' takes as they are, not {self.force_model!r}")
+        ``moments`` (B, K, 3): pure world moments on the object besides the forces' (e.g. what
+        a pair's spread contacts add to the moment of their summed force at one point). With
+        the template's ``link_torsion`` a link pair's part along its contact normal becomes its
+        torsion, and with ``table_torsion`` the table pairs' vertical part is shared among
+        their torsions; the rest cannot be proposed and is dropped. With ``balance`` the
+        proposed contact wrench is the forces' own (so the correction leaves them be)."""
+        from trainers.contact_gn.trainer import (
+            cone_outputs,
+            encode,
+            force_unit,
+            n_link_torsions,
+            n_torsions,
+            wrench_index,
+        )
+
         t, s, k = self.template, self.start, self.template.n_pairs
         n, n_links = t.n_joints, len(t.link_names)
         want = (self.batch, k)
         if np.shape(forces) != (*want, 3) or np.shape(points) != (*want, 3) \
                 or np.shape(active) != want:
             raise ValueError(f"forces and points must have shape {(*want, 3)}, active {want}")
+        if moments is not None and np.shape(moments) != (*want, 3):
+            raise ValueError(f"moments must have shape {(*want, 3)}, got {np.shape(moments)}")
         with torch.no_grad():
             _, (obj_anchor, link_anchor) = encode(t, s, self.goal_pos, self.goal_quat)
             link_pos, link_mat = t.link_poses(s.q)
-            rot_t = quat_to_mat(s.quat).transpose(-1, -2)
+            rot = quat_to_mat(s.quat)
+            rot_t = rot.transpose(-1, -2)
         out = torch.zeros(self.batch, self.n_out, dtype=t.dtype)
         unit = self.output_scale * force_unit(t)
         f = torch.as_tensor(np.where(np.asarray(active)[..., None], forces, 0.0), dtype=t.dtype)
         p = torch.as_tensor(np.nan_to_num(np.asarray(points, dtype=float)), dtype=t.dtype)
         on = torch.as_tensor(np.asarray(active, dtype=bool))
+        obj_points = torch.zeros_like(p)
         for i in range(k):
             base = n + 9 * i
-            out[:, base + 6:base + 9] = f[:, i] / unit
             p_obj = rotate(rot_t, p[:, i] - s.pos)  # object frame
             if i < n_links:
                 q_link = rotate(link_mat[:, i].transpose(-1, -2), p[:, i] - link_pos[:, i])
+                obj_points[:, i] = torch.where(on[:, i:i + 1], p_obj, obj_anchor[:, i])
                 d_obj = (p_obj - obj_anchor[:, i]) / self.output_scale
                 d_link = (q_link - link_anchor[:, i]) / self.output_scale
             else:  # a table pair: its object point is proposed directly, its table point
@@ -300,6 +317,30 @@ class OpenLoop:
                 d_link = torch.zeros_like(d_obj)
             out[:, base:base + 3] = torch.where(on[:, i:i + 1], d_obj, 0.0)
             out[:, base + 3:base + 6] = torch.where(on[:, i:i + 1], d_link, 0.0)
+        # the numbers of the force model (the normals as decode computes them)
+        normals = torch.zeros_like(f)
+        normals[..., 2] = 1.0
+        normals[:, :n_links] = -rotate(rot.unsqueeze(1),
+                                       t.object_shape.normal(obj_points[:, :n_links]))
+        if self.force_model == "free":
+            numbers = f / unit
+        else:
+            numbers = cone_outputs(f / unit, normals, self.weights.friction,
+                                   saturate=self.force_model == "cone")
+        for i in range(k):
+            out[:, n + 9 * i + 6:n + 9 * i + 9] = torch.where(on[:, i:i + 1], numbers[:, i], 0.0)
+        if moments is not None:
+            m = torch.as_tensor(np.where(np.asarray(active)[..., None], moments, 0.0),
+                                dtype=t.dtype)
+            first = n + 9 * k
+            if n_torsions(t):
+                share = m[:, n_links:, 2].sum(-1, keepdim=True) / t.table_pairs
+                out[:, first:first + n_torsions(t)] = share / (unit * t.torsion_radius)
+            if n_link_torsions(t):
+                about = (m[:, :n_links] * normals[:, :n_links]).sum(-1)
+                mu = torch.as_tensor(t.link_torsion_mu, dtype=t.dtype)
+                start = first + n_torsions(t)
+                out[:, start:start + n_links] = about / (unit * mu)
         if self.balance:
             w = wrench_index(t)
             lever = float(t.object_half.max())

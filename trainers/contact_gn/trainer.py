@@ -887,6 +887,47 @@ def _smooth_abs_inverse(y: float) -> float:
     return float(np.sqrt((y + CONE_EPS) ** 2 - CONE_EPS ** 2))
 
 
+def tangent_basis(normals):
+    """Two unit tangents ``(e1, e2)`` (each like ``normals``, (..., 3) unit vectors) of each
+    normal's tangent plane, right-handed with it: the world axis least aligned with the normal,
+    made orthogonal to it, and ``n x e1``. :func:`cone_forces` writes its tangential numbers in
+    this basis."""
+    import torch
+
+    ax = torch.zeros_like(normals)
+    least = normals.abs().argmin(-1, keepdim=True)
+    ax.scatter_(-1, least, 1.0)
+    e1 = ax - (ax * normals).sum(-1, keepdim=True) * normals
+    e1 = e1 / e1.norm(dim=-1, keepdim=True)
+    return e1, torch.linalg.cross(normals, e1)
+
+
+def cone_outputs(forces, normals, friction: float, saturate: bool = True,
+                 edge: float = 0.999):
+    """The inverse of :func:`cone_forces`: the three numbers per pair (in the scaled force
+    unit) whose cone force is ``forces`` (B, K, 3, in that unit), for ``normals`` (B, K, 3).
+    What the map cannot give is moved to the nearest force it can: a pull (``f . n <= 0``)
+    becomes no force, and with ``saturate`` a force outside the cone, or on its edge, keeps
+    its normal part and gets the tangential part ``edge`` times ``mu f_n`` long, in its own
+    direction."""
+    import torch
+
+    e1, e2 = tangent_basis(normals)
+    fn = (forces * normals).sum(-1).clamp_min(0.0)
+    t1, t2 = (forces * e1).sum(-1), (forces * e2).sum(-1)
+    raw_n = ((fn + CONE_EPS) ** 2 - CONE_EPS ** 2).sqrt()
+    if not saturate:
+        pulled = (forces * normals).sum(-1) <= 0
+        return torch.stack([torch.where(pulled, 0.0, t1), torch.where(pulled, 0.0, t2), raw_n],
+                           -1)
+    tan = (t1 * t1 + t2 * t2).sqrt()
+    # |t| = mu f_n |u| / sqrt(1 + |u|^2), so |u| = rho / sqrt(1 - rho^2) for rho = |t| / mu f_n
+    rho = torch.where(fn > 0, tan / (friction * fn).clamp_min(1e-300), 0.0).clamp(max=edge)
+    length = rho / (1.0 - rho * rho).sqrt()
+    scale = torch.where(tan > 0, length / tan.clamp_min(1e-300), 0.0)
+    return torch.stack([scale * t1, scale * t2, raw_n], -1)
+
+
 def cone_forces(raw, normals, friction: float, saturate: bool = True):
     """Forces inside the friction cone from the network's three numbers per pair: ``raw``
     (B, K, 3) = (two tangential, one normal), ``normals`` (B, K, 3) unit inward normals
@@ -898,16 +939,9 @@ def cone_forces(raw, normals, friction: float, saturate: bool = True):
     ``saturate=False`` (``force_model="push"``): ``t = u`` instead, linear and unbounded (so a
     pair can carry a load by friction before its normal force has grown to hold it; the
     ``cone`` residual then keeps ``|t| <= mu f_n``), the push ``f_n >= 0`` still hard."""
-    import torch
 
     fn = raw[..., 2].pow(2).add(CONE_EPS ** 2).sqrt() - CONE_EPS
-    # a tangent basis: the world axis least aligned with the normal, made orthogonal to it
-    ax = torch.zeros_like(normals)
-    least = normals.abs().argmin(-1, keepdim=True)
-    ax.scatter_(-1, least, 1.0)
-    e1 = ax - (ax * normals).sum(-1, keepdim=True) * normals
-    e1 = e1 / e1.norm(dim=-1, keepdim=True)
-    e2 = torch.linalg.cross(normals, e1)
+    e1, e2 = tangent_basis(normals)
     u = raw[..., :2]
     if not saturate:
         return fn.unsqueeze(-1) * normals + u[..., :1] * e1 + u[..., 1:] * e2
