@@ -58,6 +58,7 @@ import torch
 from trainers.contact_gn.template import (
     State,
     TemplateModel,
+    box_normal,
     box_sdf,
     capsule_distance,
     quat_mul,
@@ -362,6 +363,54 @@ def _link_point_distance(template: TemplateModel, points: torch.Tensor) -> torch
     return torch.cat(parts, -1)[:, geo.gather].min(-1).values
 
 
+def link_normals(template: TemplateModel, points: torch.Tensor) -> torch.Tensor:
+    """(B, L, 3) the outward unit normal, in each link's frame, of that link's nearest
+    collision shape at a link-frame point (B, L, 3), one per link: for a capsule the direction
+    from its axis to the point (MuJoCo's normal of a capsule's contact), for a sphere from its
+    centre, for a box its nearest face's."""
+    geo = _geometry(template)
+    dists, normals = [], []
+    for kind, (link, pos, mat, size) in (("capsule", geo.capsule), ("sphere", geo.sphere),
+                                         ("box", geo.box)):
+        if not len(link):
+            continue
+        local = rotate(mat.transpose(-1, -2), points[:, link] - pos)
+        if kind == "box":
+            dists.append(box_sdf(local, size))
+            n = box_normal(local, size)
+        else:
+            centre = torch.zeros_like(local)
+            if kind == "capsule":
+                half = size[:, 1:2]
+                centre = torch.cat([centre[..., :2],
+                                    torch.maximum(torch.minimum(local[..., 2:], half), -half)],
+                                   -1)
+            v = local - centre
+            r = v.pow(2).sum(-1).add(1e-18).sqrt()
+            dists.append(r - size[:, 0])
+            n = v / r.unsqueeze(-1)
+        normals.append(rotate(mat, n))
+    pad = points[:, :1]
+    dists.append(torch.full_like(pad[..., 0], 1e9))  # padding: never the nearest
+    normals.append(torch.zeros_like(pad))
+    d = torch.cat(dists, -1)[:, geo.gather]  # (B, L, W)
+    n = torch.cat(normals, -2)[:, geo.gather]  # (B, L, W, 3)
+    i = d.argmin(-1, keepdim=True)
+    return n.gather(-2, i.unsqueeze(-1).expand(*i.shape, 3)).squeeze(-2)
+
+
+def pair_normals(template: TemplateModel, quat: torch.Tensor, obj_points: torch.Tensor,
+                 partner_points: torch.Tensor, link_mat: torch.Tensor) -> torch.Tensor:
+    """(B, L, 3) each link pair's unit contact normal, world, pointing into the object: by
+    the template's ``contact_normals`` (``ContactGNConfig``), the inward normal of the
+    object's face nearest its point ``obj_points`` (B, L, 3; object frame, ``quat`` (B, 4)
+    the object's orientation), or the outward normal of the link's surface at its point
+    ``partner_points`` (B, L, 3; link frames, ``link_mat`` (B, L, 3, 3) their rotations)."""
+    if getattr(template, "contact_normals", "object") == "link":
+        return rotate(link_mat, link_normals(template, partner_points))
+    return -rotate(quat_to_mat(quat).unsqueeze(1), template.object_shape.normal(obj_points))
+
+
 def surface_anchors(template: TemplateModel, state: State, link_pos: torch.Tensor,
                     link_mat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The nearest points between each contact link and the object, as the contact proposal's
@@ -476,9 +525,9 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
         overlap += coll
     out["overlap"] = (w.overlap * c) * torch.cat(overlap, -1)
 
-    # friction cone around the inward normal (object surface for links, +z for the table)
-    normals = -rotate(rot.unsqueeze(1), template.object_shape.normal(
-        contacts.obj_points[:, :n_links]))
+    # friction cone around the inward normal (a link's: pair_normals; +z for the table)
+    normals = pair_normals(template, state.quat, contacts.obj_points[:, :n_links],
+                           contacts.partner_points[:, :n_links], link_mat)
     if has_table:
         normals = torch.cat([normals, geo.up.expand(normals.shape[0],
                                                      f.shape[1] - n_links, 3)], 1)

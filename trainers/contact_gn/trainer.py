@@ -164,6 +164,16 @@ class ContactGNConfig:
     carries its lag (``qdot tau``) into the contact, where MuJoCo's servo turns it into force:
     the template sees that force only if it proposes it. In deployment the targets are the
     template's, with no force offset (``stiffness`` unused). Saved with the policy."""
+    contact_normals: str = "object"
+    """Where each link pair's contact normal comes from (its friction cone, the ``cone`` force
+    model's push, the pusher limit's separation, the link torsion's axis): ``object``, the
+    outward normal of the object's face nearest its proposed point, or ``link``, the
+    link's own surface normal at its proposed point, as MuJoCo's capsule-box contacts take it.
+    The two agree on a face; at a box's edge the object's choice of face is a coin toss: on
+    CubeTwoFinger the expert's first fingertip presses the cube's side just below its top
+    edge, where MuJoCo's normal is the side's and the object's nearest face was the top
+    (74 degrees off in the median over its contacts; the capsule's normal at MuJoCo's contact
+    point is MuJoCo's, README, contact_gn section). Saved with the policy."""
     offset_rate_limit: bool = True
     """Deployment: let the force offsets change by at most half of what the acceleration
     limits allow per step (the default); ``false`` lets them jump to each step's ``f /
@@ -495,6 +505,9 @@ class ContactGNConfig:
         if self.gap_gate_ramp and self.gap_gate <= 0:
             raise ValueError("gap_gate_ramp narrows the gap gate over training: set "
                              "gap_gate > 0 (m) too")
+        if self.contact_normals not in CONTACT_NORMALS:
+            raise ValueError(f"contact_normals must be one of {', '.join(CONTACT_NORMALS)}, got "
+                             f"{self.contact_normals!r}")
         if self.servo_load and not self.servo_lag:
             raise ValueError("servo_load lets the contacts push back on the servos that "
                              "servo_lag models: set servo_lag=true too")
@@ -535,7 +548,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
                  servo_lag: bool = False, self_collision: bool = False,
                  dense_overlap: bool = False, passive_face: bool = False,
-                 target_limit: bool = False, servo_load: bool = False):
+                 target_limit: bool = False, servo_load: bool = False,
+                 contact_normals: str = "object"):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
@@ -549,7 +563,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     overlap residual's denser samples; ``passive_face``: the table face's friction and
     moments are passive; ``target_limit``: the commands keep the joints' targets inside the
     actuators' ranges; ``servo_load``: the proposed forces load the servos (needs
-    ``servo_lag``; all five: see :class:`ContactGNConfig`)."""
+    ``servo_lag``); ``contact_normals``: where the link pairs' normals come from (all six: see
+    :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -607,6 +622,10 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                          f"{env.spec.id if env.spec else env!r} has no pair of capsule, "
                          f"cylinder or sphere geoms that could collide")
     t.dense_overlap = bool(dense_overlap)
+    if contact_normals not in CONTACT_NORMALS:
+        raise ValueError(f"contact_normals must be one of {', '.join(CONTACT_NORMALS)}, got "
+                         f"{contact_normals!r}")
+    t.contact_normals = contact_normals
     t.table_pairs = int(table_pairs)
     t.table_corners = bool(table_corners) and table_z is not None
     if t.table_corners and (t.table_pairs != 4 or t.object_half is None):
@@ -865,6 +884,8 @@ def force_unit(template) -> float:
 
 
 FORCE_MODELS = ("free", "cone", "push")
+CONTACT_NORMALS = ("object", "link")
+"""Where a link pair's contact normal comes from (``ContactGNConfig.contact_normals``)."""
 ROBOT_STATES = ("measured", "commanded")
 """The parametrisations of a pair's proposed force (``ContactGNConfig.force_model``)."""
 
@@ -1123,10 +1144,11 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None):
     CubeTwoFinger's 36 g cube to 38 rad/s with 0.1-0.2 N in one 0.04 s step, a kick MuJoCo's
     position-servoed fingers cannot give (README, contact_gn section).
 
-    Per link ``k`` (inward normal ``n_k`` at its object point, ``r_k`` from the centre of
-    mass): the separation rate after the step is ``a_k + s_k b_k``, where ``a_k`` is that of
-    the object moved by gravity, the table pairs and the other links' forces, less the
-    link point's velocity (from the joints after ``qdot``), and ``b_k`` the part of link
+    Per link ``k`` (inward normal ``n_k``, :func:`~trainers.contact_gn.residuals.pair_normals`,
+    ``r_k`` from the centre of mass): the separation rate after the step is ``a_k + s_k b_k``,
+    where ``a_k`` is that of the object moved by gravity, the table pairs and the other links'
+    forces, less the link point's velocity (from the joints after ``qdot``), and ``b_k`` the
+    part of link
     ``k``'s own force along ``n_k``. Of the table pairs only their vertical push counts: their
     friction and moments can only hold the object back (``passive_face`` recomputes them after
     this limit from the links' forces) or are a loophole of their own (proposed ones), and
@@ -1137,6 +1159,7 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None):
     ``cone`` residual and slip along the face to ``slip``. A free object only."""
     import torch
 
+    from trainers.contact_gn.residuals import pair_normals
     from trainers.contact_gn.template import quat_to_mat, rotate
 
     t = template
@@ -1150,7 +1173,8 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None):
               - rotate(link_poses[1], partner)) / t.dt
     rot = quat_to_mat(state.quat)
     r = rotate(rot.unsqueeze(1), contacts.obj_points)  # (B, K, 3) from the centre of mass
-    normals = -rotate(rot.unsqueeze(1), t.object_shape.normal(contacts.obj_points[:, :n_links]))
+    normals = pair_normals(t, state.quat, contacts.obj_points[:, :n_links], partner,
+                           link_poses[1])
     f = contacts.forces
     f_links = f[:, :n_links]
     inertia = rot @ t.inertia @ rot.transpose(-1, -2)
@@ -1267,7 +1291,7 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
     ``link_axes``), which ``balance`` corrects too."""
     import torch
 
-    from trainers.contact_gn.residuals import Contacts
+    from trainers.contact_gn.residuals import Contacts, pair_normals
     from trainers.contact_gn.template import quat_to_mat, rotate
 
     n, k = template.n_joints, template.n_pairs
@@ -1298,9 +1322,17 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
         xy = p_world[..., :2] + partner[:, n_links:, :2]
         z = torch.full_like(xy[..., :1], template.table_z) + partner[:, n_links:, 2:3]
         partner = torch.cat([partner[:, :n_links], torch.cat([xy, z], -1)], 1)
+    inward = None  # the link pairs' contact normals, where a step needs them
+    if force_model in ("cone", "push") or n_link_torsions(template):
+        link_mat = None
+        if getattr(template, "contact_normals", "object") == "link":
+            if link_poses is None:
+                link_poses = template.link_poses(state.q)
+            link_mat = link_poses[1]
+        inward = pair_normals(template, state.quat, obj[:, :n_links], partner[:, :n_links],
+                              link_mat)
     if force_model in ("cone", "push"):
-        rot = quat_to_mat(state.quat)
-        normals = -rotate(rot.unsqueeze(1), template.object_shape.normal(obj[:, :n_links]))
+        normals = inward
         if template.table_z is not None:
             up = torch.zeros_like(normals[:, :1]).expand(-1, k - n_links, 3).clone()
             up[..., 2] = 1.0
@@ -1316,8 +1348,7 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
         start = n + 9 * k + n_torsions(template)
         contacts.link_torsion = (output_scale * force_unit(template)) * \
             template.link_torsion_mu * out[:, start:start + n_links]
-        contacts.link_axes = -rotate(quat_to_mat(state.quat).unsqueeze(1),
-                                     template.object_shape.normal(obj[:, :n_links]))
+        contacts.link_axes = inward
     gate = gaps = None
     # a tensor gate (the ramped gate of a compiled step) is on: only a positive gap_gate ramps
     gated = isinstance(gap_gate, torch.Tensor) or gap_gate > 0
@@ -1469,8 +1500,12 @@ class ContactGNPolicy(BasePolicy):
                  servo_lag: bool = False, gap_gate: float = 0.0,
                  passive_face: bool = False, pusher_limit: bool = False,
                  offset_rate_limit: bool = True, target_limit: bool = False,
-                 servo_load: bool = False, **info) -> None:
+                 servo_load: bool = False, contact_normals: str = "object", **info) -> None:
         super().__init__(**info)
+        if contact_normals not in CONTACT_NORMALS:
+            raise CheckpointError(f"contact_normals must be one of {', '.join(CONTACT_NORMALS)},"
+                                  f" got {contact_normals!r}")
+        self.contact_normals = contact_normals
         self.offset_rate_limit = bool(offset_rate_limit)
         if servo_load and not servo_lag:
             raise CheckpointError("servo_load needs servo_lag (the servos it loads)")
@@ -1536,7 +1571,8 @@ class ContactGNPolicy(BasePolicy):
                                          servo_lag=self.servo_lag,
                                          passive_face=self.passive_face,
                                          target_limit=self.target_limit,
-                                         servo_load=self.servo_load)
+                                         servo_load=self.servo_load,
+                                         contact_normals=self.contact_normals)
         except ValueError as e:
             raise CheckpointError(f"this contact_gn policy does not fit "
                                   f"{env.spec.id if env.spec else env}: {e}") from None
@@ -1755,7 +1791,8 @@ class ContactGNPolicy(BasePolicy):
                 "command_margin": self.command_margin, "servo_lag": self.servo_lag,
                 "gap_gate": self.gap_gate, "passive_face": self.passive_face,
                 "pusher_limit": self.pusher_limit, "offset_rate_limit": self.offset_rate_limit,
-                "target_limit": self.target_limit, "servo_load": self.servo_load}
+                "target_limit": self.target_limit, "servo_load": self.servo_load,
+                "contact_normals": self.contact_normals}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1791,7 +1828,8 @@ class ContactGNPolicy(BasePolicy):
                    pusher_limit=bool(extra.get("pusher_limit", False)),
                    offset_rate_limit=bool(extra.get("offset_rate_limit", True)),
                    target_limit=bool(extra.get("target_limit", False)),
-                   servo_load=bool(extra.get("servo_load", False)), **kw,
+                   servo_load=bool(extra.get("servo_load", False)),
+                   contact_normals=str(extra.get("contact_normals", "object")), **kw,
                    **cls._common(manifest))
 
 
@@ -1840,7 +1878,7 @@ class ContactGNTrainer(Trainer):
                                          cfg.command_margin, cfg.servo_lag,
                                          cfg.self_collision, cfg.dense_overlap,
                                          cfg.passive_face, cfg.target_limit,
-                                         cfg.servo_load)
+                                         cfg.servo_load, cfg.contact_normals)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -2419,6 +2457,7 @@ class ContactGNTrainer(Trainer):
                                pusher_limit=cfg.pusher_limit,
                                offset_rate_limit=cfg.offset_rate_limit,
                                target_limit=cfg.target_limit, servo_load=cfg.servo_load,
+                               contact_normals=cfg.contact_normals,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
