@@ -33,10 +33,27 @@ def mujoco_pair_contacts(model: mujoco.MjModel, data: mujoco.MjData, object_geom
     the contacts' world positions averaged with their normal forces as weights, and whether
     the group touches the object with a positive normal force at all (where not, the force
     is 0 and the point NaN)."""
+    w = mujoco_pair_wrenches(model, data, object_geoms, partner_bodies, np.zeros(3))
+    touching = w["normal"] > 1e-9
+    points = np.where(touching[:, None], w["weighted"] / np.maximum(w["normal"], 1e-9)[:, None],
+                      np.nan)
+    return w["forces"], points, touching
+
+
+def mujoco_pair_wrenches(model: mujoco.MjModel, data: mujoco.MjData, object_geoms,
+                         partner_bodies: Sequence[Sequence[int]], centre) -> dict:
+    """The sums, per group of partner bodies, of MuJoCo's contacts with the object (its geom
+    ids) at ``data``'s state: ``forces`` (K, 3), the world force on the object; ``moments``
+    (K, 3), their world moment on it about ``centre`` (each contact's force at its position,
+    plus its torsional and rolling friction where its ``condim`` has them); ``normal`` (K,),
+    the normal forces; ``weighted`` (K, 3), the contacts' positions times their normal
+    forces (over ``normal``: the force-weighted contact point)."""
     geoms = {int(g) for g in np.atleast_1d(object_geoms)}
     owner = {int(b): k for k, bodies in enumerate(partner_bodies) for b in bodies}
     k = len(partner_bodies)
-    forces, points, normal = np.zeros((k, 3)), np.zeros((k, 3)), np.zeros(k)
+    centre = np.asarray(centre, dtype=float)
+    out = {"forces": np.zeros((k, 3)), "moments": np.zeros((k, 3)), "normal": np.zeros(k),
+           "weighted": np.zeros((k, 3))}
     f6 = np.zeros(6)
     for i in range(data.ncon):
         c = data.contact[i]
@@ -50,12 +67,13 @@ def mujoco_pair_contacts(model: mujoco.MjModel, data: mujoco.MjData, object_geom
         if pair is None:
             continue
         mujoco.mj_contactForce(model, data, i, f6)
-        forces[pair] += sign * (c.frame.reshape(3, 3).T @ f6[:3])
-        points[pair] += f6[0] * c.pos
-        normal[pair] += f6[0]
-    touching = normal > 1e-9
-    points = np.where(touching[:, None], points / np.maximum(normal, 1e-9)[:, None], np.nan)
-    return forces, points, touching
+        frame = c.frame.reshape(3, 3).T
+        force = sign * (frame @ f6[:3])
+        out["forces"][pair] += force
+        out["moments"][pair] += np.cross(c.pos - centre, force) + sign * (frame @ f6[3:])
+        out["weighted"][pair] += f6[0] * c.pos
+        out["normal"][pair] += f6[0]
+    return out
 
 
 def force_agreement(policy, env_id: str, seeds, threshold: float = 0.05,

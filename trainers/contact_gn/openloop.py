@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from trainers.contact_gn.residuals import Weights, stack, term_losses
+from trainers.contact_gn.residuals import Weights, pair_normals, stack, term_losses
 from trainers.contact_gn.template import State, TemplateModel, quat_to_mat, rotate
 
 
@@ -260,7 +260,8 @@ class OpenLoop:
         return out.detach().unsqueeze(1).repeat(1, self.horizon, 1).clone()
 
     def expert_outputs(self, forces: np.ndarray, points: np.ndarray,
-                       active: np.ndarray, moments: np.ndarray | None = None) -> torch.Tensor:
+                       active: np.ndarray, moments: np.ndarray | None = None,
+                       link_points: np.ndarray | None = None) -> torch.Tensor:
         """(B, n_outputs) outputs proposing, for each pair, the world ``forces`` (B, K, 3) at
         the world ``points`` (B, K, 3) on both bodies, where ``active`` (B, K); inactive pairs
         get no force and their anchors' points; joint velocities 0. A table pair's point is
@@ -275,7 +276,9 @@ class OpenLoop:
         the template's ``link_torsion`` a link pair's part along its contact normal becomes its
         torsion, and with ``table_torsion`` the table pairs' vertical part is shared among
         their torsions; the rest cannot be proposed and is dropped. With ``balance`` the
-        proposed contact wrench is the forces' own (so the correction leaves them be)."""
+        proposed contact wrench is the forces' own (so the correction leaves them be).
+        ``link_points`` (B, L, 3): the link pairs' world points on their links where these
+        differ from their points on the object (default: the same points)."""
         from trainers.contact_gn.trainer import (
             cone_outputs,
             encode,
@@ -291,6 +294,9 @@ class OpenLoop:
         if np.shape(forces) != (*want, 3) or np.shape(points) != (*want, 3) \
                 or np.shape(active) != want:
             raise ValueError(f"forces and points must have shape {(*want, 3)}, active {want}")
+        if link_points is not None and np.shape(link_points) != (self.batch, n_links, 3):
+            raise ValueError(f"link_points must have shape {(self.batch, n_links, 3)}, got "
+                             f"{np.shape(link_points)}")
         if moments is not None and np.shape(moments) != (*want, 3):
             raise ValueError(f"moments must have shape {(*want, 3)}, got {np.shape(moments)}")
         with torch.no_grad():
@@ -303,13 +309,16 @@ class OpenLoop:
         f = torch.as_tensor(np.where(np.asarray(active)[..., None], forces, 0.0), dtype=t.dtype)
         p = torch.as_tensor(np.nan_to_num(np.asarray(points, dtype=float)), dtype=t.dtype)
         on = torch.as_tensor(np.asarray(active, dtype=bool))
-        obj_points = torch.zeros_like(p)
+        on_link = p[:, :n_links] if link_points is None else torch.as_tensor(
+            np.nan_to_num(np.asarray(link_points, dtype=float)), dtype=t.dtype)
+        obj_points, link_points = torch.zeros_like(p), torch.zeros_like(p)
         for i in range(k):
             base = n + 9 * i
             p_obj = rotate(rot_t, p[:, i] - s.pos)  # object frame
             if i < n_links:
-                q_link = rotate(link_mat[:, i].transpose(-1, -2), p[:, i] - link_pos[:, i])
+                q_link = rotate(link_mat[:, i].transpose(-1, -2), on_link[:, i] - link_pos[:, i])
                 obj_points[:, i] = torch.where(on[:, i:i + 1], p_obj, obj_anchor[:, i])
+                link_points[:, i] = torch.where(on[:, i:i + 1], q_link, link_anchor[:, i])
                 d_obj = (p_obj - obj_anchor[:, i]) / self.output_scale
                 d_link = (q_link - link_anchor[:, i]) / self.output_scale
             else:  # a table pair: its object point is proposed directly, its table point
@@ -320,8 +329,8 @@ class OpenLoop:
         # the numbers of the force model (the normals as decode computes them)
         normals = torch.zeros_like(f)
         normals[..., 2] = 1.0
-        normals[:, :n_links] = -rotate(rot.unsqueeze(1),
-                                       t.object_shape.normal(obj_points[:, :n_links]))
+        normals[:, :n_links] = pair_normals(t, s.quat, obj_points[:, :n_links],
+                                            link_points[:, :n_links], link_mat)
         if self.force_model == "free":
             numbers = f / unit
         else:
