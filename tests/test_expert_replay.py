@@ -1,0 +1,45 @@
+"""``leaderboards.expert_replay``: the scripted expert's MuJoCo steps replayed through the
+contact-proposal template, stage by stage."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+pytest.importorskip("torch")
+
+from leaderboards import expert_replay  # noqa: E402
+
+ARGS = ["servo_lag=true", "robot_state=commanded", "force_model=cone", "passive_table=true",
+        "table_torsion=true", "passive_face=true", "link_torsion=true", "pusher_limit=true",
+        "gap_gate=0.02", "links=rh_ffdistal,rh_ffmiddle,rh_thdistal", "contact_normals=link"]
+
+
+def test_mujocos_mean_wrench_moves_the_template_as_mujoco(tmp_path, capsys):
+    """MuJoCo's contacts averaged over each step's substeps, applied to the template's object
+    as one wrench, give MuJoCo's velocities after the step: the replay and the averages are
+    exact. The replayed substeps follow the env's, every stage is scored, and the results
+    are written."""
+    out = tmp_path / "replay.json"
+    assert expert_replay.main(["--seeds", "1000000", "--horizon", "8", "--json", str(out),
+                               *ARGS]) == 0
+    res = json.loads(out.read_text())
+    assert res["replay_error"] == 0.0
+    assert res["steps"] == 8
+    assert sorted(res["stages"]) == sorted(expert_replay.STAGES)
+    wrench = res["stages"]["wrench"]
+    assert wrench["velocity_missed"] < 1e-6 and wrench["spin_missed"] < 1e-6
+    assert abs(wrench["spin_kept"] - 1.0) < 1e-6
+    # the first fingertip pushes the cube over these steps, and the pipeline prices it
+    assert res["links"]["rh_ffdistal"]["touching"] > 0
+    assert res["own_loss"] > 0 and res["loss"] > 0
+    assert "passive face" in capsys.readouterr().out
+
+
+def test_the_replay_needs_the_servo_model():
+    with pytest.raises(ValueError, match="servo_lag=true"):
+        expert_replay.replay("dexenvs/CubeTwoFinger-v1", [1000000], {}, horizon=2)
+    with pytest.raises(ValueError, match="horizon"):
+        expert_replay.replay("dexenvs/CubeTwoFinger-v1", [1000000], {"servo_lag": True},
+                             horizon=0)
