@@ -388,12 +388,11 @@ def _rest(rec, n_links: int) -> dict:
 
 
 def main(argv=None) -> int:
+    from leaderboards.plan_clearance import add_seed_arguments, frozen_seeds
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="CubeTwoFinger-v1")
-    which = p.add_mutually_exclusive_group()
-    which.add_argument("--seeds", type=int, nargs="+", default=None, help="env reset seeds")
-    which.add_argument("--frozen", type=int, default=None, metavar="N",
-                       help="the first N of the harness's frozen evaluation seeds (default 8)")
+    add_seed_arguments(p, "the first 8 frozen seeds")
     p.add_argument("--horizon", type=int, default=40, help="expert steps per seed")
     p.add_argument("--json", default=None, help="also write the results here")
     p.add_argument("overrides", nargs="*", metavar="key=value",
@@ -401,7 +400,6 @@ def main(argv=None) -> int:
     a = p.parse_args(argv)
     import dexenvs  # noqa: F401
     from dexenvs.cli import resolve_env_id
-    from leaderboards.plan_clearance import frozen_seeds
     from trainers.api import parse_overrides
     from trainers.contact_gn.trainer import ContactGNTrainer
 

@@ -88,6 +88,18 @@ def load_plan_policy(policy_dir: str):
     return policy
 
 
+def add_seed_arguments(parser, default: str) -> None:
+    """The studies' ``--seeds S ...`` (env reset seeds) and ``--frozen N`` (the first N of the
+    harness's frozen evaluation seeds, from 1000000 on), one or the other; ``default`` says in
+    the help what neither gives (:func:`frozen_seeds` reads them)."""
+    which = parser.add_mutually_exclusive_group()
+    which.add_argument("--seeds", type=int, nargs="+", default=None,
+                       help=f"env reset seeds (default: {default}); the harness's frozen "
+                            "evaluation seeds are 1000000 on, see --frozen")
+    which.add_argument("--frozen", type=int, default=None, metavar="N",
+                       help="the first N of the harness's frozen evaluation seeds")
+
+
 def frozen_seeds(seeds, frozen: int | None, default: list[int] | int) -> list[int]:
     """The seeds a study runs: ``seeds`` if given, else the first ``frozen`` of the harness's
     frozen evaluation seeds, else ``default`` (a list of seeds, or a count of frozen ones).
@@ -179,12 +191,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--policy", required=True, help="a saved contact_gn policy folder")
     p.add_argument("--env", default="CubeGrasp-v2")
-    which = p.add_mutually_exclusive_group()
-    which.add_argument("--seeds", type=int, nargs="+", default=None,
-                       help="env reset seeds (default 0); the harness's frozen evaluation "
-                            "seeds are 1000000 on, see --frozen")
-    which.add_argument("--frozen", type=int, default=None, metavar="N",
-                       help="the first N of the harness's frozen evaluation seeds")
+    add_seed_arguments(p, "0")
     p.add_argument("--steps", type=int, default=12)
     p.add_argument("--within", type=float, default=0.01, help="m; bodies farther are left out")
     p.add_argument("--json", default=None, help="also write the per-step distances here")

@@ -240,19 +240,16 @@ def summary(res: dict) -> dict:
 
 
 def main(argv=None) -> int:
+    from leaderboards.plan_clearance import add_seed_arguments, frozen_seeds
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--policy", required=True, help="a saved contact_gn policy folder")
     p.add_argument("--env", default="CubeTwoFinger-v1")
-    which = p.add_mutually_exclusive_group()
-    which.add_argument("--seeds", type=int, nargs="+", default=None,
-                       help="env reset seeds; the harness's frozen ones: --frozen")
-    which.add_argument("--frozen", type=int, default=None, metavar="N",
-                       help="the first N of the harness's frozen evaluation seeds (default 20)")
+    add_seed_arguments(p, "the first 20 frozen seeds")
     p.add_argument("--steps", type=int, default=None,
                    help="plan and run this many steps (default: the env's episode length)")
     p.add_argument("--json", default=None, help="also write the per-seed results and summary")
     a = p.parse_args(argv)
-    from leaderboards.plan_clearance import frozen_seeds
 
     try:
         a.seeds = frozen_seeds(a.seeds, a.frozen, 20)

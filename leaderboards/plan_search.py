@@ -413,12 +413,11 @@ def _rot(v) -> str:
 
 
 def main(argv=None) -> int:
+    from leaderboards.plan_clearance import add_seed_arguments, frozen_seeds
+
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="CubeTwoFinger-v1")
-    which = p.add_mutually_exclusive_group()
-    which.add_argument("--seeds", type=int, nargs="+", default=None, help="env reset seeds")
-    which.add_argument("--frozen", type=int, default=None, metavar="N",
-                       help="the first N of the harness's frozen evaluation seeds (default 8)")
+    add_seed_arguments(p, "the first 8 frozen seeds")
     p.add_argument("--iterations", type=int, default=600)
     p.add_argument("--learning-rate", type=float, default=1e-2, help="adam's step size")
     p.add_argument("--solver", default="adam", choices=["adam", "gn"])
@@ -468,7 +467,6 @@ def main(argv=None) -> int:
         return 0
     import dexenvs  # noqa: F401
     from dexenvs.cli import resolve_env_id
-    from leaderboards.plan_clearance import frozen_seeds
     from trainers.api import parse_overrides
     from trainers.contact_gn.trainer import ContactGNTrainer
 

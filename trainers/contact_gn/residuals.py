@@ -343,24 +343,36 @@ def _object_in_boxes(points: torch.Tensor, body_pos: torch.Tensor, body_mat: tor
     return torch.relu(-margin - box_sdf(local, half.unsqueeze(1))).flatten(1)
 
 
+def _link_shapes_at(template: TemplateModel, points: torch.Tensor) -> list[tuple]:
+    """Per kind of the links' collision shapes present: ``(kind, local, size, mat)``, with
+    each link's point (``points`` (B, L, 3), link frames) in the frame of each of that kind's
+    shapes (``local`` (B, S, 3)), their sizes and their rotations in the link frames."""
+    geo = _geometry(template)
+    return [(kind, rotate(mat.transpose(-1, -2), points[:, link] - pos), size, mat)
+            for kind, (link, pos, mat, size) in (("capsule", geo.capsule),
+                                                 ("sphere", geo.sphere), ("box", geo.box))
+            if len(link)]
+
+
+def _nearest_of(template: TemplateModel, values: list[torch.Tensor], pad: torch.Tensor):
+    """``values`` per shape (concatenated along dim 1, as :func:`_link_shapes_at` yields the
+    shapes) gathered per link: (B, L, W, ...), ``pad`` in the padding columns."""
+    return torch.cat(values + [pad], 1)[:, _geometry(template).gather]
+
+
 def _link_point_distance(template: TemplateModel, points: torch.Tensor) -> torch.Tensor:
     """Signed distance (B, L) of link-frame points (B, L, 3), one per link, to the nearest of
     that link's collision shapes."""
-    geo = _geometry(template)
     parts = []
-    for kind, (link, pos, mat, size) in (("capsule", geo.capsule), ("sphere", geo.sphere),
-                                         ("box", geo.box)):
-        if not len(link):
-            continue
-        local = rotate(mat.transpose(-1, -2), points[:, link] - pos)
+    for kind, local, size, _ in _link_shapes_at(template, points):
         if kind == "capsule":
             parts.append(capsule_distance(local, size[:, 0], size[:, 1]))
         elif kind == "sphere":
             parts.append(local.pow(2).sum(-1).add(1e-18).sqrt() - size[:, 0])
         else:
             parts.append(box_sdf(local, size))
-    parts.append(torch.full_like(points[:, :1, 0], 1e9))  # padding: never the nearest
-    return torch.cat(parts, -1)[:, geo.gather].min(-1).values
+    pad = torch.full_like(points[:, :1, 0], 1e9)  # padding: never the nearest
+    return _nearest_of(template, parts, pad).min(-1).values
 
 
 def link_normals(template: TemplateModel, points: torch.Tensor) -> torch.Tensor:
@@ -368,13 +380,8 @@ def link_normals(template: TemplateModel, points: torch.Tensor) -> torch.Tensor:
     collision shape at a link-frame point (B, L, 3), one per link: for a capsule the direction
     from its axis to the point (MuJoCo's normal of a capsule's contact), for a sphere from its
     centre, for a box its nearest face's."""
-    geo = _geometry(template)
     dists, normals = [], []
-    for kind, (link, pos, mat, size) in (("capsule", geo.capsule), ("sphere", geo.sphere),
-                                         ("box", geo.box)):
-        if not len(link):
-            continue
-        local = rotate(mat.transpose(-1, -2), points[:, link] - pos)
+    for kind, local, size, mat in _link_shapes_at(template, points):
         if kind == "box":
             dists.append(box_sdf(local, size))
             n = box_normal(local, size)
@@ -390,11 +397,8 @@ def link_normals(template: TemplateModel, points: torch.Tensor) -> torch.Tensor:
             dists.append(r - size[:, 0])
             n = v / r.unsqueeze(-1)
         normals.append(rotate(mat, n))
-    pad = points[:, :1]
-    dists.append(torch.full_like(pad[..., 0], 1e9))  # padding: never the nearest
-    normals.append(torch.zeros_like(pad))
-    d = torch.cat(dists, -1)[:, geo.gather]  # (B, L, W)
-    n = torch.cat(normals, -2)[:, geo.gather]  # (B, L, W, 3)
+    d = _nearest_of(template, dists, torch.full_like(points[:, :1, 0], 1e9))  # (B, L, W)
+    n = _nearest_of(template, normals, torch.zeros_like(points[:, :1]))  # (B, L, W, 3)
     i = d.argmin(-1, keepdim=True)
     return n.gather(-2, i.unsqueeze(-1).expand(*i.shape, 3)).squeeze(-2)
 
