@@ -28,14 +28,16 @@ are switched on one after another, so that each one's share of the mismatch show
 * ``gap gate``, ``pusher``, ``passive table``, ``passive face``: the config's options of
   those names, where it has them (the last is the template's whole pipeline, training's).
 
-Per stage the script prints how much of MuJoCo's change of the object's velocity and angular
-velocity over a step the template misses (the RMS over all steps of the template's error over
-the RMS of MuJoCo's change: 0 is MuJoCo's motion, 1 is as far from it as keeping the old
-velocity) and the share of MuJoCo's spin the template keeps (the template's angular velocity
-after the step projected on MuJoCo's). For the whole pipeline it also prints the residual's
-terms on these steps (normalised per step as in training), and per link how often it touches,
-its mean force, how often that force leaves the residual's friction cone, and how much the
-pusher limit keeps of it. Free objects only (the cube tasks).
+Per stage the script prints how far the template's object's velocity and angular velocity
+after a step are from MuJoCo's: the median over the steps of the error, over the median of
+MuJoCo's change over a step (0 is MuJoCo's motion; 1 is as far off as no change at all; a
+few steps with large forces dominate any mean, so medians). It also prints the share of
+MuJoCo's spin the template keeps (the template's angular velocity after the steps projected
+on MuJoCo's, summed over them) and the step where the spin is furthest off. Then the residual
+of the whole pipeline on these steps (normalised per step as in training), and of MuJoCo's
+own steps (its contacts uncut, its state after each step). Per link it prints how often it
+touches, its mean force, how often that force leaves the residual's friction cone, and how
+much the pusher limit keeps of it. Free objects only (the cube tasks).
 """
 
 from __future__ import annotations
@@ -412,8 +414,8 @@ def main(argv=None) -> int:
         return 2
     print(f"{a.env}: the expert's {res['steps']} steps from {len(seeds)} seeds (replayed "
           f"substeps off the env's by at most {res['replay_error']:.1e})")
-    print("stage: share of MuJoCo's velocity change missed, of its spin change missed; share of "
-          "its spin kept")
+    print("stage: median velocity error, median spin error (in MuJoCo's median change per step); "
+          "share of MuJoCo's spin kept")
     for name, r in res["stages"].items():
         print(f"  {name:14s} {r['velocity_missed']:.2f}  {r['spin_missed']:.2f}  "
               f"{r['spin_kept']:.2f}  (furthest: seed {r['worst'][0]} step {r['worst'][1]}, "
