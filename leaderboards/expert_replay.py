@@ -316,7 +316,7 @@ def replay(env_id: str, seeds, overrides: dict, *, horizon: int = 40) -> dict:
     return {"steps": b, "replay_error": rec["replay_error"], "stages": stages,
             "loss": whole.loss, "terms": {k: float(v) for k, v in whole.terms.items()},
             "own_loss": sum(own.values()), "own_terms": own,
-            "links": _links(t, cfg, rec, plans), "rest": _rest(rec, n_links)}
+            "links": _links(t, cfg, rec, plans, start), "rest": _rest(rec, n_links)}
 
 
 def _own_terms(t, cfg, start, rec, rate, contacts, gpos, gquat) -> dict:
@@ -353,19 +353,27 @@ def _weights(cfg):
     return residual_weights(cfg)
 
 
-def _links(t, cfg, rec, plans) -> dict:
+def _links(t, cfg, rec, plans, start) -> dict:
     """Per link: how often MuJoCo's contact touches, its mean force when it does, how often
-    that force leaves the residual's cone, and the pusher limit's median share of it."""
+    that force leaves the residual's cone (about the normals of the config's
+    ``contact_normals`` at the pairs' points), and the pusher limit's median share of it."""
+    from trainers.contact_gn.residuals import pair_normals
+
     mu = _weights(cfg).friction
     out = {}
     before, after = plans.get("gap gate"), plans.get("pusher")
+    n_links = len(t.link_names)
+    if before is not None:
+        normals = pair_normals(t, start.quat, before.obj_points[:, :n_links],
+                               before.partner_points[:, :n_links],
+                               t.link_poses(start.q)[1]).numpy()
     for i, name in enumerate(t.link_names):
         on = rec["touching"][:, i]
         f = rec["forces"][on, i]
         cell = {"touching": float(on.mean()), "force": float(np.linalg.norm(f, axis=-1).mean())
                 if on.any() else 0.0}
         if on.any() and before is not None:
-            n = before.link_axes[on, i].numpy()
+            n = normals[on, i]
             fn = (f * n).sum(-1)
             tan = np.linalg.norm(f - fn[:, None] * n, axis=-1)
             cell["outside_cone"] = float(np.mean(tan > mu * np.maximum(fn, 0.0)))

@@ -37,6 +37,16 @@ def test_mujocos_mean_wrench_moves_the_template_as_mujoco(tmp_path, capsys):
     assert "passive face" in capsys.readouterr().out
 
 
+def test_the_replay_runs_the_trainers_default_pipeline():
+    """With only the servo model asked for (the trainer's defaults otherwise: free forces, no
+    torsions, no cuts) every stage is still scored and MuJoCo's wrench is still exact."""
+    res = expert_replay.replay("dexenvs/CubeTwoFinger-v1", [1000000], {"servo_lag": True},
+                               horizon=8)
+    assert sorted(res["stages"]) == sorted(expert_replay.STAGES)
+    assert res["stages"]["wrench"]["velocity_missed"] < 1e-6
+    assert "outside_cone" in res["links"]["rh_ffdistal"]
+
+
 def test_the_replay_needs_the_servo_model():
     with pytest.raises(ValueError, match="servo_lag=true"):
         expert_replay.replay("dexenvs/CubeTwoFinger-v1", [1000000], {}, horizon=2)
