@@ -311,14 +311,14 @@ class OpenLoop:
         on = torch.as_tensor(np.asarray(active, dtype=bool))
         on_link = p[:, :n_links] if link_points is None else torch.as_tensor(
             np.nan_to_num(np.asarray(link_points, dtype=float)), dtype=t.dtype)
-        obj_points, link_points = torch.zeros_like(p), torch.zeros_like(p)
+        obj_local, link_local = torch.zeros_like(p), torch.zeros_like(p)  # the pairs' frames
         for i in range(k):
             base = n + 9 * i
             p_obj = rotate(rot_t, p[:, i] - s.pos)  # object frame
             if i < n_links:
                 q_link = rotate(link_mat[:, i].transpose(-1, -2), on_link[:, i] - link_pos[:, i])
-                obj_points[:, i] = torch.where(on[:, i:i + 1], p_obj, obj_anchor[:, i])
-                link_points[:, i] = torch.where(on[:, i:i + 1], q_link, link_anchor[:, i])
+                obj_local[:, i] = torch.where(on[:, i:i + 1], p_obj, obj_anchor[:, i])
+                link_local[:, i] = torch.where(on[:, i:i + 1], q_link, link_anchor[:, i])
                 d_obj = (p_obj - obj_anchor[:, i]) / self.output_scale
                 d_link = (q_link - link_anchor[:, i]) / self.output_scale
             else:  # a table pair: its object point is proposed directly, its table point
@@ -329,8 +329,8 @@ class OpenLoop:
         # the numbers of the force model (the normals as decode computes them)
         normals = torch.zeros_like(f)
         normals[..., 2] = 1.0
-        normals[:, :n_links] = pair_normals(t, s.quat, obj_points[:, :n_links],
-                                            link_points[:, :n_links], link_mat)
+        normals[:, :n_links] = pair_normals(t, s.quat, obj_local[:, :n_links],
+                                            link_local[:, :n_links], link_mat)
         if self.force_model == "free":
             numbers = f / unit
         else:

@@ -1148,15 +1148,14 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None):
     ``r_k`` from the centre of mass): the separation rate after the step is ``a_k + s_k b_k``,
     where ``a_k`` is that of the object moved by gravity, the table pairs and the other links'
     forces, less the link point's velocity (from the joints after ``qdot``), and ``b_k`` the
-    part of link
-    ``k``'s own force along ``n_k``. Of the table pairs only their vertical push counts: their
-    friction and moments can only hold the object back (``passive_face`` recomputes them after
-    this limit from the links' forces) or are a loophole of their own (proposed ones), and
-    counting the proposed ones let a network buy a fingertip kick with a large opposing table
-    torsion that ``passive_face`` then replaced. A pushing link with ``a_k + b_k > 0`` gets
-    ``s_k = clip(-a_k / b_k, 0, 1)``: one pass, each link against the others' unscaled
-    forces. Both choices err towards less force. Pulls (``f . n_k < 0``) are left to the
-    ``cone`` residual and slip along the face to ``slip``. A free object only."""
+    part of link ``k``'s own force along ``n_k``. Of the table pairs only their vertical push
+    counts: their friction and moments can only hold the object back (``passive_face``
+    recomputes them after this limit from the links' forces) or are a loophole of their own
+    (proposed ones), and counting the proposed ones let a network buy a fingertip kick with a
+    large opposing table torsion that ``passive_face`` then replaced. A pushing link with
+    ``a_k + b_k > 0`` gets ``s_k = clip(-a_k / b_k, 0, 1)``: one pass, each link against the
+    others' unscaled forces. Both choices err towards less force. Pulls (``f . n_k < 0``) are
+    left to the ``cone`` residual and slip along the face to ``slip``. A free object only."""
     import torch
 
     from trainers.contact_gn.residuals import pair_normals
