@@ -59,16 +59,13 @@ def record(env, template, groups, seeds, horizon: int) -> dict:
     """Run the scripted expert from each seed's reset for ``horizon`` steps (or until its
     episode ends) and record, per step, MuJoCo's state before it (``qpos``, ``qvel``, the
     targets ``ctrl`` of the active actuators), the state and targets after it
-    (``qpos_next``, ``qvel_next``, ``ctrl_next``), the
-    object's velocities after it (``vel_next`` world, ``omega_next`` world), the episode's
-    goal (``gpos``, ``gquat`` or None) and MuJoCo's
-    contacts with the object per body group (``groups``; :func:`replay_step`): ``forces``,
-    ``moments`` (about the centre of mass), ``points`` and ``touching``, averaged over the
-    step's substeps. ``seed`` and ``step`` say where each row comes from; ``replay_error`` is
-    the largest gap between the replayed and the env's state after a step (0 when the copy
-    moved as the env did)."""
-    import mujoco
-
+    (``qpos_next``, ``qvel_next``, ``ctrl_next``), the episode's goal (``gpos``, ``gquat``
+    or None) and MuJoCo's contacts with the object per body group (``groups``;
+    :func:`replay_step`): ``forces``, ``moments`` (about the centre of mass),
+    ``object_points``, ``link_points`` and ``touching``, averaged over the step's substeps.
+    ``seed`` and ``step`` say where each row comes from; ``replay_error`` is the largest gap
+    between the replayed and the env's state after a step (0 when the copy moved as the env
+    did)."""
     from dexenvs.experts import Expert
     from trainers.contact_gn.trainer import goal_of
 
@@ -76,12 +73,10 @@ def record(env, template, groups, seeds, horizon: int) -> dict:
     m, d = base.model, base.data
     expert = Expert(base)
     rows: dict[str, list] = {k: [] for k in (
-        "qpos", "qvel", "ctrl", "ctrl_next", "qpos_next", "qvel_next", "vel_next",
-        "omega_next", "forces", "moments", "object_points", "link_points",
-        "points", "touching", "seed", "step", "gpos", "gquat")}
+        "qpos", "qvel", "ctrl", "ctrl_next", "qpos_next", "qvel_next", "forces", "moments",
+        "object_points", "link_points", "touching", "seed", "step", "gpos", "gquat")}
     body = int(m.body(template.object_body).id)
     link_bodies = [int(m.body(name).id) for name in template.link_names]
-    a, dof = template.object_qpos, template.object_dof
     worst = 0.0
     for s in seeds:
         env.reset(seed=int(s))
@@ -101,12 +96,7 @@ def record(env, template, groups, seeds, horizon: int) -> dict:
             rows["ctrl_next"].append(d.ctrl[act].copy())
             rows["qpos_next"].append(d.qpos.copy())
             rows["qvel_next"].append(d.qvel.copy())
-            mat = np.empty(9)
-            mujoco.mju_quat2Mat(mat, d.qpos[a + 3:a + 7])
-            rows["vel_next"].append(d.qvel[dof:dof + 3].copy())
-            rows["omega_next"].append(mat.reshape(3, 3) @ d.qvel[dof + 3:dof + 6])
-            for k in ("forces", "moments", "points", "object_points", "link_points",
-                      "touching"):
+            for k in ("forces", "moments", "object_points", "link_points", "touching"):
                 rows[k].append(wrench[k])
             rows["gpos"].append(goal[0])
             rows["gquat"].append(goal[1])
@@ -125,20 +115,20 @@ def replay_step(model, data, object_geoms, groups, body: int, substeps: int,
                 link_bodies=()) -> dict:
     """Step ``data`` (a copy of the env's, its targets set) ``substeps`` times and average
     MuJoCo's contacts with the object per group over them: ``forces`` (K, 3) and ``moments``
-    (K, 3; about the object's centre of mass at each substep) world, on the object; ``points``
-    (K, 3) the contacts' positions weighted by their normal forces over all substeps, world
-    (NaN where a group never pushed); ``touching`` (K,). The contacts slide over the bodies as
-    they move within the step, so the mean point is also taken on the bodies themselves: on
-    the object (``body``, its frame at each substep) and on each of the first groups' bodies
-    ``link_bodies`` (one per group), then placed where those body points were at the step's
-    start: ``object_points`` (K, 3) and ``link_points`` (len(link_bodies), 3), world."""
+    (K, 3; about the object's centre of mass at each substep) world, on the object, and
+    ``touching`` (K,). The contacts slide over the bodies as they move within the step, so
+    their mean point (weighted by the normal forces over all substeps) is taken on the bodies
+    themselves: on the object (``body``, its frame at each substep) and on each of the first
+    groups' bodies ``link_bodies`` (one per group), then placed where those body points were
+    at the step's start: ``object_points`` (K, 3) and ``link_points`` (len(link_bodies), 3),
+    world (NaN where a group never pushed)."""
     import mujoco
 
     from trainers.contact_gn.agreement import mujoco_pair_wrenches
 
     k, n_links = len(groups), len(link_bodies)
     forces, moments = np.zeros((k, 3)), np.zeros((k, 3))
-    weighted, normal = np.zeros((k, 3)), np.zeros(k)
+    normal = np.zeros(k)
     on_obj, on_link = np.zeros((k, 3)), np.zeros((n_links, 3))
     first = None
     for _ in range(int(substeps)):
@@ -147,7 +137,6 @@ def replay_step(model, data, object_geoms, groups, body: int, substeps: int,
         w = mujoco_pair_wrenches(model, data, object_geoms, groups, data.xipos[body])
         forces += w["forces"]
         moments += w["moments"]
-        weighted += w["weighted"]
         normal += w["normal"]
         poses = [(data.xpos[body].copy(), data.xmat[body].reshape(3, 3).copy())] + [
             (data.xpos[b].copy(), data.xmat[b].reshape(3, 3).copy()) for b in link_bodies]
@@ -155,7 +144,7 @@ def replay_step(model, data, object_geoms, groups, body: int, substeps: int,
             first = poses
         # sum_i f_i R^T (p_i - x) = R^T (sum_i f_i p_i - x sum_i f_i), per body frame
         x, r = poses[0]
-        on_obj += (w["weighted"] - normal_times(x, w["normal"])) @ r
+        on_obj += (w["weighted"] - np.outer(w["normal"], x)) @ r
         for i, (x, r) in enumerate(poses[1:]):
             on_link[i] += (w["weighted"][i] - x * w["normal"][i]) @ r
     touching = normal > 1e-9
@@ -168,14 +157,8 @@ def replay_step(model, data, object_geoms, groups, body: int, substeps: int,
     link_points = np.array([placed(on_link[i], first[1 + i], i) for i in range(n_links)]
                            ).reshape(n_links, 3)
     return {"forces": forces / substeps, "moments": moments / substeps,
-            "points": np.where(touching[:, None], weighted / share, np.nan),
             "object_points": placed(on_obj, first[0], slice(None)), "link_points": link_points,
             "touching": touching}
-
-
-def normal_times(x, normal):
-    """(K, 3): the point ``x`` (3,) times each group's summed normal force (K,)."""
-    return np.asarray(normal)[:, None] * np.asarray(x)[None]
 
 
 def _stage_config(cfg, stage: int):
@@ -266,8 +249,8 @@ def replay(env_id: str, seeds, overrides: dict, *, horizon: int = 40) -> dict:
     cfg, t = tr.config, tr.template
     n_links = len(t.link_names)
     b = len(rec["seed"])
-    vel_mj = torch.as_tensor(rec["vel_next"], dtype=t.dtype)
-    omega_mj = torch.as_tensor(rec["omega_next"], dtype=t.dtype)
+    after = t.initial_state(rec["qpos_next"], rec["qvel_next"])  # MuJoCo's, after each step
+    vel_mj, omega_mj = after.vel, after.omega
     dv_mj, dw_mj = vel_mj - start.vel, omega_mj - start.omega
 
     def score(nxt) -> dict:
