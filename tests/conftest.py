@@ -23,6 +23,22 @@ def hand_model():
 
 
 @pytest.fixture(scope="module")
+def two_finger_env():
+    """CubeTwoFinger-v1 reset with seed 0 (the unwrapped env), for templates bound to it;
+    closed after the module."""
+    import gymnasium as gym
+
+    import dexenvs  # noqa: F401
+
+    env = gym.make("dexenvs/CubeTwoFinger-v1")
+    env.reset(seed=0)
+    try:
+        yield env.unwrapped
+    finally:
+        env.close()
+
+
+@pytest.fixture(scope="module")
 def scene(request):
     """``(env, template, state)`` for the contact_gn tests: the requesting module's ``ENV``
     reset with seed 3, its contact_gn template model (the task's contact links) and the
@@ -72,6 +88,49 @@ def reloaded(tmp_path):
         finally:
             env.close()
         return loaded, forces
+
+    return run
+
+
+@pytest.fixture
+def tiny_reloaded(tmp_path):
+    """A function ``(**options) -> (policy, loaded)``: a contact_gn policy of ``options``
+    trained for 2 s on CubeTwoFinger-v1 (Adam, a tiny network, 2-step rollouts), and the same
+    policy saved and loaded back."""
+    import trainers
+
+    def run(**options):
+        policy = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
+                               hidden=(8,), test_rollouts=2, **options).fit(
+            "dexenvs/CubeTwoFinger-v1", trainers.Budget(seconds=2), seed=0, progress=False)
+        policy.save(tmp_path / "p")
+        return policy, trainers.load_policy(tmp_path / "p")
+
+    return run
+
+
+@pytest.fixture
+def acts():
+    """A function ``(policy, steps=3, each=None)``: bind ``policy`` to CubeTwoFinger-v1 reset
+    with seed 1 and let it act ``steps`` times, asserting each action's shape and range;
+    ``each(policy, action)`` runs on every action before the env steps with it."""
+    import gymnasium as gym
+    import numpy as np
+
+    def run(policy, steps: int = 3, each=None):
+        env = gym.make("dexenvs/CubeTwoFinger-v1")
+        try:
+            obs, _ = env.reset(seed=1)
+            policy.bind(env.unwrapped)
+            policy.reset(1)
+            for _ in range(steps):
+                action = policy.act(obs)
+                assert action.shape == env.action_space.shape and np.all(np.abs(action) <= 1.0)
+                if each is not None:
+                    each(policy, action)
+                obs, *_ = env.step(action)
+        finally:
+            env.close()
 
     return run
 

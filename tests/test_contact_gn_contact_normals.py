@@ -12,7 +12,6 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import dexenvs  # noqa: E402,F401
-import trainers  # noqa: E402
 from dexenvs.experts import Expert  # noqa: E402
 from dexenvs.harness.evaluate import EVAL_SEEDS  # noqa: E402
 from trainers.contact_gn.residuals import link_normals, pair_normals  # noqa: E402
@@ -103,24 +102,14 @@ def test_link_normals_of_a_capsule(pressing):
     np.testing.assert_allclose(np.linalg.norm(normals.numpy(), axis=-1), 1.0, atol=1e-12)
 
 
-def test_contact_normals_are_checked_and_saved(tmp_path):
+def test_contact_normals_are_checked_and_saved(tiny_reloaded, acts):
     with pytest.raises(ValueError, match="contact_normals must be one of object, link"):
         ContactGNConfig(contact_normals="surface")
-    policy = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
-                           hidden=(8,), test_rollouts=2, force_model="cone", link_torsion=True,
-                           contact_normals="link").fit(
-        ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+    policy, again = tiny_reloaded(force_model="cone", link_torsion=True, contact_normals="link")
     assert policy.contact_normals == "link"
-    policy.save(tmp_path / "p")
-    again = trainers.load_policy(tmp_path / "p")
     assert again.contact_normals == "link"
-    env = gym.make(ENV)
-    try:
-        obs, _ = env.reset(seed=1)
-        again.bind(env.unwrapped)
-        again.reset(1)
-        assert again.template.contact_normals == "link"
-        action = again.act(obs)
-        assert action.shape == env.action_space.shape and np.all(np.abs(action) <= 1.0)
-    finally:
-        env.close()
+
+    def bound_with_link_normals(p, _action):
+        assert p.template.contact_normals == "link"
+
+    acts(again, 1, bound_with_link_normals)

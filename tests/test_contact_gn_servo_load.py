@@ -3,7 +3,6 @@ servos, through the links' Jacobians, as MuJoCo's contacts push back on its posi
 
 from __future__ import annotations
 
-import gymnasium as gym
 import mujoco
 import numpy as np
 import pytest
@@ -11,7 +10,6 @@ import pytest
 torch = pytest.importorskip("torch")
 
 import dexenvs  # noqa: E402,F401
-import trainers  # noqa: E402
 from trainers.contact_gn.trainer import ContactGNConfig, template_for  # noqa: E402
 
 ENV = "dexenvs/CubeTwoFinger-v1"
@@ -19,14 +17,9 @@ LINKS = ("rh_ffdistal", "rh_thdistal")
 
 
 @pytest.fixture(scope="module")
-def bound():
-    e = gym.make(ENV)
-    e.reset(seed=0)
-    try:
-        base = e.unwrapped
-        yield base, template_for(base, LINKS, "float64", servo_lag=True, servo_load=True)
-    finally:
-        e.close()
+def bound(two_finger_env):
+    return two_finger_env, template_for(two_finger_env, LINKS, "float64", servo_lag=True,
+                                        servo_load=True)
 
 
 def test_the_load_is_mujocos_generalized_force(bound):
@@ -98,29 +91,16 @@ def test_servo_load_needs_servo_lag():
         ContactGNConfig(servo_load=True)
 
 
-def test_servo_load_trains_deploys_without_offsets_and_reloads(tmp_path):
-    policy = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
-                           hidden=(8,), test_rollouts=2, servo_lag=True,
-                           robot_state="commanded", servo_load=True).fit(
-        ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+def test_servo_load_trains_deploys_without_offsets_and_reloads(tiny_reloaded, acts):
+    policy, again = tiny_reloaded(servo_lag=True, robot_state="commanded", servo_load=True)
     assert policy.servo_load
-    policy.save(tmp_path / "p")
-    again = trainers.load_policy(tmp_path / "p")
     assert again.servo_load
-    env = gym.make(ENV)
-    try:
-        obs, _ = env.reset(seed=1)
-        u = env.unwrapped
-        again.bind(u)
-        again.reset(1)
-        assert again.template.servo_kp is not None
-        low, high = again.template.act_low, again.template.act_high
-        for _ in range(3):
-            action = again.act(obs)
-            assert action.shape == env.action_space.shape and np.all(np.abs(action) <= 1.0)
-            # the targets are the integrated commands: no force offset on top
-            target = low + 0.5 * (action.astype(float) + 1.0) * (high - low)
-            np.testing.assert_allclose(target, again._targets, atol=1e-5 * (high - low).max())
-            obs, *_ = env.step(action)
-    finally:
-        env.close()
+
+    def no_offset(p, action):
+        assert p.template.servo_kp is not None
+        low, high = p.template.act_low, p.template.act_high
+        # the targets are the integrated commands: no force offset on top
+        target = low + 0.5 * (action.astype(float) + 1.0) * (high - low)
+        np.testing.assert_allclose(target, p._targets, atol=1e-5 * (high - low).max())
+
+    acts(again, 3, no_offset)

@@ -3,14 +3,11 @@ actuators' control ranges, as MuJoCo clips them, in training and deployment alik
 
 from __future__ import annotations
 
-import gymnasium as gym
-import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
 
 import dexenvs  # noqa: E402,F401
-import trainers  # noqa: E402
 from trainers.contact_gn.trainer import limit_command, template_for  # noqa: E402
 
 ENV = "dexenvs/CubeTwoFinger-v1"
@@ -18,15 +15,9 @@ LINKS = ("rh_ffdistal", "rh_thdistal")
 
 
 @pytest.fixture(scope="module")
-def templates():
-    e = gym.make(ENV)
-    e.reset(seed=0)
-    try:
-        base = e.unwrapped
-        yield (template_for(base, LINKS, "float64", servo_lag=True),
-               template_for(base, LINKS, "float64", servo_lag=True, target_limit=True))
-    finally:
-        e.close()
+def templates(two_finger_env):
+    return (template_for(two_finger_env, LINKS, "float64", servo_lag=True),
+            template_for(two_finger_env, LINKS, "float64", servo_lag=True, target_limit=True))
 
 
 def test_a_command_stops_the_target_at_the_range_edge(templates):
@@ -59,24 +50,12 @@ def test_a_command_stops_the_target_at_the_range_edge(templates):
     torch.testing.assert_close(limit_command(limited, -up, -up, past, None), -up)
 
 
-def test_target_limit_trains_deploys_and_reloads(tmp_path):
-    policy = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
-                           hidden=(8,), test_rollouts=2, servo_lag=True,
-                           robot_state="commanded", target_limit=True).fit(
-        ENV, trainers.Budget(seconds=2), seed=0, progress=False)
+def test_target_limit_trains_deploys_and_reloads(tiny_reloaded, acts):
+    policy, again = tiny_reloaded(servo_lag=True, robot_state="commanded", target_limit=True)
     assert policy.target_limit
-    policy.save(tmp_path / "p")
-    again = trainers.load_policy(tmp_path / "p")
     assert again.target_limit
-    env = gym.make(ENV)
-    try:
-        obs, _ = env.reset(seed=1)
-        again.bind(env.unwrapped)
-        again.reset(1)
-        assert again.template.target_range is not None
-        for _ in range(3):
-            action = again.act(obs)
-            assert action.shape == env.action_space.shape and np.all(np.abs(action) <= 1.0)
-            obs, *_ = env.step(action)
-    finally:
-        env.close()
+
+    def with_target_range(p, _action):
+        assert p.template.target_range is not None
+
+    acts(again, 3, with_target_range)
