@@ -53,7 +53,8 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_ENVS = ("CubeTwoFinger-v1", "CubeGrasp-v2")
 # Adam at 1e-3 is the trainer's default; at 3e-4 and 1e-4 it goes lower on CubeTwoFinger
-# (README), so the default comparison lists them too. The committed untagged runs predate them.
+# (trainers/contact_gn/STUDY.md), so the default comparison lists them too. The committed
+# untagged runs predate them.
 DEFAULT_SOLVERS = ("gn", "adam", "adam:0.0003", "adam:0.0001", "gd:0.001", "penalty",
                    "gd:0.0001")
 SCORED = ("gn", "adam", "penalty", "penalty:adam")  # evaluated in MuJoCo with the harness

@@ -31,7 +31,7 @@ rest and its friction only takes energy out. The ``table_positive`` share is the
 positive work over all pairs' positive work in the plan, reported with the median positive
 work of the links and of the table per seed (a share says little where the links do next to
 nothing). A large share with the links doing little means the plan's table drives the object
-(the cheat of CubeTwoFinger's turning table pair, README's contact_gn section): the fingers
+(the cheat of CubeTwoFinger's turning table pair, trainers/contact_gn/STUDY.md): the fingers
 would have to do what the table did, or MuJoCo's object does not move. Free objects only (the
 cube tasks): a hinged object's pose is not set in MuJoCo."""
 

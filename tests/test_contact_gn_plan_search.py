@@ -12,7 +12,7 @@ import torch
 from trainers.contact_gn.openloop import OpenLoop, geometric_ramp
 
 ENV = "dexenvs/CubeTwoFinger-v1"
-#: the faithful CubeTwoFinger template of the README (its contact_gn section), shortened
+#: the faithful CubeTwoFinger template of trainers/contact_gn/STUDY.md, shortened
 FAITHFUL = dict(horizon=3, force_model="cone", passive_table=True, task_scale=30.0,
                 robot_state="commanded", link_torsion=True, servo_lag=True, gap_gate=0.02,
                 gap_gate_ramp=True, collisions="all", dense_overlap=True, table_torsion=True,

@@ -12,5 +12,6 @@
 
 It trains on CubeTwoFinger, CubeGrasp, CubeReorient, CubeFlipX/Y/Z and WheelTurn and deploys
 in MuJoCo; ``leaderboards/bench_contact_gn.py`` measures it against the issue's targets (the
-README and the leaderboard have the figures: the speed and success targets are not met).
+README and the leaderboard have the figures: the speed and success targets are not met;
+``STUDY.md`` beside this file records everything tried since, run by run).
 """

@@ -110,14 +110,14 @@ class Weights:
     ``overlap``. Such a body proposes no force, so the template's object never feels it: any
     depth is a plan MuJoCo cannot follow. At ``overlap``'s 300, a from-reset CubeGrasp plan
     kept the index finger's proximal phalanx 1-1.4 cm inside the cube for the task's gain
-    (README, contact_gn section)."""
+    (STUDY.md)."""
     imitate: float = 0.0
     """If > 0 (per rad/s; needs the trainer's ``demo_fraction``): the first command of each
     rollout that starts along a demonstration against the expert's there, the rate of its
     servo targets to the next step (with ``servo_lag``; else of its joints). A
     behaviour-cloning prior: from reset, the task and consistency terms alone leave a local
     optimiser to find the approach and the grasp by itself, and with the whole hand kept
-    out of CubeGrasp's cube it found none (README, contact_gn section)."""
+    out of CubeGrasp's cube it found none (STUDY.md)."""
     self_collision: float = 300.0
     """Robot collision geoms closer than :data:`SELF_MARGIN` to each other (per metre; only
     with the trainer's ``self_collision``)."""
@@ -128,8 +128,8 @@ class Weights:
     spin: float = 0.0
     """If > 0: the object's angular speed above ``spin_limit`` at each step reached (per
     rad/s; off by default). A kinematic template finger can flick the light cube to 12-23
-    rad/s within one or two steps, and MuJoCo's open loop did not follow such flicks (README,
-    contact_gn section); this term asks for a slower turn instead."""
+    rad/s within one or two steps, and MuJoCo's open loop did not follow such flicks (STUDY.md);
+    this term asks for a slower turn instead."""
     spin_limit: float = 3.0
     """Angular speed (rad/s) the object may reach before ``spin`` counts it (not a weight)."""
     friction: float = 0.8
@@ -139,7 +139,7 @@ class Weights:
     (not a weight). MuJoCo's soft contacts hold an object with the links about a millimetre
     inside it: with no margin the residual pushes the links out of such a grip, and the
     template's links then carry the object from a few millimetres away, which MuJoCo cannot
-    (CubeGrasp, README's contact_gn section)."""
+    (CubeGrasp, trainers/contact_gn/STUDY.md)."""
 
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}

@@ -155,7 +155,7 @@ class ContactGNConfig:
     kinematic joints otherwise pass at the ``joint_limit`` weight's price: the CubeTwoFinger
     plans that turned the cube in an open-loop search took the thumb's THJ2 0.09-0.10 rad
     past its 0.21 rad limit, and MuJoCo's thumb, held there, never delivered the turn
-    (README, contact_gn section)."""
+    (STUDY.md)."""
     servo_load: bool = False
     """The proposed link forces push back on the template's joints (needs ``servo_lag``): each
     joint follows its target against the servo's stiffness ``kp``, so a joint held by a
@@ -173,7 +173,7 @@ class ContactGNConfig:
     CubeTwoFinger the expert's first fingertip presses the cube's side just below its top
     edge, where MuJoCo's normal is the side's and the object's nearest face was the top
     (74 degrees off in the median over its contacts; the capsule's normal at MuJoCo's contact
-    point is MuJoCo's, README, contact_gn section). Saved with the policy."""
+    point is MuJoCo's, STUDY.md). Saved with the policy."""
     offset_rate_limit: bool = True
     """Deployment: let the force offsets change by at most half of what the acceleration
     limits allow per step (the default); ``false`` lets them jump to each step's ``f /
@@ -183,14 +183,14 @@ class ContactGNConfig:
     training and deployment alike (:func:`limit_command`). The template's joints follow their
     commands at once; MuJoCo's finger servos, commanded at 0.7 of the Shadow hand's 2 rad/s,
     lag their targets by 0.1-0.2 rad, so a reach planned at that speed misses the cube
-    (README, contact_gn section)."""
+    (STUDY.md)."""
     robot_state: str = "measured"
     """Deployment: the joint positions the network sees in MuJoCo. ``measured`` (MuJoCo's
     ``qpos``) or ``commanded`` (the template's kinematic robot: the measured positions at the
     episode's first step, then the integral of the commanded velocities; the object's pose and
     velocity are still MuJoCo's). The template never sees a servo's lag, an arm's sag under
     the load or a finger stopped by the object, so ``commanded`` shows the network the robot it
-    was trained on (README, contact_gn section)."""
+    was trained on (STUDY.md)."""
     collisions: str = "auto"
     """Which hand bodies other than the contact links must stay out of the object (the
     ``overlap`` residual): ``all`` (every robot body with a collision shape), ``none``, or
@@ -249,7 +249,7 @@ class ContactGNConfig:
     moment that stops its turn about the vertical, up to ``mu r f_n``. The face's pressure
     adds the tipping moment that stops it tipping, up to ``f_n`` times its half-width. The
     proposed versions each turned CubeTwoFinger's cube in the template where MuJoCo's did not
-    move (README, contact_gn section): a proposed torsion drives the turn, paying only
+    move (STUDY.md): a proposed torsion drives the turn, paying only
     ``slip``; without the tipping moment the table pair's friction tumbled the cube at up to
     20 rad/s, corners through the table; a proposed tangential table force at a corner turned
     it 1.3 rad in one step. Passive, the face resists as far as friction and pressure can and
@@ -263,8 +263,8 @@ class ContactGNConfig:
     (:func:`pusher_limit`; saved with the policy, which deploys the same forces). Without it,
     the faithful CubeTwoFinger template (every table moment passive, cone forces) turned the
     cube by one-step kicks: 0.1-0.2 N at the fingertips spun it to 38 rad/s for one 0.04 s
-    step, and MuJoCo's open loop ended 1.05-1.33 rad from those plans (README, contact_gn
-    section). ``slip`` only pays for one step's separation under load, where the task gains
+    step, and MuJoCo's open loop ended 1.05-1.33 rad from those plans (STUDY.md). ``slip`` only
+    pays for one step's separation under load, where the task gains
     for the rest of the rollout. With the limit those plans turned nothing (the no-turn
     optimum, 0 % in MuJoCo), and Adam at 1e-3 blew up in 2 of 4 runs. A free object only (not
     WheelTurn's wheel)."""
@@ -282,8 +282,8 @@ class ContactGNConfig:
     :func:`cone_forces`; a pair can then neither pull nor carry a load by friction alone, the
     loophole measured on CubeGrasp, where the free forces held the cube up with nearly vertical
     finger forces). Measured there, it does not help: trained on the lifted cube alone the
-    fingers' forces stay near zero and the table pair props the cube from a distance (README,
-    contact_gn section). ``push``: the normal force as in ``cone`` (a pair cannot pull), the
+    fingers' forces stay near zero and the table pair props the cube from a distance (STUDY.md).
+    ``push``: the normal force as in ``cone`` (a pair cannot pull), the
     tangential part free in the tangent plane, with the ``cone`` residual keeping it inside the
     cone (a pair can carry a load by friction before its push has grown to hold it, which the
     saturating map of ``cone`` cannot)."""
@@ -294,8 +294,8 @@ class ContactGNConfig:
     here), with ``slip`` asking the object not to turn against the link under it. Point
     contacts alone cannot resist a turn about the line through two of them: a cube pinched by
     the thumb and one finger then swings about that line in the template, at up to 3 rad/s in
-    a trained CubeGrasp policy's rollouts, where MuJoCo's fingertips hold it still (README,
-    contact_gn section). Not for a hinged object or ``contact_model=penalty``."""
+    a trained CubeGrasp policy's rollouts, where MuJoCo's fingertips hold it still (STUDY.md). Not
+    for a hinged object or ``contact_model=penalty``."""
     balance: bool = False
     """The network also proposes the contact wrench on the object (a net force and a moment
     about its centre of mass, six more outputs, starting at the weight's support), and the
@@ -306,15 +306,15 @@ class ContactGNConfig:
     their own wrench), but the object's motion is set by six outputs directly, and a change of
     the pairs' forces that the consistency terms ask for no longer moves it. Without it, the
     open-loop study found the hold of a lifted cube a narrow valley, and the table pair kept
-    carrying the cube from 15 cm below; with it, the fingers carry it (README, contact_gn
-    section). Not for a hinged object, whose hinge takes the rest of the wrench."""
+    carrying the cube from 15 cm below; with it, the fingers carry it (STUDY.md). Not for a hinged
+    object, whose hinge takes the rest of the wrench."""
     passive_table: bool = False
     """The table pairs are a passive support: together they push the object up with no more
     than the force that stops its vertical motion over the step (given the weight and the
     links' forces), and any more is taken off their forces (:func:`passive_support`). Without
     it, a proposed table force may launch the object off the table, which only ``slip``
     penalises: with ``balance=true`` and ``task_scale=30`` the template threw CubeGrasp's cube
-    7 cm up in two steps from reset (README, contact_gn section). No effect on the tasks
+    7 cm up in two steps from reset (STUDY.md). No effect on the tasks
     without a table pair (the in-hand flips, WheelTurn)."""
     self_collision: bool = False
     """The arm's collision geoms (the UR arm's capsules and cylinders, each cylinder as the
@@ -323,7 +323,7 @@ class ContactGNConfig:
     ramped). The template's kinematic arm otherwise folds through itself: a CubeGrasp policy
     trained from reset folded the UR5e's elbow until its wrist hit the upper arm in MuJoCo,
     where the elbow then pushed at its 150 N m limit and the hand drifted 10 cm off the cube
-    (README, contact_gn section). Needs an arm (not the floating hand)."""
+    (STUDY.md). Needs an arm (not the floating hand)."""
     links: tuple[str, ...] = ()
     """The contact links: the robot bodies that propose a contact pair with the object (saved
     with the policy). Empty: the task's (:data:`LINKS`; each fingertip and the palm on
@@ -347,8 +347,8 @@ class ContactGNConfig:
     (whose correction they then share in the same proportion, :func:`balance_forces`) and
     ``passive_table``. The ``gap_force`` residual only penalises a force proposed from
     afar, which the task's gain can outweigh: trained from reset with ``task_scale=30``, the
-    template lifted CubeGrasp's cube with the palm and thumb from 8 and 7.5 cm away (README,
-    contact_gn section). Gated, a far link transmits next to nothing, in training and at
+    template lifted CubeGrasp's cube with the palm and thumb from 8 and 7.5 cm away (STUDY.md).
+    Gated, a far link transmits next to nothing, in training and at
     deployment alike. Off by default."""
     gap_gate_ramp: bool = False
     """With ``gap_gate``: in training the gate is ``gap_gate / c``, ``c`` the consistency
@@ -356,14 +356,14 @@ class ContactGNConfig:
     the default start 0.01 and a 1 cm gate) and narrows to ``gap_gate`` as the consistency
     terms reach full weight. Early on, links still move the object from afar, and the task's
     gradient draws them to it; by the end only near ones do. A fixed 1 cm gate left a
-    from-reset CubeGrasp policy's fingers 1-5 cm from the cube (README, contact_gn
-    section). The held-out loss and the deployed policy use ``gap_gate`` itself."""
+    from-reset CubeGrasp policy's fingers 1-5 cm from the cube (STUDY.md). The held-out loss and
+    the deployed policy use ``gap_gate`` itself."""
     start_velocity_noise: float = 0.0
     """Standard deviation (m/s) of Gaussian noise added to the object's linear velocity, per
     axis, in every training rollout's start state (not the held-out ones), so the network
     learns what to do with an object that moves in a way its own rollouts never made it move.
     Deployed in MuJoCo, a network trained without it followed the held cube's small motions
-    with the arm and carried it down (README, contact_gn section). Not for a hinged object."""
+    with the arm and carried it down (STUDY.md). Not for a hinged object."""
     start_spin_noise: float = 0.0
     """The same for the object's angular velocity (rad/s, per world axis)."""
     servo_lag: bool = False
@@ -375,7 +375,7 @@ class ContactGNConfig:
     rollouts of random commands in the air), MuJoCo's joints are 1.3x (fingers) to 2.6x
     (thumb) nearer the lag model than the targets, RMS; joints stopped by a limit or by
     another finger follow neither. Without it a plan that reaches at the speed limit leaves
-    MuJoCo's fingers 0.1-0.2 rad behind and short of the cube (README, contact_gn section).
+    MuJoCo's fingers 0.1-0.2 rad behind and short of the cube (STUDY.md).
     In training a reset start's robot is at rest on its targets (zero lag), a demonstration
     start (``demo_fraction``) lags them as the expert's servos did there; deployed with
     ``robot_state=measured`` the network sees the policy's own targets minus MuJoCo's
@@ -407,7 +407,7 @@ class ContactGNConfig:
     it compares points along the continuation schedule. Off by default (the last parameters,
     as before). Compiled Adam runs on CubeTwoFinger blew up after their best: held-out bests
     of 0.066 and 0.17 ended at 9.8e5 and 2983, and the last parameters sent the template's
-    cube metres away within 20 steps (README, contact_gn section)."""
+    cube metres away within 20 steps (STUDY.md)."""
 
     def __post_init__(self) -> None:
         if self.solver not in ("gn", "adam", "gd"):
@@ -1142,7 +1142,7 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None):
     inelastic push, the velocity level of a unilateral contact); a larger proposed force would
     break the contact within the step. Without it, the template's fingertips spun
     CubeTwoFinger's 36 g cube to 38 rad/s with 0.1-0.2 N in one 0.04 s step, a kick MuJoCo's
-    position-servoed fingers cannot give (README, contact_gn section).
+    position-servoed fingers cannot give (STUDY.md).
 
     Per link ``k`` (inward normal ``n_k``, :func:`~trainers.contact_gn.residuals.pair_normals`,
     ``r_k`` from the centre of mass): the separation rate after the step is ``a_k + s_k b_k``,
