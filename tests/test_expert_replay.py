@@ -34,6 +34,14 @@ def test_mujocos_mean_wrench_moves_the_template_as_mujoco(tmp_path, capsys):
     # the first fingertip pushes the cube over these steps, and the pipeline prices it
     assert res["links"]["rh_ffdistal"]["touching"] > 0
     assert res["own_loss"] > 0 and res["loss"] > 0
+    # the per-step prices add up to the total: the dearest step is at most all of it, and
+    # the dearest 5 % of the steps carry at least 5 % of it
+    spread = res["own_spread"]
+    prices = [c for _, _, c in spread["dearest"]]
+    assert prices == sorted(prices, reverse=True) and prices[0] >= spread["median"] > 0
+    assert prices[0] <= res["own_loss"] * res["steps"] * (1 + 1e-9)
+    assert 0.05 <= spread["top5_share"] <= 1.0
+    assert [s for s, _, _ in spread["dearest"]] == [1000000] * 3
     assert "passive face" in capsys.readouterr().out
 
 
