@@ -36,7 +36,8 @@ MuJoCo's spin the template keeps (the template's angular velocity after the step
 on MuJoCo's, summed over them) and the step where the spin is furthest off. Then the residual
 of the whole pipeline on these steps (normalised per step as in training), and of MuJoCo's
 own steps (its contacts uncut, its state after each step), with that price's median per step
-and the share of it that the dearest 5 % of the steps carry. Per link it prints how often it
+(and that of its physical-consistency terms alone) and the share of it that the dearest 5 %
+of the steps carry. Per link it prints how often it
 touches, its mean force, how often that force leaves the residual's friction cone, and how
 much the pusher limit keeps of it. Free objects only (the cube tasks).
 """
@@ -238,8 +239,8 @@ def replay(env_id: str, seeds, overrides: dict, *, horizon: int = 40) -> dict:
     the template of the contact_gn config ``overrides`` (the module's doc says how). Returns
     ``{"steps": n, "replay_error": m, "stages": {name: {"velocity_missed",
     "spin_missed", "spin_kept", "worst"}}, "terms": {...}, "loss": x, "own_terms": {...},
-    "own_loss": y, "own_spread": {"median", "top5_share", "dearest"}, "links": {name: {...}},
-    "rest": {"force", "moment", "touching"}}``."""
+    "own_loss": y, "own_spread": {"median", "consistency_median", "top5_share", "dearest"},
+    "links": {name: {...}}, "rest": {"force", "moment", "touching"}}``."""
     import torch
 
     from trainers.contact_gn.openloop import OpenLoop
@@ -330,20 +331,25 @@ def _own_terms(t, cfg, start, rec, rate, contacts, gpos, gquat) -> dict:
             poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links]),
             collision_poses=(poses[0][:, n_first:], poses[1][:, n_first:]))
     b = len(rec["seed"])
-    per_step = sum(0.5 * v.detach().pow(2).reshape(b, -1).sum(-1) for v in terms.values())
-    return {k: v / b for k, v in term_losses([terms]).items()}, per_step.numpy()
+    per_step = {k: (0.5 * v.detach().pow(2).reshape(b, -1).sum(-1)).numpy()
+                for k, v in terms.items()}
+    return {k: v / b for k, v in term_losses([terms]).items()}, per_step
 
 
-def _spread(per_step: np.ndarray, rec, top: int = 3) -> dict:
-    """How the residual's price of MuJoCo's steps is spread over them: its ``median`` per
-    step, the share of the total in the dearest 5 % of the steps (``top5_share``), and the
-    ``dearest`` few steps as ``[seed, step, price]``."""
-    order = np.argsort(per_step)[::-1]
-    total = max(float(per_step.sum()), 1e-300)
-    n5 = max(1, int(round(0.05 * len(per_step))))
-    return {"median": float(np.median(per_step)),
-            "top5_share": float(per_step[order[:n5]].sum() / total),
-            "dearest": [[int(rec["seed"][i]), int(rec["step"][i]), float(per_step[i])]
+def _spread(per_step: dict, rec, top: int = 3) -> dict:
+    """How the residual's price of MuJoCo's steps (``per_step``: each term's price per step)
+    is spread over them: its ``median`` per step, that of its physical-consistency part alone
+    (``consistency_median``: every term but the task's ``task_*``), the share of the total in
+    the dearest 5 % of the steps (``top5_share``), and the ``dearest`` few steps as
+    ``[seed, step, price]``."""
+    total = sum(per_step.values())
+    physical = sum(v for k, v in per_step.items() if not k.startswith("task"))
+    order = np.argsort(total)[::-1]
+    n5 = max(1, int(round(0.05 * len(total))))
+    return {"median": float(np.median(total)),
+            "consistency_median": float(np.median(physical)),
+            "top5_share": float(total[order[:n5]].sum() / max(float(total.sum()), 1e-300)),
+            "dearest": [[int(rec["seed"][i]), int(rec["step"][i]), float(total[i])]
                         for i in order[:top]]}
 
 
@@ -435,7 +441,8 @@ def main(argv=None) -> int:
     print(f"the residual of MuJoCo's own steps (its contacts uncut, its next state): "
           f"{res['own_loss']:.4g} per step (" + ", ".join(f"{k} {v:.3g}" for k, v in top) + ")")
     s = res["own_spread"]
-    print(f"  per step: median {s['median']:.4g}; the dearest 5 % of the steps carry "
+    print(f"  per step: median {s['median']:.4g} (its physical consistency alone "
+          f"{s['consistency_median']:.4g}); the dearest 5 % of the steps carry "
           f"{100 * s['top5_share']:.0f} % of it (dearest: "
           + ", ".join(f"seed {a} step {b} {c:.4g}" for a, b, c in s["dearest"]) + ")")
     for name, c in res["links"].items():

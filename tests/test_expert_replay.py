@@ -41,6 +41,7 @@ def test_mujocos_mean_wrench_moves_the_template_as_mujoco(tmp_path, capsys):
     assert prices == sorted(prices, reverse=True) and prices[0] >= spread["median"] > 0
     assert prices[0] <= res["own_loss"] * res["steps"] * (1 + 1e-9)
     assert 0.05 <= spread["top5_share"] <= 1.0
+    assert 0 < spread["consistency_median"] <= spread["median"]
     assert [s for s, _, _ in spread["dearest"]] == [1000000] * 3
     assert "passive face" in capsys.readouterr().out
 
