@@ -37,9 +37,9 @@ on MuJoCo's, summed over them) and the step where the spin is furthest off. Then
 of the whole pipeline on these steps (normalised per step as in training), and of MuJoCo's
 own steps (its contacts uncut, its state after each step), with that price's median per step
 (and that of its physical-consistency terms alone) and the share of it that the dearest 5 %
-of the steps carry. Per link it prints how often it
-touches, its mean force, how often that force leaves the residual's friction cone, and how
-much the pusher limit keeps of it. Free objects only (the cube tasks).
+of the steps carry. Per link it prints how often it touches, its mean force, how often that
+force leaves the residual's friction cone, and how much the pusher limit keeps of it. Free
+objects only (the cube tasks).
 """
 
 from __future__ import annotations
@@ -306,13 +306,14 @@ def replay(env_id: str, seeds, overrides: dict, *, horizon: int = 40) -> dict:
             "links": _links(t, cfg, rec, plans, start), "rest": _rest(rec, n_links)}
 
 
-def _own_terms(t, cfg, start, rec, rate, contacts, gpos, gquat) -> dict:
+def _own_terms(t, cfg, start, rec, rate, contacts, gpos, gquat) -> tuple[dict, dict]:
     """The residual's terms (per step, as :meth:`OpenLoop.evaluate` normalises them) of
     MuJoCo's own steps: from its state before each step to its state after it, under its
-    contacts as the template reads them (``contacts``: the ``pairs`` stage's, no cut)."""
+    contacts as the template reads them (``contacts``: the ``pairs`` stage's, no cut). Also
+    each term's price at each step (arrays of the steps' length), which they average."""
     import torch
 
-    from trainers.contact_gn.residuals import step_residuals, term_losses
+    from trainers.contact_gn.residuals import step_residuals
     from trainers.contact_gn.trainer import encode
 
     qidx = t.qpos_index.numpy()
@@ -331,9 +332,8 @@ def _own_terms(t, cfg, start, rec, rate, contacts, gpos, gquat) -> dict:
             poses_next=(poses_next[0][:, :n_links], poses_next[1][:, :n_links]),
             collision_poses=(poses[0][:, n_first:], poses[1][:, n_first:]))
     b = len(rec["seed"])
-    per_step = {k: (0.5 * v.detach().pow(2).reshape(b, -1).sum(-1)).numpy()
-                for k, v in terms.items()}
-    return {k: v / b for k, v in term_losses([terms]).items()}, per_step
+    per_step = {k: (0.5 * v.pow(2).reshape(b, -1).sum(-1)).numpy() for k, v in terms.items()}
+    return {k: float(v.sum()) / b for k, v in per_step.items()}, per_step
 
 
 def _spread(per_step: dict, rec, top: int = 3) -> dict:
