@@ -505,9 +505,7 @@ class ContactGNConfig:
         if self.gap_gate_ramp and self.gap_gate <= 0:
             raise ValueError("gap_gate_ramp narrows the gap gate over training: set "
                              "gap_gate > 0 (m) too")
-        if self.contact_normals not in CONTACT_NORMALS:
-            raise ValueError(f"contact_normals must be one of {', '.join(CONTACT_NORMALS)}, got "
-                             f"{self.contact_normals!r}")
+        check_contact_normals(self.contact_normals)
         if self.servo_load and not self.servo_lag:
             raise ValueError("servo_load lets the contacts push back on the servos that "
                              "servo_lag models: set servo_lag=true too")
@@ -622,10 +620,7 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                          f"{env.spec.id if env.spec else env!r} has no pair of capsule, "
                          f"cylinder or sphere geoms that could collide")
     t.dense_overlap = bool(dense_overlap)
-    if contact_normals not in CONTACT_NORMALS:
-        raise ValueError(f"contact_normals must be one of {', '.join(CONTACT_NORMALS)}, got "
-                         f"{contact_normals!r}")
-    t.contact_normals = contact_normals
+    t.contact_normals = check_contact_normals(contact_normals)
     t.table_pairs = int(table_pairs)
     t.table_corners = bool(table_corners) and table_z is not None
     if t.table_corners and (t.table_pairs != 4 or t.object_half is None):
@@ -886,6 +881,14 @@ def force_unit(template) -> float:
 FORCE_MODELS = ("free", "cone", "push")
 CONTACT_NORMALS = ("object", "link")
 """Where a link pair's contact normal comes from (``ContactGNConfig.contact_normals``)."""
+
+
+def check_contact_normals(value: str, error: type[Exception] = ValueError) -> str:
+    """``value`` if it is one of :data:`CONTACT_NORMALS`, else ``error`` naming them."""
+    if value not in CONTACT_NORMALS:
+        raise error(f"contact_normals must be one of {', '.join(CONTACT_NORMALS)}, got "
+                    f"{value!r}")
+    return value
 ROBOT_STATES = ("measured", "commanded")
 """The parametrisations of a pair's proposed force (``ContactGNConfig.force_model``)."""
 
@@ -1501,10 +1504,7 @@ class ContactGNPolicy(BasePolicy):
                  offset_rate_limit: bool = True, target_limit: bool = False,
                  servo_load: bool = False, contact_normals: str = "object", **info) -> None:
         super().__init__(**info)
-        if contact_normals not in CONTACT_NORMALS:
-            raise CheckpointError(f"contact_normals must be one of {', '.join(CONTACT_NORMALS)},"
-                                  f" got {contact_normals!r}")
-        self.contact_normals = contact_normals
+        self.contact_normals = check_contact_normals(contact_normals, CheckpointError)
         self.offset_rate_limit = bool(offset_rate_limit)
         if servo_load and not servo_lag:
             raise CheckpointError("servo_load needs servo_lag (the servos it loads)")
