@@ -268,6 +268,15 @@ class ContactGNConfig:
     for the rest of the rollout. With the limit those plans turned nothing (the no-turn
     optimum, 0 % in MuJoCo), and Adam at 1e-3 blew up in 2 of 4 runs. A free object only (not
     WheelTurn's wheel)."""
+    table_creep: bool = False
+    """With ``passive_face``: the face's friction lets the object slide and turn on under a
+    load below its bound, at the rate MuJoCo's soft friction gives that load (measured on the
+    env's own model when the template is built, :func:`~trainers.contact_gn.creep.measure_creep`;
+    ``python -m leaderboards.table_creep`` prints it). Without it the face is rigid below its
+    bound, and the only turns a plan can make are pushes past it. On CubeTwoFinger MuJoCo's
+    cube turns at about 18 rad/s per N m of moment at light loads, 0.1 rad/s at half the
+    bound and 0.45 at 0.9 of it, where the rigid face holds it still (STUDY.md). Saved with
+    the policy (its template, for ``plan_fidelity``)."""
     passive_face_ramp: bool = False
     """With ``passive_face``: in training the torsion's bound is ``c mu r f_n``, ``c`` the
     consistency weight of the continuation, so early on a light push turns the object and its
@@ -491,6 +500,9 @@ class ContactGNConfig:
         if self.passive_face_ramp and not self.passive_face:
             raise ValueError("passive_face_ramp ramps the passive face's torsion: set "
                              "passive_face=true too")
+        if self.table_creep and not self.passive_face:
+            raise ValueError("table_creep lets the passive face's friction creep: set "
+                             "passive_face=true too")
         if self.passive_face and not self.table_torsion:
             raise ValueError("passive_face makes the table's torsion (table_torsion) passive: "
                              "set table_torsion=true too")
@@ -547,7 +559,7 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                  servo_lag: bool = False, self_collision: bool = False,
                  dense_overlap: bool = False, passive_face: bool = False,
                  target_limit: bool = False, servo_load: bool = False,
-                 contact_normals: str = "object"):
+                 contact_normals: str = "object", table_creep: bool = False):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
@@ -561,7 +573,9 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     overlap residual's denser samples; ``passive_face``: the table face's friction and
     moments are passive; ``target_limit``: the commands keep the joints' targets inside the
     actuators' ranges; ``servo_load``: the proposed forces load the servos (needs
-    ``servo_lag``); ``contact_normals``: where the link pairs' normals come from (all six: see
+    ``servo_lag``); ``contact_normals``: where the link pairs' normals come from;
+    ``table_creep``: the passive face lets the object creep as MuJoCo's soft friction does,
+    measured on the env's model in its current state (all of them: see
     :class:`ContactGNConfig`)."""
     import mujoco
     import torch
@@ -630,6 +644,15 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
         raise ValueError("passive_face needs table_torsion and an object resting on the "
                          "table")
     t.passive_face = bool(passive_face)
+    t.table_creep = None
+    if table_creep:
+        if not t.passive_face:
+            raise ValueError("table_creep lets the passive face's friction creep: set "
+                             "passive_face=true too")
+        from trainers.contact_gn.creep import measure_creep
+
+        t.table_creep = measure_creep(m, env.data, m.body(obj).id, t.torsion_radius,
+                                      int(round(env.control_dt / m.opt.timestep)))
     t.link_torsion = bool(link_torsion)
     t.link_torsion_mu = None
     if t.link_torsion:
@@ -1232,9 +1255,13 @@ def face_support(template, state, contacts, friction: float, torsion_scale: floa
     the tipping moment of the face's pressure, has its length clipped to ``f_n x`` the
     object's least half-width (the centre of pressure stays within the face). Exact for an
     object whose inertia is the same about every axis (the cube), whose gyroscopic moment is
-    then zero."""
+    then zero. With the template's ``table_creep`` (:mod:`~trainers.contact_gn.creep`) the
+    sliding friction and the torsion hold back a little less than that, by the factor that
+    leaves the object sliding and turning on at MuJoCo's measured creep rate for that load,
+    before they are clipped to their bounds."""
     import torch
 
+    from trainers.contact_gn.creep import hold_factor
     from trainers.contact_gn.template import quat_to_mat, rotate
 
     n_links = len(template.link_names)
@@ -1253,6 +1280,11 @@ def face_support(template, state, contacts, friction: float, torsion_scale: floa
     fn = torch.relu(forces[:, n_links:, 2].sum(-1))
     slide = -(template.mass * state.vel[:, :2] / template.dt + forces[:, :n_links, :2].sum(1))
     length = slide.pow(2).sum(-1).add(1e-30).sqrt()
+    creep = getattr(template, "table_creep", None)
+    if creep is not None:  # MuJoCo's soft friction: the object slides on at its creep rate
+        slide = slide * hold_factor(creep["slide"], length, fn, template.mass / template.dt
+                                    ).unsqueeze(-1)
+        length = slide.pow(2).sum(-1).add(1e-30).sqrt()
     slide_bound = friction * fn
     slide = slide * (slide_bound / torch.maximum(length, slide_bound.clamp_min(1e-30))
                      ).unsqueeze(-1)
@@ -1265,7 +1297,11 @@ def face_support(template, state, contacts, friction: float, torsion_scale: floa
     inertia = rot @ template.inertia @ rot.transpose(-1, -2)
     need = -(torch.einsum("bij,bj->bi", inertia, state.omega) / template.dt + moment)
     spin_bound = (torsion_scale * friction * template.torsion_radius) * fn
-    tau = torch.minimum(torch.maximum(need[:, 2], -spin_bound), spin_bound)
+    hold = need[:, 2]
+    if creep is not None:  # and turns on at its creep rate
+        hold = hold * hold_factor(creep["torsion"], hold.abs(), template.torsion_radius * fn,
+                                  inertia[:, 2, 2] / template.dt)
+    tau = torch.minimum(torch.maximum(hold, -spin_bound), spin_bound)
     tip = need[:, :2]
     tip_bound = template.object_half_min * fn
     length = tip.pow(2).sum(-1).add(1e-30).sqrt()
@@ -1502,8 +1538,10 @@ class ContactGNPolicy(BasePolicy):
                  servo_lag: bool = False, gap_gate: float = 0.0,
                  passive_face: bool = False, pusher_limit: bool = False,
                  offset_rate_limit: bool = True, target_limit: bool = False,
-                 servo_load: bool = False, contact_normals: str = "object", **info) -> None:
+                 servo_load: bool = False, contact_normals: str = "object",
+                 table_creep: bool = False, **info) -> None:
         super().__init__(**info)
+        self.table_creep = bool(table_creep)
         self.contact_normals = check_contact_normals(contact_normals, CheckpointError)
         self.offset_rate_limit = bool(offset_rate_limit)
         if servo_load and not servo_lag:
@@ -1571,7 +1609,8 @@ class ContactGNPolicy(BasePolicy):
                                          passive_face=self.passive_face,
                                          target_limit=self.target_limit,
                                          servo_load=self.servo_load,
-                                         contact_normals=self.contact_normals)
+                                         contact_normals=self.contact_normals,
+                                         table_creep=self.table_creep)
         except ValueError as e:
             raise CheckpointError(f"this contact_gn policy does not fit "
                                   f"{env.spec.id if env.spec else env}: {e}") from None
@@ -1791,7 +1830,7 @@ class ContactGNPolicy(BasePolicy):
                 "gap_gate": self.gap_gate, "passive_face": self.passive_face,
                 "pusher_limit": self.pusher_limit, "offset_rate_limit": self.offset_rate_limit,
                 "target_limit": self.target_limit, "servo_load": self.servo_load,
-                "contact_normals": self.contact_normals}
+                "contact_normals": self.contact_normals, "table_creep": self.table_creep}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1828,7 +1867,8 @@ class ContactGNPolicy(BasePolicy):
                    offset_rate_limit=bool(extra.get("offset_rate_limit", True)),
                    target_limit=bool(extra.get("target_limit", False)),
                    servo_load=bool(extra.get("servo_load", False)),
-                   contact_normals=str(extra.get("contact_normals", "object")), **kw,
+                   contact_normals=str(extra.get("contact_normals", "object")),
+                   table_creep=bool(extra.get("table_creep", False)), **kw,
                    **cls._common(manifest))
 
 
@@ -1877,7 +1917,8 @@ class ContactGNTrainer(Trainer):
                                          cfg.command_margin, cfg.servo_lag,
                                          cfg.self_collision, cfg.dense_overlap,
                                          cfg.passive_face, cfg.target_limit,
-                                         cfg.servo_load, cfg.contact_normals)
+                                         cfg.servo_load, cfg.contact_normals,
+                                         cfg.table_creep)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -2457,6 +2498,7 @@ class ContactGNTrainer(Trainer):
                                offset_rate_limit=cfg.offset_rate_limit,
                                target_limit=cfg.target_limit, servo_load=cfg.servo_load,
                                contact_normals=cfg.contact_normals,
+                               table_creep=cfg.table_creep,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())

@@ -1,0 +1,154 @@
+"""MuJoCo's soft friction under the table face: how fast a resting object creeps under a load
+below its friction bound, measured on the env's own model, and the template's passive face
+with that creep (``table_creep``, :func:`~trainers.contact_gn.trainer.face_support`).
+
+MuJoCo's friction is a soft constraint: below the Coulomb bound it does not hold an object
+still but lets it slide at a rate proportional to the load (its constraint's regularisation
+over its damping), and faster as the load nears the bound. A rigid Coulomb face, as the
+template has it without this option, turns nothing under a sub-bound push, so the only turns
+it offers are pushes past the bound, which the fingers cannot give as briefly as a plan asks.
+
+:func:`measure_creep` puts the object of a copy of the env's data at rest on the table, applies
+a constant moment about the vertical (then a constant horizontal force) at its centre of mass,
+and records its spin (speed) after ``steps`` control steps, for loads that are fractions of
+``mu r N`` (``mu N``), ``N`` its weight, ``mu`` the contact's friction in the model and ``r``
+the face's corner radius. The result is a rate per unit load at light loads (rad/s per N m,
+m/s per N) and a profile over the fractions: the rate at each fraction over the light-load
+rate at it (1 where the creep is linear), made non-decreasing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+#: measurements by model (a property of the contact, not of the resting pose it starts from;
+#: a policy's template is built at every bind)
+_CACHE: dict = {}
+#: the fractions of the friction bound at which the creep is measured
+#: (beyond 0.8 the cube breaks away at a load that depends on its yaw, and the template's
+#: own bound, at its cone's friction of 0.8 against the model's 1, comes first)
+FRACTIONS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8)
+
+
+@dataclass(frozen=True)
+class Creep:
+    """A measured creep law: ``rate(load) = k * load * profile(load / (mu_model * lever * N))``
+    below the bound, ``k`` the light-load rate per unit load, ``profile`` piecewise linear
+    over ``fractions`` (1 at 0, held at its last value beyond the last fraction)."""
+
+    k: float
+    mu_model: float
+    fractions: tuple[float, ...]
+    profile: tuple[float, ...]
+    rates: tuple[float, ...]  # the measured rates at the fractions (rad/s or m/s)
+
+
+def _body_dof(model, body: int) -> int:
+    jnt = int(model.body_jntadr[body])
+    if jnt < 0 or int(model.jnt_type[jnt]) != 0:
+        raise ValueError("table creep is measured on a free object")
+    return int(model.jnt_dofadr[jnt])
+
+
+def measure_creep(model, data, body: int, lever: float, n_sub: int, *, steps: int = 10,
+                  settle: int = 10, fractions=FRACTIONS) -> dict[str, Creep]:
+    """``{"torsion": Creep, "slide": Creep}`` of ``body`` (a free object resting on the table
+    in ``data``, which is not changed: the measurement runs on a copy) under moments about the
+    vertical of ``f * mu * lever * N`` and horizontal forces of ``f * mu * N`` for each ``f``
+    in ``fractions``. ``n_sub``: physics steps per control step. The object must rest on the
+    table: the measurement's copy of the model lets no other body touch it."""
+    import copy
+
+    import mujoco
+
+    key = (body, float(lever), int(n_sub), int(steps), int(settle), tuple(fractions),
+           *(np.asarray(a).tobytes() for a in (
+               model.geom_friction, model.geom_solref, model.geom_solimp, model.geom_margin,
+               model.body_mass, model.body_inertia, model.opt.gravity, model.opt.timestep,
+               model.opt.cone, model.opt.impratio, model.opt.noslip_iterations)))
+    if key in _CACHE:
+        return _CACHE[key]
+    dof = _body_dof(model, body)
+    geoms = [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) == body]
+    mu = float(max(model.geom_friction[g, 0] for g in geoms))
+    weight = float(model.body_subtreemass[body]) * float(-model.opt.gravity[2])
+    if not (weight > 0 and lever > 0 and mu > 0):
+        raise ValueError(f"table creep needs a body with weight, friction and a lever > 0 "
+                         f"(weight {weight}, mu {mu}, lever {lever})")
+    # a copy of the model in which only the static world (the table) collides with the object:
+    # a slide at a large fraction of the bound would otherwise carry it into the hand
+    model = copy.deepcopy(model)
+    for g in range(model.ngeom):
+        b = int(model.geom_bodyid[g])
+        if b != body and int(model.body_weldid[b]) != 0:
+            model.geom_contype[g] = model.geom_conaffinity[g] = 0
+    d = mujoco.MjData(model)
+
+    def run(channel: int, load: float) -> float:
+        d.qpos[:] = data.qpos
+        d.qvel[:] = 0.0
+        d.act[:] = data.act
+        d.ctrl[:] = data.ctrl
+        d.xfrc_applied[:] = 0.0
+        mujoco.mj_forward(model, d)
+        for _ in range(settle * n_sub):
+            mujoco.mj_step(model, d)
+        if not any(body in (int(model.geom_bodyid[g1]), int(model.geom_bodyid[g2]))
+                   for g1, g2 in d.contact.geom[:d.ncon]):
+            raise ValueError("table creep is measured on an object resting on the table; "
+                             "it touches nothing in this state")
+        d.xfrc_applied[body, channel] = load
+        for _ in range(steps * n_sub):
+            mujoco.mj_step(model, d)
+        return abs(float(d.qvel[dof + (5 if channel == 5 else 0)]))
+
+    out = {}
+    for name, channel, unit in (("torsion", 5, mu * lever * weight), ("slide", 0, mu * weight)):
+        rates = [run(channel, f * unit) for f in fractions]
+        k = rates[0] / (fractions[0] * unit)
+        profile = np.maximum.accumulate([r / (k * f * unit)
+                                         for r, f in zip(rates, fractions, strict=True)])
+        out[name] = Creep(k=float(k), mu_model=mu, fractions=tuple(float(f) for f in fractions),
+                          profile=tuple(float(p) for p in profile),
+                          rates=tuple(float(r) for r in rates))
+    if len(_CACHE) >= 8:
+        _CACHE.pop(next(iter(_CACHE)))
+    _CACHE[key] = out
+    return out
+
+
+def hold_factor(creep: Creep, load, bound_unit, scale: float):
+    """The factor in (0, 1] by which the friction's holding moment (force) is reduced so that
+    the object is left creeping at ``creep``'s rate: ``1 - scale * k * profile(load /
+    (mu_model * bound_unit))``, ``load`` the magnitude of the holding moment (force) that
+    would stop the object over the step, ``bound_unit`` the lever times the normal force (the
+    normal force for sliding), ``scale`` the inertia (mass) over the step's length. Torch."""
+    import torch
+
+    frac = load / (creep.mu_model * bound_unit).clamp_min(1e-12)
+    xs = torch.tensor((0.0,) + creep.fractions, dtype=load.dtype)
+    ys = torch.tensor((1.0,) + creep.profile, dtype=load.dtype)
+    f = frac.clamp(0.0, float(xs[-1]))
+    i = torch.searchsorted(xs, f.detach().contiguous(), right=True).clamp(1, len(xs) - 1)
+    x0, x1, y0, y1 = xs[i - 1], xs[i], ys[i - 1], ys[i]
+    prof = y0 + (y1 - y0) * (f - x0) / (x1 - x0)
+    return (1.0 - scale * creep.k * prof).clamp(0.0, 1.0)
+
+
+def format_creep(creep: dict[str, Creep]) -> str:
+    """The measured creep as text, one line per channel."""
+    lines = []
+    for name, c in creep.items():
+        unit = "rad/s per N m" if name == "torsion" else "m/s per N"
+        speed = "rad/s" if name == "torsion" else "mm/s"
+        mult = 1.0 if name == "torsion" else 1000.0
+        pts = " ".join(f"{f:.2f}:{mult * r:.3g}" for f, r in zip(c.fractions, c.rates,
+                                                                 strict=True))
+        lines.append(f"{name}: k {c.k:.4g} {unit} (mu {c.mu_model:g}); {speed} at fractions "
+                     f"of the bound {pts}")
+    return "\n".join(lines)
+
+
+__all__ = ["FRACTIONS", "Creep", "format_creep", "hold_factor", "measure_creep"]
