@@ -125,15 +125,14 @@ def hold_factor(creep: Creep, load, bound_unit, scale: float):
     (mu_model * bound_unit))``, ``load`` the magnitude of the holding moment (force) that
     would stop the object over the step, ``bound_unit`` the lever times the normal force (the
     normal force for sliding), ``scale`` the inertia (mass) over the step's length. Torch."""
-    import torch
-
     frac = load / (creep.mu_model * bound_unit).clamp_min(1e-12)
-    xs = torch.tensor((0.0,) + creep.fractions, dtype=load.dtype)
-    ys = torch.tensor((1.0,) + creep.profile, dtype=load.dtype)
-    f = frac.clamp(0.0, float(xs[-1]))
-    i = torch.searchsorted(xs, f.detach().contiguous(), right=True).clamp(1, len(xs) - 1)
-    x0, x1, y0, y1 = xs[i - 1], xs[i], ys[i - 1], ys[i]
-    prof = y0 + (y1 - y0) * (f - x0) / (x1 - x0)
+    # piecewise linear as a sum of clamped ramps: Python constants only, so that it compiles
+    # into the rollout without a graph break
+    xs = (0.0,) + creep.fractions
+    ys = (1.0,) + creep.profile
+    prof = frac * 0.0 + ys[0]
+    for x0, x1, y0, y1 in zip(xs, xs[1:], ys, ys[1:], strict=False):
+        prof = prof + ((y1 - y0) / (x1 - x0)) * (frac.clamp(x0, x1) - x0)
     return (1.0 - scale * creep.k * prof).clamp(0.0, 1.0)
 
 
