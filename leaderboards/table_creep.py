@@ -1,18 +1,21 @@
 """How MuJoCo's soft friction lets a resting cube creep under a load below its friction bound,
 and what the contact-proposal template's passive face makes of the same load (``table_creep``).
 
-    python -m leaderboards.table_creep --env CubeTwoFinger-v1 --seeds 0 1 2
+    python -m leaderboards.table_creep --env CubeTwoFinger-v1 --yaws 0 15 30 [--press 0 0.36 1]
 
-For each reset seed (the cube's yaw differs) it applies a constant moment about the vertical,
+With the cube in the model's resting pose turned by each yaw it applies a constant moment
+about the vertical,
 then a constant horizontal force, at fractions of MuJoCo's own bound (``mu r N``, ``mu N``;
 :func:`trainers.contact_gn.creep.measure_creep`, the hand kept from touching) and prints the
-cube's spin (speed) after 10 control steps. Then, at the torsion's fractions, the spin the
+cube's spin (speed) after 10 control steps (``--press N ...``: also with the cube pressed
+down by N newtons, the bound growing with it). Then, at the torsion's fractions, the spin the
 template's face leaves after one step with ``table_creep`` (0 without it, below its bound).
 """
 
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 SHOWN = (0.1, 0.3, 0.5, 0.6, 0.7, 0.8, 0.9, 0.95)
@@ -52,7 +55,10 @@ def template_spin(template, state, moment: float) -> float:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="CubeTwoFinger-v1")
-    p.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
+    p.add_argument("--yaws", type=float, nargs="+", default=[0.0, 15.0, 30.0], metavar="DEG",
+                   help="turns of the cube about the vertical from its model pose (degrees)")
+    p.add_argument("--press", type=float, nargs="+", default=[0.0], metavar="N",
+                   help="downward forces on the cube (N) to measure under, as a hand pressing")
     a = p.parse_args(argv)
     import gymnasium as gym
 
@@ -72,33 +78,35 @@ def main(argv=None) -> int:
     links = LINKS.get(_task_name(env_id), DEFAULT_LINKS)
     print(f"{env_id}: spin (rad/s) and speed (mm/s) after 10 steps of {u.control_dt:g} s under "
           f"a constant load, at fractions of MuJoCo's friction bound")
-    print("seed   channel   " + " ".join(f"{f:>7.2f}" for f in SHOWN) + "   k")
-    for seed in a.seeds:
-        env.reset(seed=seed)
-        try:
-            t = template_for(u, links, "float64", table_torsion=True, passive_face=True,
-                             table_creep=True)
-        except ValueError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
-        creep_mod._CACHE.clear()
-        shown = creep_mod.measure_creep(u.model, u.data, u.model.body(t.object_body).id,
-                                        t.torsion_radius,
-                                        int(round(u.control_dt / u.model.opt.timestep)),
-                                        fractions=SHOWN)
-        for name, mult, unit in (("torsion", 1.0, "rad/s per N m"), ("slide", 1000.0,
-                                                                     "m/s per N")):
-            c = shown[name]
-            print(f"{seed:<6d} {name:<9s} " + " ".join(f"{mult * r:7.3g}" for r in c.rates)
-                  + f"   {c.k:.4g} {unit}")
-        state = t.initial_state(u.data.qpos[None], u.data.qvel[None])
-        weight = float(t.mass * -t.gravity[2])
-        c = t.table_creep["torsion"]
-        spins = [template_spin(t, state, f * c.mu_model * t.torsion_radius * weight)
-                 for f in SHOWN]
-        print(f"{seed:<6d} {'template':<9s} " + " ".join(f"{s:7.3g}" for s in spins)
-              + f"   (one step, table_creep; the face's own bound is at "
-              f"{Weights().friction / c.mu_model:.2f} of MuJoCo's)")
+    env.reset(seed=0)
+    try:
+        t = template_for(u, links, "float64", table_torsion=True, passive_face=True,
+                         table_creep=True)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    print("yaw   channel       " + " ".join(f"{f:>7.2f}" for f in SHOWN) + "   k")
+    n_sub = int(round(u.control_dt / u.model.opt.timestep))
+    for yaw in a.yaws:
+        for press in a.press:
+            shown = creep_mod.measure_creep(u.model, u.data, u.model.body(t.object_body).id,
+                                            t.torsion_radius, n_sub, fractions=SHOWN,
+                                            press=press, yaw=math.radians(yaw))
+            for name, mult, unit in (("torsion", 1.0, "rad/s per N m"),
+                                     ("slide", 1000.0, "m/s per N")):
+                c = shown[name]
+                label = name if press == 0 else f"{name}+{press:g}N"
+                print(f"{yaw:<5g} {label:<13s} " + " ".join(f"{mult * r:7.3g}"
+                                                          for r in c.rates)
+                      + f"   {c.k:.4g} {unit}")
+    state = t.initial_state(u.data.qpos[None], u.data.qvel[None])
+    weight = float(t.mass * -t.gravity[2])
+    c = t.table_creep["torsion"]
+    spins = [template_spin(t, state, f * c.mu_model * t.torsion_radius * weight)
+             for f in SHOWN]
+    print(f"{'':<5s} {'template':<13s} " + " ".join(f"{s:7.3g}" for s in spins)
+          + f"   (one step with table_creep, its law measured at yaw 0; the face's own bound "
+          f"is at {Weights().friction / c.mu_model:.2f} of MuJoCo's)")
     env.close()
     return 0
 

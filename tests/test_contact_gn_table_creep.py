@@ -151,3 +151,19 @@ def test_a_table_creep_policy_trains_saves_and_acts(tmp_path):
         obs, *_ = env.step(loaded.act(obs))
     assert np.all(np.isfinite(obs))
     env.close()
+
+
+def test_the_table_creep_script_prints_mujoco_and_the_template(capsys):
+    from leaderboards.table_creep import main
+
+    assert main(["--yaws", "0"]) == 0
+    out = capsys.readouterr().out
+    rows = [ln.split() for ln in out.splitlines()[2:]]
+    lines = {(r[0] if r[0] == "template" else r[1]): (r[1:9] if r[0] == "template" else r[2:10])
+             for r in rows}
+    assert set(lines) == {"torsion", "slide", "template"}
+    # below the template's own bound (0.8 of MuJoCo's) its face creeps as MuJoCo measured
+    for mujoco_rate, template_rate in list(zip(lines["torsion"], lines["template"],
+                                               strict=True))[:5]:
+        assert float(template_rate) == pytest.approx(float(mujoco_rate), rel=0.05)
+    assert main(["--env", "NoSuchEnv-v0"]) == 2

@@ -53,17 +53,23 @@ def _body_dof(model, body: int) -> int:
 
 
 def measure_creep(model, data, body: int, lever: float, n_sub: int, *, steps: int = 10,
-                  settle: int = 10, fractions=FRACTIONS) -> dict[str, Creep]:
+                  settle: int = 10, fractions=FRACTIONS, press: float = 0.0,
+                  yaw: float = 0.0) -> dict[str, Creep]:
     """``{"torsion": Creep, "slide": Creep}`` of ``body`` (a free object resting on the table
-    in ``data``, which is not changed: the measurement runs on a copy) under moments about the
-    vertical of ``f * mu * lever * N`` and horizontal forces of ``f * mu * N`` for each ``f``
-    in ``fractions``. ``n_sub``: physics steps per control step. The object must rest on the
-    table: the measurement's copy of the model lets no other body touch it."""
+    in the model's initial pose, ``qpos0``, turned by ``yaw`` rad about the vertical; the
+    rest of the state from ``data``, which is not changed) under moments about the vertical of
+    ``f * mu * lever * N`` and horizontal forces of ``f * mu * N`` for each ``f`` in
+    ``fractions``. ``n_sub``: physics steps per control step; ``press``: a downward force (N)
+    on the object throughout, added to ``N`` (a hand pressing). Near the bound the rates
+    depend on the yaw (the box's corners against the pyramid of MuJoCo's friction cone), so
+    the pose is the model's, not the state's: the same model always gives the same law. The
+    measurement's copy of the model lets no body but the static world touch the object."""
     import copy
 
     import mujoco
 
     key = (body, float(lever), int(n_sub), int(steps), int(settle), tuple(fractions),
+           float(press), float(yaw),
            *(np.asarray(a).tobytes() for a in (
                model.geom_friction, model.geom_solref, model.geom_solimp, model.geom_margin,
                model.body_mass, model.body_inertia, model.opt.gravity, model.opt.timestep,
@@ -73,10 +79,11 @@ def measure_creep(model, data, body: int, lever: float, n_sub: int, *, steps: in
     dof = _body_dof(model, body)
     geoms = [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) == body]
     mu = float(max(model.geom_friction[g, 0] for g in geoms))
-    weight = float(model.body_subtreemass[body]) * float(-model.opt.gravity[2])
-    if not (weight > 0 and lever > 0 and mu > 0):
+    weight = float(model.body_subtreemass[body]) * float(-model.opt.gravity[2]) + float(press)
+    if not (press >= 0 and weight > 0 and lever > 0 and mu > 0):
         raise ValueError(f"table creep needs a body with weight, friction and a lever > 0 "
-                         f"(weight {weight}, mu {mu}, lever {lever})")
+                         f"and a press >= 0 (weight {weight}, mu {mu}, lever {lever}, "
+                         f"press {press})")
     # a copy of the model in which only the static world (the table) collides with the object:
     # a slide at a large fraction of the bound would otherwise carry it into the hand
     model = copy.deepcopy(model)
@@ -86,12 +93,21 @@ def measure_creep(model, data, body: int, lever: float, n_sub: int, *, steps: in
             model.geom_contype[g] = model.geom_conaffinity[g] = 0
     d = mujoco.MjData(model)
 
+    adr = int(model.jnt_qposadr[model.body_jntadr[body]])
+    start = np.array(data.qpos)
+    start[adr:adr + 7] = model.qpos0[adr:adr + 7]
+    turn = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    quat = np.empty(4)
+    mujoco.mju_mulQuat(quat, turn, start[adr + 3:adr + 7])
+    start[adr + 3:adr + 7] = quat
+
     def run(channel: int, load: float) -> float:
-        d.qpos[:] = data.qpos
+        d.qpos[:] = start
         d.qvel[:] = 0.0
         d.act[:] = data.act
         d.ctrl[:] = data.ctrl
         d.xfrc_applied[:] = 0.0
+        d.xfrc_applied[body, 2] = -press
         mujoco.mj_forward(model, d)
         for _ in range(settle * n_sub):
             mujoco.mj_step(model, d)

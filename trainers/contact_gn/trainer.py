@@ -275,7 +275,7 @@ class ContactGNConfig:
     ``python -m leaderboards.table_creep`` prints it). Without it the face is rigid below its
     bound, and the only turns a plan can make are pushes past it. On CubeTwoFinger MuJoCo's
     cube turns at 17.5 rad/s per N m of moment at light loads: 0.1 rad/s at half the bound
-    and 0.3-0.5 rad/s at 0.8 of it, where the rigid face holds it still (STUDY.md). Saved
+    and 0.3-0.7 rad/s at 0.8 of it, where the rigid face holds it still (STUDY.md). Saved
     with the policy (its template, for ``plan_fidelity``)."""
     passive_face_ramp: bool = False
     """With ``passive_face``: in training the torsion's bound is ``c mu r f_n``, ``c`` the
