@@ -34,7 +34,7 @@ DEFAULT_BUDGET_SECONDS = 600.0
 RUN_FILE = "run.json"  # written by `train` beside the policy folder: budget used, command
 
 
-class UserError(Exception):
+class UserError(ValueError):
     """A mistake on the command line; printed as one line, exit status 2."""
 
 
