@@ -1,6 +1,7 @@
 """The passive table face of the contact-proposal template (``passive_face``): the table's
 torsional friction and tipping moment are the static moments that stop the cube's turn, up
-to their bounds, and never drive it."""
+to their bounds, and never drive it; with ``table_creep`` they let it creep on as MuJoCo's
+soft friction does, measured on the env's model."""
 
 from __future__ import annotations
 
@@ -15,10 +16,12 @@ import gymnasium as gym  # noqa: E402
 
 import dexenvs  # noqa: E402,F401
 import trainers  # noqa: E402
+from trainers.contact_gn.creep import measure_creep  # noqa: E402
 from trainers.contact_gn.residuals import Contacts, Weights, step_residuals  # noqa: E402
 from trainers.contact_gn.template import quat_to_mat, rotate  # noqa: E402
 from trainers.contact_gn.trainer import (  # noqa: E402
     LINKS,
+    ContactGNConfig,
     face_support,
     template_for,
 )
@@ -200,18 +203,21 @@ def test_passive_face_is_refused_without_the_table_torsion(tmp_path):
     env.close()
 
 
-def test_a_passive_face_policy_trains_saves_and_acts(tmp_path):
+@pytest.mark.parametrize("creep", [False, True], ids=["rigid", "table_creep"])
+def test_a_passive_face_policy_trains_saves_and_acts(tmp_path, creep):
     tr = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=3, hidden=(8,),
                        test_rollouts=2, table_torsion=True, passive_face=True,
-                       friction_model="coulomb", updates=2)
+                       table_creep=creep, friction_model="coulomb", updates=2)
     policy = tr.fit(ENV, trainers.Budget(seconds=60), seed=0, progress=False)
+    assert (tr.template.table_creep is not None) == creep
     loaded = trainers.load_policy(policy.save(tmp_path / "p"))
-    assert loaded.passive_face
+    assert loaded.passive_face and loaded.table_creep == creep
     env = gym.make(ENV)
     obs, _ = env.reset(seed=1)
     loaded.bind(env.unwrapped)
     loaded.reset()
     assert loaded.template.passive_face
+    assert (loaded.template.table_creep is not None) == creep
     for _ in range(2):
         obs, *_ = env.step(loaded.act(obs))
     assert np.all(np.isfinite(obs))
@@ -248,3 +254,101 @@ def test_link_torsion_outputs_are_not_read_as_the_table_torsion():
     out[0, n + 9 * k] = 1.0  # the table's torsion alone
     _, c = decode(t, out, state, 0.1, 2.0, anchors)
     assert float(c.torsion[0, 0]) > 0.0 and float(c.link_torsion.abs().max()) == 0.0
+
+
+# ----------------------------------------------- table_creep: MuJoCo's soft friction creeps
+@pytest.fixture(scope="module")
+def scenes(table_scene):
+    """The passive-face scene with a ``table_creep`` template beside the rigid one."""
+    u, rigid, _ = table_scene
+    qpos = u.data.qpos.copy()
+    creep = template_for(u, LINKS["CubeTwoFinger"], "float64", table_torsion=True,
+                         passive_face=True, table_creep=True)
+    assert np.array_equal(u.data.qpos, qpos)  # measured on a copy
+    state = creep.initial_state(u.data.qpos[None], u.data.qvel[None])
+    return u, rigid, creep, state
+
+
+def test_mujoco_creeps_below_the_bound(scenes):
+    """The measured law: a rate proportional to the load at light loads, growing faster than
+    the load towards the bound, never zero below it."""
+    _, _, t, _ = scenes
+    for name in ("torsion", "slide"):
+        c = t.table_creep[name]
+        assert c.k > 0 and c.mu_model == pytest.approx(1.0)
+        assert all(r > 0 for r in c.rates)
+        assert c.rates[-1] > 3 * c.rates[0]
+        assert all(b >= a for a, b in zip(c.profile, c.profile[1:], strict=False))
+        assert c.profile[0] == pytest.approx(1.0)
+        assert c.profile[-1] > 1.5  # superlinear near the bound
+    # rad/s per N m at light loads, CubeTwoFinger's 36 g cube on the table (measured 17.5)
+    assert 5.0 < t.table_creep["torsion"].k < 60.0
+
+
+def _spin_after(t, state, moment: float) -> float:
+    from leaderboards.table_creep import template_spin
+
+    return template_spin(t, state, moment)
+
+
+def test_the_face_turns_the_cube_at_mujocos_creep_rate(scenes):
+    """Below the bound the rigid face holds the cube still; with ``table_creep`` it turns at
+    the measured rate for that moment (2 % of it: the step's own inertia term)."""
+    _, rigid, t, state = scenes
+    c = t.table_creep["torsion"]
+    weight = float(t.mass * -t.gravity[2])
+    for frac, measured in zip(c.fractions, c.rates, strict=True):
+        moment = frac * c.mu_model * t.torsion_radius * weight
+        if moment >= MU * t.torsion_radius * weight:
+            continue  # the template's own bound (its friction, 0.8) comes first
+        assert abs(_spin_after(rigid, state, moment)) < 1e-9
+        assert _spin_after(t, state, moment) == pytest.approx(measured, rel=0.02)
+        assert _spin_after(t, state, -moment) == pytest.approx(-measured, rel=0.02)
+
+
+def test_the_turn_grows_with_the_moment_through_the_bound(scenes):
+    """No step down where the creep meets Coulomb sliding: the spin after a step is
+    continuous and increasing in the moment, from rest to twice the bound."""
+    _, _, t, state = scenes
+    bound = MU * t.torsion_radius * float(t.mass * -t.gravity[2])
+    spins = [_spin_after(t, state, f * bound) for f in np.linspace(0.0, 2.0, 81)]
+    assert spins[0] == pytest.approx(0.0, abs=1e-9)  # the settled state's own drift
+    assert all(b >= a - 1e-9 for a, b in zip(spins, spins[1:], strict=False))
+    assert max(abs(b - a) for a, b in zip(spins, spins[1:], strict=False)) < 0.1 * spins[-1]
+
+
+def test_table_creep_needs_the_passive_face(scenes):
+    u = scenes[0]
+    with pytest.raises(ValueError, match="passive_face"):
+        template_for(u, LINKS["CubeTwoFinger"], "float64", table_torsion=True,
+                     table_creep=True)
+    with pytest.raises(ValueError, match="passive_face"):
+        ContactGNConfig(table_creep=True)
+
+
+def test_measure_creep_refuses_a_hinged_object():
+    env = gym.make("dexenvs/WheelTurn-v1")
+    env.reset(seed=0)
+    u = env.unwrapped
+    m = u.model
+    wheel = next(b for b in range(m.nbody) if "wheel" in m.body(b).name
+                 and int(m.body_jntadr[b]) >= 0)
+    with pytest.raises(ValueError, match="free object"):
+        measure_creep(m, u.data, wheel, 0.01, 20)
+    env.close()
+
+
+def test_the_table_creep_script_prints_mujoco_and_the_template(capsys):
+    from leaderboards.table_creep import main
+
+    assert main(["--yaws", "0"]) == 0
+    out = capsys.readouterr().out
+    rows = [ln.split() for ln in out.splitlines()[2:]]
+    lines = {(r[0] if r[0] == "template" else r[1]): (r[1:9] if r[0] == "template" else r[2:10])
+             for r in rows}
+    assert set(lines) == {"torsion", "slide", "template"}
+    # below the template's own bound (0.8 of MuJoCo's) its face creeps as MuJoCo measured
+    for mujoco_rate, template_rate in list(zip(lines["torsion"], lines["template"],
+                                               strict=True))[:5]:
+        assert float(template_rate) == pytest.approx(float(mujoco_rate), rel=0.05)
+    assert main(["--env", "NoSuchEnv-v0"]) == 2
