@@ -8,13 +8,14 @@ over its damping), and faster as the load nears the bound. A rigid Coulomb face,
 template has it without this option, turns nothing under a sub-bound push, so the only turns
 it offers are pushes past the bound, which the fingers cannot give as briefly as a plan asks.
 
-:func:`measure_creep` puts the object of a copy of the env's data at rest on the table, applies
-a constant moment about the vertical (then a constant horizontal force) at its centre of mass,
-and records its spin (speed) after ``steps`` control steps, for loads that are fractions of
-``mu r N`` (``mu N``), ``N`` its weight, ``mu`` the contact's friction in the model and ``r``
-the face's corner radius. The result is a rate per unit load at light loads (rad/s per N m,
-m/s per N) and a profile over the fractions: the rate at each fraction over the light-load
-rate at it (1 where the creep is linear), made non-decreasing.
+:func:`measure_creep` puts the object at rest on the table in its model pose (on a copy of
+the model in which nothing else touches it), applies a constant moment about the vertical
+(then a constant horizontal force) at its centre of mass, and records its spin (speed) after
+``steps`` control steps, for loads that are fractions of ``mu r N`` (``mu N``), ``N`` its
+weight, ``mu`` the contact's friction in the model and ``r`` the face's corner radius. The
+result is a rate per unit load at light loads (rad/s per N m, m/s per N) and a profile over
+the fractions: the rate at each fraction over the light-load rate at it (1 where the creep
+is linear), made non-decreasing.
 """
 
 from __future__ import annotations
@@ -23,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-#: measurements by model (a property of the contact, not of the resting pose it starts from;
-#: a policy's template is built at every bind)
+#: measurements by model and arguments (the pose is the model's, so a policy's template,
+#: built at every bind, measures once per process)
 _CACHE: dict = {}
 #: the fractions of the friction bound at which the creep is measured
 #: (beyond 0.8 the cube breaks away at a load that depends on its yaw, and the template's
@@ -136,34 +137,22 @@ def measure_creep(model, data, body: int, lever: float, n_sub: int, *, steps: in
 
 
 def hold_factor(creep: Creep, load, bound_unit, scale: float):
-    """The factor in (0, 1] by which the friction's holding moment (force) is reduced so that
+    """The factor in [0, 1] by which the friction's holding moment (force) is reduced so that
     the object is left creeping at ``creep``'s rate: ``1 - scale * k * profile(load /
     (mu_model * bound_unit))``, ``load`` the magnitude of the holding moment (force) that
     would stop the object over the step, ``bound_unit`` the lever times the normal force (the
     normal force for sliding), ``scale`` the inertia (mass) over the step's length. Torch."""
+    import torch
+
     frac = load / (creep.mu_model * bound_unit).clamp_min(1e-12)
     # piecewise linear as a sum of clamped ramps: Python constants only, so that it compiles
     # into the rollout without a graph break
     xs = (0.0,) + creep.fractions
     ys = (1.0,) + creep.profile
-    prof = frac * 0.0 + ys[0]
+    prof = torch.full_like(frac, ys[0])
     for x0, x1, y0, y1 in zip(xs, xs[1:], ys, ys[1:], strict=False):
         prof = prof + ((y1 - y0) / (x1 - x0)) * (frac.clamp(x0, x1) - x0)
     return (1.0 - scale * creep.k * prof).clamp(0.0, 1.0)
 
 
-def format_creep(creep: dict[str, Creep]) -> str:
-    """The measured creep as text, one line per channel."""
-    lines = []
-    for name, c in creep.items():
-        unit = "rad/s per N m" if name == "torsion" else "m/s per N"
-        speed = "rad/s" if name == "torsion" else "mm/s"
-        mult = 1.0 if name == "torsion" else 1000.0
-        pts = " ".join(f"{f:.2f}:{mult * r:.3g}" for f, r in zip(c.fractions, c.rates,
-                                                                 strict=True))
-        lines.append(f"{name}: k {c.k:.4g} {unit} (mu {c.mu_model:g}); {speed} at fractions "
-                     f"of the bound {pts}")
-    return "\n".join(lines)
-
-
-__all__ = ["FRACTIONS", "Creep", "format_creep", "hold_factor", "measure_creep"]
+__all__ = ["FRACTIONS", "Creep", "hold_factor", "measure_creep"]

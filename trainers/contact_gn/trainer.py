@@ -575,7 +575,7 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     actuators' ranges; ``servo_load``: the proposed forces load the servos (needs
     ``servo_lag``); ``contact_normals``: where the link pairs' normals come from;
     ``table_creep``: the passive face lets the object creep as MuJoCo's soft friction does,
-    measured on the env's model in its current state (all of them: see
+    measured on the env's model with the object in its model pose (all of them: see
     :class:`ContactGNConfig`)."""
     import mujoco
     import torch
