@@ -16,6 +16,7 @@ import gymnasium as gym  # noqa: E402
 
 import dexenvs  # noqa: E402,F401
 import trainers  # noqa: E402
+from leaderboards.table_creep import template_spin  # noqa: E402
 from trainers.contact_gn.creep import measure_creep  # noqa: E402
 from trainers.contact_gn.residuals import Contacts, Weights, step_residuals  # noqa: E402
 from trainers.contact_gn.template import quat_to_mat, rotate  # noqa: E402
@@ -285,12 +286,6 @@ def test_mujoco_creeps_below_the_bound(scenes):
     assert 5.0 < t.table_creep["torsion"].k < 60.0
 
 
-def _spin_after(t, state, moment: float) -> float:
-    from leaderboards.table_creep import template_spin
-
-    return template_spin(t, state, moment)
-
-
 def test_the_face_turns_the_cube_at_mujocos_creep_rate(scenes):
     """Below the bound the rigid face holds the cube still; with ``table_creep`` it turns at
     the measured rate for that moment (2 % of it: the step's own inertia term)."""
@@ -301,9 +296,9 @@ def test_the_face_turns_the_cube_at_mujocos_creep_rate(scenes):
         moment = frac * c.mu_model * t.torsion_radius * weight
         if moment >= MU * t.torsion_radius * weight:
             continue  # the template's own bound (its friction, 0.8) comes first
-        assert abs(_spin_after(rigid, state, moment)) < 1e-9
-        assert _spin_after(t, state, moment) == pytest.approx(measured, rel=0.02)
-        assert _spin_after(t, state, -moment) == pytest.approx(-measured, rel=0.02)
+        assert abs(template_spin(rigid, state, moment)) < 1e-9
+        assert template_spin(t, state, moment) == pytest.approx(measured, rel=0.02)
+        assert template_spin(t, state, -moment) == pytest.approx(-measured, rel=0.02)
 
 
 def test_the_turn_grows_with_the_moment_through_the_bound(scenes):
@@ -311,7 +306,7 @@ def test_the_turn_grows_with_the_moment_through_the_bound(scenes):
     continuous and increasing in the moment, from rest to twice the bound."""
     _, _, t, state = scenes
     bound = MU * t.torsion_radius * float(t.mass * -t.gravity[2])
-    spins = [_spin_after(t, state, f * bound) for f in np.linspace(0.0, 2.0, 81)]
+    spins = [template_spin(t, state, f * bound) for f in np.linspace(0.0, 2.0, 81)]
     assert spins[0] == pytest.approx(0.0, abs=1e-9)  # the settled state's own drift
     assert all(b >= a - 1e-9 for a, b in zip(spins, spins[1:], strict=False))
     assert max(abs(b - a) for a, b in zip(spins, spins[1:], strict=False)) < 0.1 * spins[-1]
