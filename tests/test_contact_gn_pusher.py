@@ -159,3 +159,142 @@ def test_pusher_limit_trains_deploys_and_is_refused_where_it_cannot_apply(tmp_pa
         trainers.make("contact_gn", pusher_limit=True, pool=2, batch=2, horizon=2,
                       hidden=(8,), test_rollouts=2).fit(
             "dexenvs/WheelTurn-v1", trainers.Budget(seconds=1), seed=0, progress=False)
+
+
+@pytest.fixture(scope="module")
+def face_setup():
+    """``ENV``'s template with the passive face and the pusher limit counting it, and a
+    reset state, the cube at rest."""
+    trainer = trainers.make("contact_gn", solver="adam", pool=4, batch=2, horizon=2,
+                            hidden=(8,), test_rollouts=2, table_torsion=True,
+                            passive_face=True, passive_table=True, pusher_limit=True,
+                            pusher_face=True, force_model="cone")
+    trainer.env_id = ENV
+    trainer._budget_seconds = 10.0
+    trainer._setup(ENV, 0)
+    t = trainer.template
+    assert t.pusher_face and t.passive_face
+    state = trainer._initial(trainer._pool, np.array([0]))
+    state = dataclasses.replace(state, vel=torch.zeros_like(state.vel),
+                                omega=torch.zeros_like(state.omega))
+    return t, state
+
+
+def _whole_step_separation(t, state, qdot, contacts, link: int) -> float:
+    """:func:`_separation` after the whole step: the table's push limited, then the passive
+    face's friction and moments (as ``decode`` does after the pusher limit)."""
+    from trainers.contact_gn.trainer import face_support, passive_support
+
+    c = dataclasses.replace(contacts)
+    c.forces = passive_support(t, state, c.forces)
+    (c.obj_points, c.partner_points, c.forces, c.torsion,
+     c.support_moment) = face_support(t, state, c, 0.8)
+    world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1),
+                                            c.obj_points)
+    nxt = t.step(state, qdot, world, c.forces, torque=c.torque())
+    rot = quat_to_mat(state.quat)[0]
+    r = rot @ c.obj_points[0, link]
+    normal = -rot @ t.object_shape.normal(c.obj_points[0, link:link + 1])[0]
+    v_obj = nxt.vel[0] + torch.linalg.cross(nxt.omega[0], r, dim=-1)
+    pos0, mat0 = t.link_poses(state.q)
+    pos1, mat1 = t.link_poses(nxt.q)
+    p = c.partner_points[0, link]
+    v_link = (pos1[0, link] + mat1[0, link] @ p - pos0[0, link] - mat0[0, link] @ p) / t.dt
+    return float((v_obj - v_link) @ normal)
+
+
+@pytest.mark.parametrize("offset", [0.0, 0.012])
+def test_pusher_face_keeps_what_the_face_holds_and_cuts_past_it_at_the_link_speed(
+        face_setup, offset):
+    """A finger moving slowly (a few mm/s) into a face. Without ``pusher_face`` the limit
+    treats the cube as frictionless and keeps a few per cent of even a light push, which
+    the face then holds: nothing moves. With it a push the face holds is left whole, and a
+    push past the bound is cut to the force after which the face's point leaves the link
+    exactly as fast as the link moves (found by bisection here): the face slides at the
+    link's pace."""
+    from trainers.contact_gn.trainer import pusher_limit
+
+    t, state = face_setup
+    link = 0
+    qdot = torch.zeros_like(state.q)
+    qdot[0, :] = 0.05
+    pos0, _ = t.link_poses(state.q)
+    pos1, _ = t.link_poses(state.q + t.dt * qdot)
+    v_link = (pos1[0, link] - pos0[0, link]) / t.dt
+    point, normal = _face_point(t, state, (-v_link).numpy(), [0.0, offset, 0.0])
+    assert 0 < float(v_link @ normal) < 0.01  # the link moves slowly into the face
+    others = [[0.0, 0.0, 0.0]] * (len(t.link_names) - 1)
+
+    def contacts(newtons, frac=1.0):
+        forces = np.zeros((len(t.link_names), 3))
+        forces[link] = frac * newtons * normal.numpy()
+        return _contacts(t, state, [point.numpy()] + others, forces)
+
+    def kept(newtons, face):
+        t.pusher_face = face
+        try:
+            c = pusher_limit(t, state, qdot, contacts(newtons), passive_table=True)
+        finally:
+            t.pusher_face = True
+        return float(c.forces[0, link].norm()) / newtons, c
+
+    bound = 0.8 * t.mass * t.gravity_norm  # the face's sliding bound
+    light = 0.5 * bound
+    assert kept(light, False)[0] < 0.05
+    whole, c = kept(light, True)
+    assert whole == pytest.approx(1.0, abs=1e-12)
+    assert _whole_step_separation(t, state, qdot, c, link) < 0  # held: the link gains on it
+    for newtons in (2 * bound, 5.0):
+        assert _whole_step_separation(t, state, qdot, contacts(newtons), link) > 0.05
+        lo, hi = 0.0, 1.0  # the fraction at which the point leaves at the link's speed
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            if _whole_step_separation(t, state, qdot, contacts(newtons, mid), link) > 0:
+                hi = mid
+            else:
+                lo = mid
+        frac, c = kept(newtons, True)
+        assert frac == pytest.approx(lo, rel=1e-6)
+        assert abs(_whole_step_separation(t, state, qdot, c, link)) <= 1e-6
+        assert kept(newtons, False)[0] < 0.1 * lo
+
+
+def test_pusher_face_needs_the_limit_and_the_face_and_is_saved_with_the_policy(tmp_path):
+    for kw in ({"pusher_face": True}, {"pusher_face": True, "pusher_limit": True},
+               {"pusher_face": True, "passive_face": True, "table_torsion": True}):
+        with pytest.raises(ValueError, match="pusher_face counts the passive face's hold"):
+            trainers.make("contact_gn", **kw)
+    policy = trainers.make("contact_gn", solver="gn", pool=4, batch=2, horizon=2,
+                           hidden=(8,), test_rollouts=2, cg_iterations=2,
+                           table_torsion=True, passive_face=True, passive_table=True,
+                           pusher_limit=True, pusher_face=True, force_model="cone").fit(
+        ENV, trainers.Budget(seconds=3), seed=0, progress=False)
+    assert policy.pusher_face
+    policy.save(tmp_path / "p")
+    again = trainers.load_policy(tmp_path / "p")
+    assert again.pusher_face
+    import gymnasium as gym
+
+    env = gym.make(ENV)
+    obs, _ = env.reset(seed=0)
+    again.bind(env.unwrapped)
+    again.reset()
+    action = again.act(obs)
+    assert env.action_space.contains(np.asarray(action, dtype=env.action_space.dtype))
+    assert again.template.pusher_face  # the template it acts through counts the face
+    env.close()
+
+
+def test_the_pusher_cut_script_agrees_with_the_limit(capsys):
+    """``leaderboards.pusher_cut`` prints, per load, the fraction each limit keeps: with
+    ``pusher_face`` the exact fraction, and the cube then slides at the link's pace."""
+    from leaderboards import pusher_cut
+
+    assert pusher_cut.main(["--loads", "0.5", "2"]) == 0
+    rows = [line.split() for line in capsys.readouterr().out.splitlines()[2:]]
+    (load1, free1, face1, exact1, speed1, spin1), (load2, free2, face2, exact2, speed2, _) = rows
+    assert float(face1) == float(exact1) == 1.0 and float(free1) < 0.05
+    assert float(speed1) == 0.0 and float(spin1) == 0.0  # held by the face
+    assert float(face2) == pytest.approx(float(exact2), abs=2e-4) and float(free2) < 0.01
+    assert float(speed2) > 1.0  # mm/s: moving with the link
+    assert pusher_cut.main(["--loads", "0"]) == 2

@@ -268,6 +268,16 @@ class ContactGNConfig:
     for the rest of the rollout. With the limit those plans turned nothing (the no-turn
     optimum, 0 % in MuJoCo), and Adam at 1e-3 blew up in 2 of 4 runs. A free object only (not
     WheelTurn's wheel)."""
+    pusher_face: bool = False
+    """With ``pusher_limit`` and ``passive_face``: the pusher limit counts the passive face's
+    hold. Without it the limit moves the object by the links' forces alone, as if the table
+    had no friction, so a fingertip pushing the cube round against the face's friction keeps
+    only the part of its force that would spin a frictionless cube no faster than the
+    fingertip moves (a few per cent of what turns it), and the plans' only turns are flicks
+    (STUDY.md). With it each link's force is cut, where needed, so that the object's point
+    moves away from the link no faster than the link moves after the whole step, the face's
+    friction and moments included (:func:`pusher_limit`). Saved with the policy, which
+    deploys the same forces."""
     table_creep: bool = False
     """With ``passive_face``: the face's friction lets the object slide and turn on under a
     load below its bound, at the rate MuJoCo's soft friction gives that load (measured on the
@@ -503,6 +513,9 @@ class ContactGNConfig:
         if self.table_creep and not self.passive_face:
             raise ValueError("table_creep lets the passive face's friction creep: set "
                              "passive_face=true too")
+        if self.pusher_face and not (self.pusher_limit and self.passive_face):
+            raise ValueError("pusher_face counts the passive face's hold in the pusher limit: "
+                             "set pusher_limit=true and passive_face=true too")
         if self.passive_face and not self.table_torsion:
             raise ValueError("passive_face makes the table's torsion (table_torsion) passive: "
                              "set table_torsion=true too")
@@ -559,7 +572,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                  servo_lag: bool = False, self_collision: bool = False,
                  dense_overlap: bool = False, passive_face: bool = False,
                  target_limit: bool = False, servo_load: bool = False,
-                 contact_normals: str = "object", table_creep: bool = False):
+                 contact_normals: str = "object", table_creep: bool = False,
+                 pusher_face: bool = False):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
@@ -575,7 +589,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     actuators' ranges; ``servo_load``: the proposed forces load the servos (needs
     ``servo_lag``); ``contact_normals``: where the link pairs' normals come from;
     ``table_creep``: the passive face lets the object creep as MuJoCo's soft friction does,
-    measured on the env's model with the object in its model pose (all of them: see
+    measured on the env's model with the object in its model pose; ``pusher_face``: the
+    pusher limit counts the passive face's hold (needs ``passive_face``; all of them: see
     :class:`ContactGNConfig`)."""
     import mujoco
     import torch
@@ -653,6 +668,10 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
 
         t.table_creep = measure_creep(m, env.data, m.body(obj).id, t.torsion_radius,
                                       int(round(env.control_dt / m.opt.timestep)))
+    if pusher_face and not t.passive_face:
+        raise ValueError("pusher_face counts the passive face's hold in the pusher limit: set "
+                         "passive_face=true too")
+    t.pusher_face = bool(pusher_face)
     t.link_torsion = bool(link_torsion)
     t.link_torsion_mu = None
     if t.link_torsion:
@@ -1160,7 +1179,9 @@ def passive_support(template, state, forces):
     return torch.cat([forces[:, :n_links], table * scale[:, None, None]], 1)
 
 
-def pusher_limit(template, state, qdot, contacts, link_poses=None):
+def pusher_limit(template, state, qdot, contacts, link_poses=None, *,
+                 passive_table: bool = False, friction: float = 0.8,
+                 face_scale: float = 1.0):
     """``contacts`` with each link pair's force (and torsion) scaled by a factor in [0, 1],
     where needed, so that the link's push leaves its point on the object moving away from the
     link, along the contact normal, no faster than the link's own point moves over the step.
@@ -1181,7 +1202,21 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None):
     large opposing table torsion that ``passive_face`` then replaced. A pushing link with
     ``a_k + b_k > 0`` gets ``s_k = clip(-a_k / b_k, 0, 1)``: one pass, each link against the
     others' unscaled forces. Both choices err towards less force. Pulls (``f . n_k < 0``) are
-    left to the ``cone`` residual and slip along the face to ``slip``. A free object only."""
+    left to the ``cone`` residual and slip along the face to ``slip``. A free object only.
+
+    With the template's ``pusher_face`` (and its ``passive_face``) the separation rate is
+    that after the whole step instead: the table's push limited as ``passive_table`` says
+    (:func:`passive_support`), then the face's friction and moments (:func:`face_support`,
+    with ``friction`` and ``face_scale``) computed from the links' forces, so that a push the
+    face holds moves nothing. The rate is then no longer linear in ``s_k``: it stays put
+    while the face holds and rises once the load passes the face's bound, from where the
+    face's friction stays at its bound and the rate rises, faster once a second bound (the
+    torsion's after the sliding's, say) gives way. A pushing link whose point would leave it
+    with every force whole gets the ``s_k`` where the rate after the whole step, with link
+    ``k``'s force scaled by ``s_k`` and the others whole, reaches zero, found by bracketing
+    on a grid of fractions and two chords (:func:`_face_scale`; three batched evaluations
+    of the step's support), and 0 where the point leaves the link even without its push
+    (or the link leaves a held object)."""
     import torch
 
     from trainers.contact_gn.residuals import pair_normals
@@ -1202,6 +1237,7 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None):
                            link_poses[1])
     f = contacts.forces
     f_links = f[:, :n_links]
+    rl = r[:, :n_links]
     inertia = rot @ t.inertia @ rot.transpose(-1, -2)
     inv = torch.linalg.inv(inertia)
 
@@ -1209,31 +1245,164 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None):
         shape = (inv.shape[0],) + (1,) * (moment.dim() - 2) + (3, 3)
         return t.dt * (inv.reshape(shape) @ moment.unsqueeze(-1)).squeeze(-1)
 
-    own_moment = torch.linalg.cross(r[:, :n_links], f_links, dim=-1)  # (B, L, 3)
+    own_moment = torch.linalg.cross(rl, f_links, dim=-1)  # (B, L, 3)
     if contacts.link_torsion is not None:
         own_moment = own_moment + contacts.link_torsion.unsqueeze(-1) * contacts.link_axes
-    gyro = torch.linalg.cross(state.omega, rotate(inertia, state.omega), dim=-1)
-    # the object's velocities after the step under everything but the links (of the table
-    # pairs, only their vertical push), then each link's own part
-    support = torch.zeros_like(state.vel)
-    support[:, 2] = f[:, n_links:, 2].sum(-1)
-    vel = state.vel + t.dt * (t.gravity + support / t.mass)
-    omega = state.omega - spin(gyro)
     dv = t.dt * f_links / t.mass  # (B, L, 3)
     dw = spin(own_moment)  # (B, L, 3)
-    all_v, all_w = vel + dv.sum(1), omega + dw.sum(1)
-    others_v = all_v.unsqueeze(1) - dv  # (B, L, 3): everything but link k itself
-    others_w = all_w.unsqueeze(1) - dw
-    rl = r[:, :n_links]
-    a = ((others_v + torch.linalg.cross(others_w, rl, dim=-1) - v_link) * normals).sum(-1)
+    # link k's own part of the separation rate, the free object's
     b = ((dv + torch.linalg.cross(dw, rl, dim=-1)) * normals).sum(-1)
     pushing = (f_links * normals).sum(-1) > 0
-    cap = pushing & (b > 1e-12) & (a + b > 0)
-    scale = torch.where(cap, (-a / b.clamp_min(1e-12)).clamp(0.0, 1.0), torch.ones_like(a))
+    if getattr(t, "pusher_face", False) and getattr(t, "passive_face", False):
+        limited, whole = _face_scale(t, state, qdot, contacts, rl, normals, v_link,
+                                     passive_table, friction, face_scale)
+        scale = torch.where(pushing & (whole > 0), limited, torch.ones_like(whole))
+    else:
+        gyro = torch.linalg.cross(state.omega, rotate(inertia, state.omega), dim=-1)
+        # the object's velocities after the step under everything but the links (of the
+        # table pairs, only their vertical push), then each link's own part
+        support = torch.zeros_like(state.vel)
+        support[:, 2] = f[:, n_links:, 2].sum(-1)
+        vel = state.vel + t.dt * (t.gravity + support / t.mass)
+        omega = state.omega - spin(gyro)
+        all_v, all_w = vel + dv.sum(1), omega + dw.sum(1)
+        others_v = all_v.unsqueeze(1) - dv  # (B, L, 3): everything but link k itself
+        others_w = all_w.unsqueeze(1) - dw
+        a = ((others_v + torch.linalg.cross(others_w, rl, dim=-1) - v_link) * normals).sum(-1)
+        cap = pushing & (b > 1e-12) & (a + b > 0)
+        scale = torch.where(cap, (-a / b.clamp_min(1e-12)).clamp(0.0, 1.0),
+                            torch.ones_like(a))
     contacts.forces = torch.cat([f_links * scale.unsqueeze(-1), f[:, n_links:]], 1)
     if contacts.link_torsion is not None:
         contacts.link_torsion = contacts.link_torsion * scale
     return contacts
+
+
+PUSHER_GRID = (0.0, 1.0 / 128, 1.0 / 64, 1.0 / 32, 1.0 / 16, 0.125, 0.25, 0.5)
+"""The fractions of a link's force, besides the whole of it, at which :func:`pusher_limit`
+with ``pusher_face`` first evaluates the step to bracket the force it keeps."""
+PUSHER_BISECTIONS = 3
+"""Bisections of that bracket before its chord is taken."""
+
+
+def _face_rates(t, state, qdot, contacts, rl, normals, v_link, keep, passive_table: bool,
+                friction: float, face_scale):
+    """For :func:`pusher_limit` with ``pusher_face``: the rate (V, B, L) at which each
+    link's point on the object (``rl`` (B, L, 3) from the centre of mass, inward normals
+    ``normals``) moves away from the link (``v_link`` (B, L, 3)) after the whole step, in
+    each of ``V`` variants of it with the links' forces and torsions scaled by ``keep``
+    (V, B, L): one batch through :func:`passive_support` (with ``passive_table``) and
+    :func:`face_support`, then the template's step."""
+    import torch
+
+    from trainers.contact_gn.residuals import Contacts
+    from trainers.contact_gn.template import State, quat_to_mat, rotate
+
+    n_links = len(t.link_names)
+    variants, batch = keep.shape[0], state.pos.shape[0]
+
+    def rep(x):
+        if x is None:
+            return None
+        return x.unsqueeze(0).expand(variants, *x.shape).reshape(variants * batch,
+                                                                 *x.shape[1:])
+
+    f = contacts.forces
+    links = f[:, :n_links].unsqueeze(0) * keep.unsqueeze(-1)
+    table = f[:, n_links:].unsqueeze(0).expand(variants, *f[:, n_links:].shape)
+    forces = torch.cat([links, table], 2).reshape(variants * batch, *f.shape[1:])
+    link_torsion = contacts.link_torsion
+    if link_torsion is not None:
+        link_torsion = (link_torsion.unsqueeze(0) * keep).reshape(variants * batch, n_links)
+    st = State(q=rep(state.q), pos=rep(state.pos), quat=rep(state.quat), vel=rep(state.vel),
+               omega=rep(state.omega), qdot=rep(state.qdot), lag=rep(state.lag))
+    c = Contacts(rep(contacts.obj_points), rep(contacts.partner_points), forces,
+                 rep(contacts.torsion), link_torsion, rep(contacts.link_axes))
+    if passive_table and t.table_z is not None:
+        c.forces = passive_support(t, st, c.forces)
+    (c.obj_points, c.partner_points, c.forces, c.torsion,
+     c.support_moment) = face_support(t, st, c, friction, face_scale)
+    world = st.pos.unsqueeze(1) + rotate(quat_to_mat(st.quat).unsqueeze(1), c.obj_points)
+    nxt = t.step(st, rep(qdot), world, c.forces, torque=c.torque())
+    vel = nxt.vel.reshape(variants, batch, 1, 3)
+    omega = nxt.omega.reshape(variants, batch, 1, 3).expand(variants, batch, n_links, 3)
+    return ((vel + torch.linalg.cross(omega, rl.unsqueeze(0).expand_as(omega), dim=-1)
+             - v_link.unsqueeze(0)) * normals.unsqueeze(0)).sum(-1)
+
+
+def _face_scale(t, state, qdot, contacts, rl, normals, v_link, passive_table: bool,
+                friction: float, face_scale):
+    """``(scale (B, L), whole (B, L))``: :func:`pusher_limit`'s factor per link with
+    ``pusher_face``, and the separation rate with every force whole (:func:`_face_rates`).
+    The rate of link ``k``'s point, with its force scaled by ``s`` and the others whole, is
+    evaluated at ``s`` in :data:`PUSHER_GRID`, 1 and 2 to bracket its zero in ``[0, 1]``,
+    and the bracket ``[lo, hi]`` halved :data:`PUSHER_BISECTIONS` times. The rate is
+    non-decreasing and convex in ``s``: flat while the face holds, rising once the load
+    passes a bound. Where the rate at ``lo`` is already rising, the chord across the bracket
+    is taken (it crosses zero no later than the rate does, towards less force). Where ``lo``
+    is still held, the kink lies inside the bracket and that chord would stop short of it
+    (and the face would hold the whole push); then the rising part is extrapolated back to
+    zero along the secant through ``hi`` and the next fraction evaluated above it, which is
+    exact where the rate rises linearly from the kink on (one bound passed) and may
+    overshoot by the curvature of a second. The bracketing runs on detached copies (its
+    choices are discrete); the three points are evaluated again with gradients, so the
+    factor has the derivative of the zero it takes."""
+    import dataclasses
+
+    import torch
+
+    from trainers.contact_gn.template import State
+
+    n_links = len(t.link_names)
+    batch = state.pos.shape[0]
+    dtype = state.pos.dtype
+    ones = torch.ones(1, batch, n_links, dtype=dtype)
+    eye = torch.eye(n_links, dtype=dtype).unsqueeze(1)  # (L, 1, L)
+
+    def detach(x):
+        return None if x is None else x.detach()
+
+    st_d = State(**{k: detach(getattr(state, k)) for k in
+                    ("q", "pos", "quat", "vel", "omega", "qdot", "lag")})
+    c_d = dataclasses.replace(contacts, **{k: detach(getattr(contacts, k)) for k in (
+        "obj_points", "partner_points", "forces", "torsion", "link_torsion", "link_axes",
+        "support_moment")})
+    args_d = (rl.detach(), normals.detach(), v_link.detach())
+
+    def own(fracs, st, c, args):  # link k's rate with its force at fracs (N, B, L)[., k]
+        keep = ones.unsqueeze(0) - (1.0 - fracs.transpose(1, 2).unsqueeze(-1)) * eye
+        # (N, L, B, L): in row (n, k) link k at fracs[n, :, k], the others whole
+        keep = keep.reshape(-1, batch, n_links)
+        sep = _face_rates(t, st, qdot.detach() if st is st_d else qdot, c, *args, keep,
+                          passive_table, friction, face_scale)
+        sep = sep.reshape(fracs.shape[0], n_links, batch, n_links)
+        return torch.diagonal(sep, dim1=1, dim2=3)  # (N, B, L)
+
+    # the grid, the whole force, and twice it (only for the slope past the whole force)
+    grid = torch.tensor(PUSHER_GRID + (1.0, 2.0), dtype=dtype)
+    whole_at = len(PUSHER_GRID)
+    fracs = grid.reshape(-1, 1, 1).expand(-1, batch, n_links)
+    rates = own(fracs, st_d, c_d, args_d)  # (G + 2, B, L)
+    # the first fraction past zero (used only where the whole force is past it)
+    right = (rates[:whole_at + 1] > 0).to(dtype).argmax(0).clamp_min(1)
+    lo, hi, hi2 = grid[right - 1], grid[right], grid[right + 1]
+    for _ in range(PUSHER_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        past = own(mid.unsqueeze(0), st_d, c_d, args_d)[0] > 0
+        lo, hi, hi2 = (torch.where(past, lo, mid), torch.where(past, mid, hi),
+                       torch.where(past, hi, hi2))
+    ends = own(torch.stack([lo, hi, hi2]), state, contacts, (rl, normals, v_link))
+    r_lo, r_hi, r_hi2 = ends[0], ends[1], ends[2]
+    chord = lo + (hi - lo) * (-r_lo / (r_hi - r_lo).clamp_min(1e-12)).clamp(0.0, 1.0)
+    # lo still held (its rate that without the push): the rate rises from a kink between lo
+    # and hi, so extrapolate the rising part, through hi and hi2, back to zero instead
+    slope = (r_hi2 - r_hi) / (hi2 - hi).clamp_min(1e-12)
+    back = torch.minimum(torch.maximum(hi - r_hi / slope.clamp_min(1e-12), lo), hi)
+    held = (r_lo.detach() <= rates[0] + 1e-12) & (slope > 0)
+    scale = torch.where(held, back, chord)
+    # the object's point leaves the link even without its push: no force
+    scale = torch.where(rates[0] > 0, torch.zeros_like(scale), scale)
+    return scale, rates[whole_at]
 
 
 def face_support(template, state, contacts, friction: float, torsion_scale: float = 1.0):
@@ -1416,7 +1585,9 @@ def decode(template, out, state, output_scale, velocity_scale, anchors, *,
                 template, state, world, contacts.forces, wrench, gaps, contacts.table_torque(),
                 twists=(contacts.link_axes, contacts.link_torsion), gate=gate)
     if pusher:
-        contacts = pusher_limit(template, state, qdot, contacts, link_poses)
+        contacts = pusher_limit(template, state, qdot, contacts, link_poses,
+                                passive_table=passive_table, friction=friction,
+                                face_scale=face_scale)
     if passive_table and template.table_z is not None:
         contacts.forces = passive_support(template, state, contacts.forces)
     if getattr(template, "passive_face", False):
@@ -1539,9 +1710,12 @@ class ContactGNPolicy(BasePolicy):
                  passive_face: bool = False, pusher_limit: bool = False,
                  offset_rate_limit: bool = True, target_limit: bool = False,
                  servo_load: bool = False, contact_normals: str = "object",
-                 table_creep: bool = False, **info) -> None:
+                 table_creep: bool = False, pusher_face: bool = False, **info) -> None:
         super().__init__(**info)
         self.table_creep = bool(table_creep)
+        if pusher_face and not (pusher_limit and passive_face):
+            raise CheckpointError("pusher_face needs pusher_limit and passive_face")
+        self.pusher_face = bool(pusher_face)
         self.contact_normals = check_contact_normals(contact_normals, CheckpointError)
         self.offset_rate_limit = bool(offset_rate_limit)
         if servo_load and not servo_lag:
@@ -1610,7 +1784,8 @@ class ContactGNPolicy(BasePolicy):
                                          target_limit=self.target_limit,
                                          servo_load=self.servo_load,
                                          contact_normals=self.contact_normals,
-                                         table_creep=self.table_creep)
+                                         table_creep=self.table_creep,
+                                         pusher_face=self.pusher_face)
         except ValueError as e:
             raise CheckpointError(f"this contact_gn policy does not fit "
                                   f"{env.spec.id if env.spec else env}: {e}") from None
@@ -1830,7 +2005,8 @@ class ContactGNPolicy(BasePolicy):
                 "gap_gate": self.gap_gate, "passive_face": self.passive_face,
                 "pusher_limit": self.pusher_limit, "offset_rate_limit": self.offset_rate_limit,
                 "target_limit": self.target_limit, "servo_load": self.servo_load,
-                "contact_normals": self.contact_normals, "table_creep": self.table_creep}
+                "contact_normals": self.contact_normals, "table_creep": self.table_creep,
+                "pusher_face": self.pusher_face}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -1868,7 +2044,8 @@ class ContactGNPolicy(BasePolicy):
                    target_limit=bool(extra.get("target_limit", False)),
                    servo_load=bool(extra.get("servo_load", False)),
                    contact_normals=str(extra.get("contact_normals", "object")),
-                   table_creep=bool(extra.get("table_creep", False)), **kw,
+                   table_creep=bool(extra.get("table_creep", False)),
+                   pusher_face=bool(extra.get("pusher_face", False)), **kw,
                    **cls._common(manifest))
 
 
@@ -1918,7 +2095,7 @@ class ContactGNTrainer(Trainer):
                                          cfg.self_collision, cfg.dense_overlap,
                                          cfg.passive_face, cfg.target_limit,
                                          cfg.servo_load, cfg.contact_normals,
-                                         cfg.table_creep)
+                                         cfg.table_creep, cfg.pusher_face)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -2498,7 +2675,7 @@ class ContactGNTrainer(Trainer):
                                offset_rate_limit=cfg.offset_rate_limit,
                                target_limit=cfg.target_limit, servo_load=cfg.servo_load,
                                contact_normals=cfg.contact_normals,
-                               table_creep=cfg.table_creep,
+                               table_creep=cfg.table_creep, pusher_face=cfg.pusher_face,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
