@@ -2,7 +2,7 @@
 limit keeps, without and with ``pusher_face`` (the limit counting the passive face's hold).
 
     python -m leaderboards.pusher_cut --env CubeTwoFinger-v1 [--speed 0.05] [--offset 12] \\
-        [--loads 0.5 0.9 1.5 2 5 10]
+        [--loads 0.5 0.9 1.5 2 5 10] [--coupled]
 
 The template of the env (``passive_face``, ``passive_table``), its cube at rest on the table in
 the reset state of seed 0, the first contact link's joints all turning at ``--speed`` rad/s,
@@ -12,7 +12,8 @@ along that face's inward normal at ``--offset`` mm from its centre, with a force
 script prints the fraction of the push each limit keeps, the fraction at which the pushed
 point leaves the link exactly as fast as the link moves after the whole step (the face
 included; found by bisection), and the cube's speed and spin after that step under the push
-``pusher_face`` keeps.
+``pusher_face`` keeps. ``--coupled``: the face's sliding friction and torsion share one
+bound (``coupled_face``), so that a push off the face's centre turns the cube as it slides.
 """
 
 from __future__ import annotations
@@ -138,6 +139,8 @@ def main(argv=None) -> int:
                    help="the push's point from the face's centre (mm)")
     p.add_argument("--loads", type=float, nargs="+", default=list(LOADS),
                    help="pushes, in multiples of the face's sliding bound")
+    p.add_argument("--coupled", action="store_true",
+                   help="the face's sliding friction and torsion share one bound")
     a = p.parse_args(argv)
     import gymnasium as gym
     import torch
@@ -156,7 +159,8 @@ def main(argv=None) -> int:
         u = env.unwrapped
         env.reset(seed=0)
         t = template_for(u, LINKS.get(_task_name(env_id), DEFAULT_LINKS), "float64",
-                         table_torsion=True, passive_face=True, pusher_face=True)
+                         table_torsion=True, passive_face=True, pusher_face=True,
+                         coupled_face=a.coupled)
     except (ValueError, gym.error.Error) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -167,7 +171,7 @@ def main(argv=None) -> int:
                   friction=Weights().friction)
     print(f"{env_id}: {t.link_names[0]} moving {1000 * res['approach']:.2f} mm/s into the "
           f"cube's face, pushing {a.offset:g} mm off its centre; the face's sliding bound "
-          f"{res['bound']:.3f} N")
+          f"{res['bound']:.3f} N" + (" (one bound with the torsion's)" if a.coupled else ""))
     print("load (x bound)  kept: free cube  pusher_face  exact   cube after: speed mm/s  "
           "spin rad/s")
     for r in res["rows"]:

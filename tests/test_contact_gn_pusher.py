@@ -259,20 +259,23 @@ def test_pusher_face_keeps_what_the_face_holds_and_cuts_past_it_at_the_link_spee
         assert kept(newtons, False)[0] < 0.1 * lo
 
 
-def test_pusher_face_needs_the_limit_and_the_face_and_is_saved_with_the_policy(tmp_path):
+def test_pusher_face_and_coupled_face_need_the_face_and_are_saved_with_the_policy(tmp_path):
     for kw in ({"pusher_face": True}, {"pusher_face": True, "pusher_limit": True},
                {"pusher_face": True, "passive_face": True, "table_torsion": True}):
         with pytest.raises(ValueError, match="pusher_face counts the passive face's hold"):
             trainers.make("contact_gn", **kw)
+    with pytest.raises(ValueError, match="coupled_face couples the passive face's"):
+        trainers.make("contact_gn", coupled_face=True)
     policy = trainers.make("contact_gn", solver="gn", pool=4, batch=2, horizon=2,
                            hidden=(8,), test_rollouts=2, cg_iterations=2,
                            table_torsion=True, passive_face=True, passive_table=True,
-                           pusher_limit=True, pusher_face=True, force_model="cone").fit(
+                           pusher_limit=True, pusher_face=True, coupled_face=True,
+                           force_model="cone").fit(
         ENV, trainers.Budget(seconds=3), seed=0, progress=False)
-    assert policy.pusher_face
+    assert policy.pusher_face and policy.coupled_face
     policy.save(tmp_path / "p")
     again = trainers.load_policy(tmp_path / "p")
-    assert again.pusher_face
+    assert again.pusher_face and again.coupled_face
     import gymnasium as gym
 
     env = gym.make(ENV)
@@ -281,7 +284,7 @@ def test_pusher_face_needs_the_limit_and_the_face_and_is_saved_with_the_policy(t
     again.reset()
     action = again.act(obs)
     assert env.action_space.contains(np.asarray(action, dtype=env.action_space.dtype))
-    assert again.template.pusher_face  # the template it acts through counts the face
+    assert again.template.pusher_face and again.template.coupled_face  # acts through them
     env.close()
 
 
@@ -298,3 +301,32 @@ def test_the_pusher_cut_script_agrees_with_the_limit(capsys):
     assert float(face2) == pytest.approx(float(exact2), abs=2e-4) and float(free2) < 0.01
     assert float(speed2) > 1.0  # mm/s: moving with the link
     assert pusher_cut.main(["--loads", "0"]) == 2
+
+
+def test_coupled_face_gives_way_where_mujocos_cube_does(face_setup):
+    """A push and a twist together in equal shares of their bounds: MuJoCo's resting cube
+    gives way at about half of each (``|F| / (mu N) + |M| / (mu N r)`` near 1), where the
+    face with separate bounds holds it to the whole of each; ``coupled_face`` gives way on
+    that line. Pure pushes and twists give way at the bound either way."""
+    import math
+
+    from leaderboards.face_limit import template_breakaway
+    from trainers.contact_gn.creep import breakaway
+
+    t, state = face_setup
+    directions = [0.0, math.pi / 4, math.pi / 2]
+    separate = template_breakaway(t, state, directions, mu=1.0, friction=1.0, coupled=False)
+    coupled = template_breakaway(t, state, directions, mu=1.0, friction=1.0, coupled=True)
+    np.testing.assert_allclose(separate, [1.0, math.sqrt(2), 1.0], rtol=1e-6)
+    np.testing.assert_allclose(coupled, [1.0, 1 / math.sqrt(2), 1.0], rtol=1e-6)
+    import gymnasium as gym
+
+    env = gym.make(ENV)
+    env.reset(seed=0)
+    u = env.unwrapped
+    m = u.model
+    n_sub = int(round(u.control_dt / m.opt.timestep))
+    (diagonal,) = breakaway(m, u.data, m.body(t.object_body).id, t.torsion_radius, n_sub,
+                            [math.pi / 4])
+    env.close()
+    assert diagonal == pytest.approx(1 / math.sqrt(2), rel=0.05)  # measured: 0.695

@@ -65,10 +65,6 @@ def measure_creep(model, data, body: int, lever: float, n_sub: int, *, steps: in
     depend on the yaw (the box's corners against the pyramid of MuJoCo's friction cone), so
     the pose is the model's, not the state's: the same model always gives the same law. The
     measurement's copy of the model lets no body but the static world touch the object."""
-    import copy
-
-    import mujoco
-
     key = (body, float(lever), int(n_sub), int(steps), int(settle), tuple(fractions),
            float(press), float(yaw),
            *(np.asarray(a).tobytes() for a in (
@@ -77,49 +73,14 @@ def measure_creep(model, data, body: int, lever: float, n_sub: int, *, steps: in
                model.opt.cone, model.opt.impratio, model.opt.noslip_iterations)))
     if key in _CACHE:
         return _CACHE[key]
-    dof = _body_dof(model, body)
-    geoms = [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) == body]
-    mu = float(max(model.geom_friction[g, 0] for g in geoms))
-    weight = float(model.body_subtreemass[body]) * float(-model.opt.gravity[2]) + float(press)
-    if not (press >= 0 and weight > 0 and lever > 0 and mu > 0):
-        raise ValueError(f"table creep needs a body with weight, friction and a lever > 0 "
-                         f"and a press >= 0 (weight {weight}, mu {mu}, lever {lever}, "
-                         f"press {press})")
-    # a copy of the model in which only the static world (the table) collides with the object:
-    # a slide at a large fraction of the bound would otherwise carry it into the hand
-    model = copy.deepcopy(model)
-    for g in range(model.ngeom):
-        b = int(model.geom_bodyid[g])
-        if b != body and int(model.body_weldid[b]) != 0:
-            model.geom_contype[g] = model.geom_conaffinity[g] = 0
-    d = mujoco.MjData(model)
-
-    adr = int(model.jnt_qposadr[model.body_jntadr[body]])
-    start = np.array(data.qpos)
-    start[adr:adr + 7] = model.qpos0[adr:adr + 7]
-    turn = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-    quat = np.empty(4)
-    mujoco.mju_mulQuat(quat, turn, start[adr + 3:adr + 7])
-    start[adr + 3:adr + 7] = quat
+    mu, weight, push = _resting(model, data, body, lever, n_sub, steps=steps, settle=settle,
+                                press=press, yaw=yaw)
 
     def run(channel: int, load: float) -> float:
-        d.qpos[:] = start
-        d.qvel[:] = 0.0
-        d.act[:] = data.act
-        d.ctrl[:] = data.ctrl
-        d.xfrc_applied[:] = 0.0
-        d.xfrc_applied[body, 2] = -press
-        mujoco.mj_forward(model, d)
-        for _ in range(settle * n_sub):
-            mujoco.mj_step(model, d)
-        if not any(body in (int(model.geom_bodyid[g1]), int(model.geom_bodyid[g2]))
-                   for g1, g2 in d.contact.geom[:d.ncon]):
-            raise ValueError("table creep is measured on an object resting on the table; "
-                             "it touches nothing in this state")
-        d.xfrc_applied[body, channel] = load
-        for _ in range(steps * n_sub):
-            mujoco.mj_step(model, d)
-        return abs(float(d.qvel[dof + (5 if channel == 5 else 0)]))
+        wrench = np.zeros(6)
+        wrench[channel] = load
+        vel, spin = push(wrench)
+        return abs(spin) if channel == 5 else abs(vel[0])
 
     out = {}
     for name, channel, unit in (("torsion", 5, mu * lever * weight), ("slide", 0, mu * weight)):
@@ -133,6 +94,89 @@ def measure_creep(model, data, body: int, lever: float, n_sub: int, *, steps: in
     if len(_CACHE) >= 8:
         _CACHE.pop(next(iter(_CACHE)))
     _CACHE[key] = out
+    return out
+
+
+def _resting(model, data, body: int, lever: float, n_sub: int, *, steps: int, settle: int,
+             press: float = 0.0, yaw: float = 0.0):
+    """``(mu, weight, push)`` for ``body`` at rest on the table in the model's pose turned by
+    ``yaw``, on a copy of the model in which only the static world touches it (a slide at a
+    large fraction of the bound would otherwise carry it into the hand): its friction, its
+    weight (plus ``press``), and ``push(wrench)`` -> ``(velocity (3,), spin about the
+    vertical)`` after ``steps`` control steps of ``n_sub`` physics steps under a constant
+    world wrench (force, moment) at its centre of mass, from rest after ``settle`` steps."""
+    import copy
+
+    import mujoco
+
+    dof = _body_dof(model, body)
+    geoms = [g for g in range(model.ngeom) if int(model.geom_bodyid[g]) == body]
+    mu = float(max(model.geom_friction[g, 0] for g in geoms))
+    weight = float(model.body_subtreemass[body]) * float(-model.opt.gravity[2]) + float(press)
+    if not (press >= 0 and weight > 0 and lever > 0 and mu > 0):
+        raise ValueError(f"table creep needs a body with weight, friction and a lever > 0 "
+                         f"and a press >= 0 (weight {weight}, mu {mu}, lever {lever}, "
+                         f"press {press})")
+    model = copy.deepcopy(model)
+    for g in range(model.ngeom):
+        b = int(model.geom_bodyid[g])
+        if b != body and int(model.body_weldid[b]) != 0:
+            model.geom_contype[g] = model.geom_conaffinity[g] = 0
+    d = mujoco.MjData(model)
+    adr = int(model.jnt_qposadr[model.body_jntadr[body]])
+    start = np.array(data.qpos)
+    start[adr:adr + 7] = model.qpos0[adr:adr + 7]
+    turn = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+    quat = np.empty(4)
+    mujoco.mju_mulQuat(quat, turn, start[adr + 3:adr + 7])
+    start[adr + 3:adr + 7] = quat
+
+    def push(wrench) -> tuple[np.ndarray, float]:
+        d.qpos[:] = start
+        d.qvel[:] = 0.0
+        d.act[:] = data.act
+        d.ctrl[:] = data.ctrl
+        d.xfrc_applied[:] = 0.0
+        d.xfrc_applied[body, 2] = -press
+        mujoco.mj_forward(model, d)
+        for _ in range(settle * n_sub):
+            mujoco.mj_step(model, d)
+        if not any(body in (int(model.geom_bodyid[g1]), int(model.geom_bodyid[g2]))
+                   for g1, g2 in d.contact.geom[:d.ncon]):
+            raise ValueError("table creep is measured on an object resting on the table; "
+                             "it touches nothing in this state")
+        d.xfrc_applied[body] += np.asarray(wrench, dtype=float)
+        for _ in range(steps * n_sub):
+            mujoco.mj_step(model, d)
+        return np.array(d.qvel[dof:dof + 3]), float(d.qvel[dof + 5])
+
+    return mu, weight, push
+
+
+def breakaway(model, data, body: int, lever: float, n_sub: int, directions, *,
+              steps: int = 10, settle: int = 10, yaw: float = 0.0, speed: float = 0.05,
+              bisections: int = 14) -> list[float]:
+    """Where MuJoCo's resting ``body`` gives way under a horizontal force and a moment about
+    the vertical together: per direction ``a`` (radians) in the plane of ``(F / (mu N),
+    M / (mu N lever))``, the length ``s`` of the load ``(s cos a, s sin a)`` in those units
+    above which the body moves faster than ``speed`` (m/s; the spin times ``lever``) after
+    ``steps`` control steps (bisected in ``[0, 2]``). Separate bounds of ``mu N`` and ``mu N
+    lever`` give way at ``1 / max(|cos a|, |sin a|)``, one shared bound (``coupled_face``) at
+    ``1 / (|cos a| + |sin a|)``."""
+    mu, weight, push = _resting(model, data, body, lever, n_sub, steps=steps, settle=settle,
+                                yaw=yaw)
+    out = []
+    for a in directions:
+        lo, hi = 0.0, 2.0
+        for _ in range(bisections):
+            mid = 0.5 * (lo + hi)
+            wrench = np.zeros(6)
+            wrench[0] = mid * np.cos(a) * mu * weight
+            wrench[5] = mid * np.sin(a) * mu * weight * lever
+            vel, spin = push(wrench)
+            moving = np.linalg.norm(vel[:2]) > speed or abs(spin) * lever > speed
+            lo, hi = (lo, mid) if moving else (mid, hi)
+        out.append(lo)
     return out
 
 
@@ -155,4 +199,4 @@ def hold_factor(creep: Creep, load, bound_unit, scale: float):
     return (1.0 - scale * creep.k * prof).clamp(0.0, 1.0)
 
 
-__all__ = ["FRACTIONS", "Creep", "hold_factor", "measure_creep"]
+__all__ = ["FRACTIONS", "Creep", "breakaway", "hold_factor", "measure_creep"]

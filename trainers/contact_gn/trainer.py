@@ -278,6 +278,16 @@ class ContactGNConfig:
     moves away from the link no faster than the link moves after the whole step, the face's
     friction and moments included (:func:`pusher_limit`). Saved with the policy, which
     deploys the same forces."""
+    coupled_face: bool = False
+    """With ``passive_face``: the face's sliding friction and its torsion share one bound,
+    ``|f| / (mu f_n) + |tau| / (mu r f_n) <= 1``, instead of holding each up to its own
+    (:func:`face_support`). MuJoCo's resting cube gives way along about that line: pushed
+    and twisted together in equal shares of the two bounds it breaks away at 0.49 of each,
+    where the separate bounds hold it to 0.8 of each (the cone's friction), so a single
+    fingertip pushing off a face's centre slides and turns the cube in MuJoCo and only slides
+    it in the template (``python -m leaderboards.face_limit``; STUDY.md). With
+    ``passive_face_ramp`` the torsion's share of the bound ramps as its bound does. Saved
+    with the policy."""
     table_creep: bool = False
     """With ``passive_face``: the face's friction lets the object slide and turn on under a
     load below its bound, at the rate MuJoCo's soft friction gives that load (measured on the
@@ -513,6 +523,9 @@ class ContactGNConfig:
         if self.table_creep and not self.passive_face:
             raise ValueError("table_creep lets the passive face's friction creep: set "
                              "passive_face=true too")
+        if self.coupled_face and not self.passive_face:
+            raise ValueError("coupled_face couples the passive face's sliding friction and "
+                             "torsion: set passive_face=true too")
         if self.pusher_face and not (self.pusher_limit and self.passive_face):
             raise ValueError("pusher_face counts the passive face's hold in the pusher limit: "
                              "set pusher_limit=true and passive_face=true too")
@@ -573,7 +586,7 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                  dense_overlap: bool = False, passive_face: bool = False,
                  target_limit: bool = False, servo_load: bool = False,
                  contact_normals: str = "object", table_creep: bool = False,
-                 pusher_face: bool = False):
+                 pusher_face: bool = False, coupled_face: bool = False):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
@@ -590,8 +603,9 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     ``servo_lag``); ``contact_normals``: where the link pairs' normals come from;
     ``table_creep``: the passive face lets the object creep as MuJoCo's soft friction does,
     measured on the env's model with the object in its model pose; ``pusher_face``: the
-    pusher limit counts the passive face's hold (needs ``passive_face``; all of them: see
-    :class:`ContactGNConfig`)."""
+    pusher limit counts the passive face's hold (needs ``passive_face``); ``coupled_face``:
+    the face's sliding friction and torsion share one bound (needs ``passive_face``; all of
+    them: see :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -672,6 +686,10 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
         raise ValueError("pusher_face counts the passive face's hold in the pusher limit: set "
                          "passive_face=true too")
     t.pusher_face = bool(pusher_face)
+    if coupled_face and not t.passive_face:
+        raise ValueError("coupled_face couples the passive face's sliding friction and "
+                         "torsion: set passive_face=true too")
+    t.coupled_face = bool(coupled_face)
     t.link_torsion = bool(link_torsion)
     t.link_torsion_mu = None
     if t.link_torsion:
@@ -1424,7 +1442,12 @@ def face_support(template, state, contacts, friction: float, torsion_scale: floa
     the tipping moment of the face's pressure, has its length clipped to ``f_n x`` the
     object's least half-width (the centre of pressure stays within the face). Exact for an
     object whose inertia is the same about every axis (the cube), whose gyroscopic moment is
-    then zero. With the template's ``table_creep`` (:mod:`~trainers.contact_gn.creep`) the
+    then zero. With the template's ``coupled_face`` the sliding friction and the torsion
+    share one bound instead of one each: where the sliding force and the moment that would
+    stop the object pass ``|f| / (friction f_n) + |tau| / (torsion_scale x friction x
+    torsion_radius x f_n) <= 1``, both are scaled down by one factor onto it (MuJoCo's
+    resting box gives way along about that line, ``leaderboards.face_limit``).
+    With the template's ``table_creep`` (:mod:`~trainers.contact_gn.creep`) the
     sliding friction and the torsion hold back a little less than that, by the factor that
     leaves the object sliding and turning on at MuJoCo's measured creep rate for that load,
     before they are clipped to their bounds."""
@@ -1455,22 +1478,45 @@ def face_support(template, state, contacts, friction: float, torsion_scale: floa
                                     ).unsqueeze(-1)
         length = slide.pow(2).sum(-1).add(1e-30).sqrt()
     slide_bound = friction * fn
-    slide = slide * (slide_bound / torch.maximum(length, slide_bound.clamp_min(1e-30))
-                     ).unsqueeze(-1)
+    inertia = rot @ template.inertia @ rot.transpose(-1, -2)
+    spin_bound = (torsion_scale * friction * template.torsion_radius) * fn
+    coupled = getattr(template, "coupled_face", False)
+    if coupled:
+        # one bound for both: the vertical moment that stops the turn does not depend on the
+        # face's sliding friction (it acts below the centre of mass), so take it first
+        moment = torch.linalg.cross(points[:, :n_links] - state.pos.unsqueeze(1),
+                                    forces[:, :n_links], dim=-1).sum(1)
+        if contacts.link_torsion is not None:
+            moment = moment + (contacts.link_torsion.unsqueeze(-1)
+                               * contacts.link_axes).sum(1)
+        hold = -(torch.einsum("bij,bj->bi", inertia, state.omega)[:, 2] / template.dt
+                 + moment[:, 2])
+        if creep is not None:
+            hold = hold * hold_factor(creep["torsion"], hold.abs(),
+                                      template.torsion_radius * fn,
+                                      inertia[:, 2, 2] / template.dt)
+        used = (length / slide_bound.clamp_min(1e-30)
+                + hold.pow(2).add(1e-30).sqrt() / spin_bound.clamp_min(1e-30))
+        share = 1.0 / torch.maximum(used, torch.ones_like(used))
+        slide = slide * share.unsqueeze(-1)
+        tau = hold * share
+    else:
+        slide = slide * (slide_bound / torch.maximum(length, slide_bound.clamp_min(1e-30))
+                         ).unsqueeze(-1)
     table = torch.cat([(slide / pairs).unsqueeze(1).expand(-1, pairs, 2),
                        forces[:, n_links:, 2:]], -1)
     forces = torch.cat([forces[:, :n_links], table], 1)
     moment = torch.linalg.cross(points - state.pos.unsqueeze(1), forces, dim=-1).sum(1)
     if contacts.link_torsion is not None:
         moment = moment + (contacts.link_torsion.unsqueeze(-1) * contacts.link_axes).sum(1)
-    inertia = rot @ template.inertia @ rot.transpose(-1, -2)
     need = -(torch.einsum("bij,bj->bi", inertia, state.omega) / template.dt + moment)
-    spin_bound = (torsion_scale * friction * template.torsion_radius) * fn
-    hold = need[:, 2]
-    if creep is not None:  # and turns on at its creep rate
-        hold = hold * hold_factor(creep["torsion"], hold.abs(), template.torsion_radius * fn,
-                                  inertia[:, 2, 2] / template.dt)
-    tau = torch.minimum(torch.maximum(hold, -spin_bound), spin_bound)
+    if not coupled:
+        hold = need[:, 2]
+        if creep is not None:  # and turns on at its creep rate
+            hold = hold * hold_factor(creep["torsion"], hold.abs(),
+                                      template.torsion_radius * fn,
+                                      inertia[:, 2, 2] / template.dt)
+        tau = torch.minimum(torch.maximum(hold, -spin_bound), spin_bound)
     tip = need[:, :2]
     tip_bound = template.object_half_min * fn
     length = tip.pow(2).sum(-1).add(1e-30).sqrt()
@@ -1710,12 +1756,16 @@ class ContactGNPolicy(BasePolicy):
                  passive_face: bool = False, pusher_limit: bool = False,
                  offset_rate_limit: bool = True, target_limit: bool = False,
                  servo_load: bool = False, contact_normals: str = "object",
-                 table_creep: bool = False, pusher_face: bool = False, **info) -> None:
+                 table_creep: bool = False, pusher_face: bool = False,
+                 coupled_face: bool = False, **info) -> None:
         super().__init__(**info)
         self.table_creep = bool(table_creep)
         if pusher_face and not (pusher_limit and passive_face):
             raise CheckpointError("pusher_face needs pusher_limit and passive_face")
         self.pusher_face = bool(pusher_face)
+        if coupled_face and not passive_face:
+            raise CheckpointError("coupled_face needs passive_face")
+        self.coupled_face = bool(coupled_face)
         self.contact_normals = check_contact_normals(contact_normals, CheckpointError)
         self.offset_rate_limit = bool(offset_rate_limit)
         if servo_load and not servo_lag:
@@ -1785,7 +1835,8 @@ class ContactGNPolicy(BasePolicy):
                                          servo_load=self.servo_load,
                                          contact_normals=self.contact_normals,
                                          table_creep=self.table_creep,
-                                         pusher_face=self.pusher_face)
+                                         pusher_face=self.pusher_face,
+                                         coupled_face=self.coupled_face)
         except ValueError as e:
             raise CheckpointError(f"this contact_gn policy does not fit "
                                   f"{env.spec.id if env.spec else env}: {e}") from None
@@ -2006,7 +2057,7 @@ class ContactGNPolicy(BasePolicy):
                 "pusher_limit": self.pusher_limit, "offset_rate_limit": self.offset_rate_limit,
                 "target_limit": self.target_limit, "servo_load": self.servo_load,
                 "contact_normals": self.contact_normals, "table_creep": self.table_creep,
-                "pusher_face": self.pusher_face}
+                "pusher_face": self.pusher_face, "coupled_face": self.coupled_face}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -2045,7 +2096,8 @@ class ContactGNPolicy(BasePolicy):
                    servo_load=bool(extra.get("servo_load", False)),
                    contact_normals=str(extra.get("contact_normals", "object")),
                    table_creep=bool(extra.get("table_creep", False)),
-                   pusher_face=bool(extra.get("pusher_face", False)), **kw,
+                   pusher_face=bool(extra.get("pusher_face", False)),
+                   coupled_face=bool(extra.get("coupled_face", False)), **kw,
                    **cls._common(manifest))
 
 
@@ -2095,7 +2147,8 @@ class ContactGNTrainer(Trainer):
                                          cfg.self_collision, cfg.dense_overlap,
                                          cfg.passive_face, cfg.target_limit,
                                          cfg.servo_load, cfg.contact_normals,
-                                         cfg.table_creep, cfg.pusher_face)
+                                         cfg.table_creep, cfg.pusher_face,
+                                         cfg.coupled_face)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -2676,6 +2729,7 @@ class ContactGNTrainer(Trainer):
                                target_limit=cfg.target_limit, servo_load=cfg.servo_load,
                                contact_normals=cfg.contact_normals,
                                table_creep=cfg.table_creep, pusher_face=cfg.pusher_face,
+                               coupled_face=cfg.coupled_face,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())

@@ -1,0 +1,144 @@
+"""Where MuJoCo's resting cube gives way under a push and a twist together, beside the
+contact-proposal template's passive face with separate bounds and with ``coupled_face``.
+
+    python -m leaderboards.face_limit --env CubeTwoFinger-v1 [--directions 0 15 30 45 60 75 90]
+
+A horizontal force ``F`` and a moment ``M`` about the vertical act together on the cube at rest
+on the table, in a fixed proportion: the direction ``a`` in the plane of ``(F / (mu N),
+M / (mu N r))`` (``r`` the template's torsion lever, the corners' distance from the centre; 0
+degrees a pure push, 90 a pure twist). Per direction the script bisects the length of the load
+in those units at which the cube gives way: in MuJoCo, when it moves faster than 5 cm/s after
+10 control steps (:func:`trainers.contact_gn.creep.breakaway`, the hand kept from touching
+it); in the template, when its face (friction ``mu`` the residual's 0.8, MuJoCo's own in the
+last column) lets it move at all after one step, with separate bounds for the sliding and
+the torsion (the default) and with one shared bound (``coupled_face``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import math
+import sys
+
+DIRECTIONS = (0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0)
+
+
+def template_moves(template, state, force: float, moment: float, friction: float) -> bool:
+    """Whether the template's resting cube moves after one step under a link force ``force``
+    (N, along world x, at its centre of mass) and a link moment ``moment`` (N m) about the
+    vertical, through the passive face."""
+    import torch
+
+    from trainers.contact_gn.residuals import Contacts
+    from trainers.contact_gn.template import quat_to_mat, rotate
+    from trainers.contact_gn.trainer import face_support
+
+    t = template
+    n_links, k = len(t.link_names), t.n_pairs
+    obj = torch.zeros(1, k, 3, dtype=t.dtype)
+    obj[0, n_links:, 2] = -float(t.object_half_min)
+    forces = torch.zeros(1, k, 3, dtype=t.dtype)
+    forces[0, 0, 0] = force
+    forces[0, n_links:, 2] = t.mass * t.gravity_norm / (k - n_links)
+    twist = torch.zeros(1, n_links, dtype=t.dtype)
+    twist[0, 0] = moment
+    axes = torch.zeros(1, n_links, 3, dtype=t.dtype)
+    axes[..., 2] = 1.0
+    c = Contacts(obj, torch.zeros_like(obj), forces, torch.zeros(1, k - n_links, dtype=t.dtype),
+                 twist, axes)
+    (c.obj_points, c.partner_points, c.forces, c.torsion,
+     c.support_moment) = face_support(t, state, c, friction)
+    world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1),
+                                            c.obj_points)
+    nxt = t.step(state, torch.zeros(1, t.n_joints, dtype=t.dtype), world, c.forces,
+                 torque=c.torque())
+    return bool(nxt.vel[0, :2].norm() > 1e-9 or nxt.omega[0, 2].abs() > 1e-9)
+
+
+def template_breakaway(template, state, directions, *, mu: float, friction: float,
+                       coupled: bool, bisections: int = 30) -> list[float]:
+    """:func:`trainers.contact_gn.creep.breakaway`'s lengths for the template's face, in
+    units of ``mu`` (MuJoCo's friction, so that both are on one scale), its face at
+    ``friction`` with separate bounds or, ``coupled``, one shared bound."""
+    t = template
+    weight = t.mass * t.gravity_norm
+    kept = t.coupled_face
+    t.coupled_face = coupled
+    out = []
+    try:
+        for a in directions:
+            lo, hi = 0.0, 2.0
+            for _ in range(bisections):
+                mid = 0.5 * (lo + hi)
+                f = mid * math.cos(a) * mu * weight
+                m = mid * math.sin(a) * mu * weight * t.torsion_radius
+                lo, hi = (lo, mid) if template_moves(t, state, f, m, friction) else (mid, hi)
+            out.append(lo)
+    finally:
+        t.coupled_face = kept
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--env", default="CubeTwoFinger-v1")
+    p.add_argument("--directions", type=float, nargs="+", default=list(DIRECTIONS),
+                   metavar="DEG", help="0: a pure push, 90: a pure twist")
+    a = p.parse_args(argv)
+    import gymnasium as gym
+    import torch
+
+    import dexenvs  # noqa: F401
+    from dexenvs.cli import resolve_env_id
+    from trainers.contact_gn.creep import breakaway
+    from trainers.contact_gn.residuals import Weights
+    from trainers.contact_gn.trainer import DEFAULT_LINKS, LINKS, _task_name, template_for
+
+    if any(not 0 <= d <= 90 for d in a.directions):
+        print(f"error: --directions must be in [0, 90] degrees, got {a.directions}",
+              file=sys.stderr)
+        return 2
+    try:
+        env_id = resolve_env_id(a.env)
+        env = gym.make(env_id)
+        u = env.unwrapped
+        env.reset(seed=0)
+        t = template_for(u, LINKS.get(_task_name(env_id), DEFAULT_LINKS), "float64",
+                         table_torsion=True, passive_face=True)
+    except (ValueError, gym.error.Error) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    m = u.model
+    body = m.body(t.object_body).id
+    mu = float(max(m.geom_friction[g, 0] for g in range(m.ngeom)
+                   if int(m.geom_bodyid[g]) == body))
+    rad = [math.radians(d) for d in a.directions]
+    n_sub = int(round(u.control_dt / m.opt.timestep))
+    mujoco_at = breakaway(m, u.data, body, t.torsion_radius, n_sub, rad)
+    state = t.initial_state(u.data.qpos[None], u.data.qvel[None])
+    state = dataclasses.replace(state, vel=torch.zeros_like(state.vel),
+                                omega=torch.zeros_like(state.omega))
+    friction = Weights().friction
+    rows = {"separate": template_breakaway(t, state, rad, mu=mu, friction=friction,
+                                           coupled=False),
+            "coupled": template_breakaway(t, state, rad, mu=mu, friction=friction,
+                                          coupled=True),
+            "coupled_mu": template_breakaway(t, state, rad, mu=mu, friction=mu,
+                                             coupled=True)}
+    print(f"{env_id}: the load (F / (mu N), M / (mu N r)) at which the resting cube gives way, "
+          f"its length per direction (mu {mu:g}, N {t.mass * t.gravity_norm:.3f} N, "
+          f"r {1000 * t.torsion_radius:.1f} mm)")
+    print("direction  MuJoCo (F, M)          template: separate  coupled  coupled at "
+          f"friction {mu:g}")
+    for i, d in enumerate(a.directions):
+        s = mujoco_at[i]
+        print(f"{d:>9g}  {s:.3f} ({s * math.cos(rad[i]):.3f}, {s * math.sin(rad[i]):.3f})"
+              f"  {rows['separate'][i]:>18.3f}  {rows['coupled'][i]:>7.3f}  "
+              f"{rows['coupled_mu'][i]:>7.3f}")
+    env.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
