@@ -1231,10 +1231,13 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None, *,
     face's friction stays at its bound and the rate rises, faster once a second bound (the
     torsion's after the sliding's, say) gives way. A pushing link whose point would leave it
     with every force whole gets the ``s_k`` where the rate after the whole step, with link
-    ``k``'s force scaled by ``s_k`` and the others whole, reaches zero, found by bracketing
-    on a grid of fractions and two chords (:func:`_face_scale`; three batched evaluations
-    of the step's support), and 0 where the point leaves the link even without its push
-    (or the link leaves a held object)."""
+    ``k``'s force scaled by ``s_k`` and the others whole, reaches zero: bracketed on a grid
+    of fractions, bisected, and taken from a chord or the rising part's secant
+    (:func:`_face_scale`; five batched evaluations of the step's support, one of them with
+    gradients), and 0 where the point leaves the link even without its push (or the link
+    leaves a held object). On a fingertip pushing CubeTwoFinger's resting cube at 3.5 mm/s
+    the plain limit keeps 0.07-1.5 % of the push, this one the exact fraction
+    (``leaderboards.pusher_cut``)."""
     import torch
 
     from trainers.contact_gn.residuals import pair_normals
@@ -1271,7 +1274,7 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None, *,
     # link k's own part of the separation rate, the free object's
     b = ((dv + torch.linalg.cross(dw, rl, dim=-1)) * normals).sum(-1)
     pushing = (f_links * normals).sum(-1) > 0
-    if getattr(t, "pusher_face", False) and getattr(t, "passive_face", False):
+    if getattr(t, "pusher_face", False):  # (the template has a passive face)
         limited, whole = _face_scale(t, state, qdot, contacts, rl, normals, v_link,
                                      passive_table, friction, face_scale)
         scale = torch.where(pushing & (whole > 0), limited, torch.ones_like(whole))
