@@ -24,6 +24,30 @@ import sys
 DIRECTIONS = (0.0, 15.0, 30.0, 45.0, 60.0, 75.0, 90.0)
 
 
+def resting_template(env_name: str, **template_kw):
+    """``(env, env_id, template)``: the env of ``env_name`` (an id or its short name) reset
+    with seed 0, and its contact-proposal template with the default contact links and
+    ``template_kw`` (``trainers.contact_gn.trainer.template_for``'s options). Raises
+    ``ValueError`` (an unknown id, a template option the env cannot have) or gymnasium's
+    error."""
+    import gymnasium as gym
+
+    import dexenvs  # noqa: F401
+    from dexenvs.cli import resolve_env_id
+    from trainers.contact_gn.trainer import DEFAULT_LINKS, LINKS, _task_name, template_for
+
+    env_id = resolve_env_id(env_name)
+    env = gym.make(env_id)
+    env.reset(seed=0)
+    try:
+        t = template_for(env.unwrapped, LINKS.get(_task_name(env_id), DEFAULT_LINKS),
+                         "float64", **template_kw)
+    except ValueError:
+        env.close()
+        raise
+    return env, env_id, t
+
+
 def template_moves(template, state, force: float, moment: float, friction: float) -> bool:
     """Whether the template's resting cube moves after one step under a link force ``force``
     (N, along world x, at its centre of mass) and a link moment ``moment`` (N m) about the
@@ -89,26 +113,19 @@ def main(argv=None) -> int:
     import gymnasium as gym
     import torch
 
-    import dexenvs  # noqa: F401
-    from dexenvs.cli import resolve_env_id
     from trainers.contact_gn.creep import breakaway
     from trainers.contact_gn.residuals import Weights
-    from trainers.contact_gn.trainer import DEFAULT_LINKS, LINKS, _task_name, template_for
 
     if any(not 0 <= d <= 90 for d in a.directions):
         print(f"error: --directions must be in [0, 90] degrees, got {a.directions}",
               file=sys.stderr)
         return 2
     try:
-        env_id = resolve_env_id(a.env)
-        env = gym.make(env_id)
-        u = env.unwrapped
-        env.reset(seed=0)
-        t = template_for(u, LINKS.get(_task_name(env_id), DEFAULT_LINKS), "float64",
-                         table_torsion=True, passive_face=True)
+        env, env_id, t = resting_template(a.env, table_torsion=True, passive_face=True)
     except (ValueError, gym.error.Error) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    u = env.unwrapped
     m = u.model
     body = m.body(t.object_body).id
     mu = float(max(m.geom_friction[g, 0] for g in range(m.ngeom)

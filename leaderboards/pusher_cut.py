@@ -145,25 +145,19 @@ def main(argv=None) -> int:
     import gymnasium as gym
     import torch
 
-    import dexenvs  # noqa: F401
-    from dexenvs.cli import resolve_env_id
+    from leaderboards.face_limit import resting_template
     from trainers.contact_gn.residuals import Weights
-    from trainers.contact_gn.trainer import DEFAULT_LINKS, LINKS, _task_name, template_for
 
     if any(x <= 0 for x in a.loads):
         print(f"error: --loads must be > 0, got {a.loads}", file=sys.stderr)
         return 2
     try:
-        env_id = resolve_env_id(a.env)
-        env = gym.make(env_id)
-        u = env.unwrapped
-        env.reset(seed=0)
-        t = template_for(u, LINKS.get(_task_name(env_id), DEFAULT_LINKS), "float64",
-                         table_torsion=True, passive_face=True, pusher_face=True,
-                         coupled_face=a.coupled)
+        env, env_id, t = resting_template(a.env, table_torsion=True, passive_face=True,
+                                          pusher_face=True, coupled_face=a.coupled)
     except (ValueError, gym.error.Error) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    u = env.unwrapped
     state = t.initial_state(u.data.qpos[None], u.data.qvel[None])
     state = dataclasses.replace(state, vel=torch.zeros_like(state.vel),
                                 omega=torch.zeros_like(state.omega))

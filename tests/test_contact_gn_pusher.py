@@ -182,25 +182,12 @@ def face_setup():
 
 def _whole_step_separation(t, state, qdot, contacts, link: int) -> float:
     """:func:`_separation` after the whole step: the table's push limited, then the passive
-    face's friction and moments (as ``decode`` does after the pusher limit)."""
-    from trainers.contact_gn.trainer import face_support, passive_support
+    face's friction and moments, as ``decode`` does after the pusher limit (the first
+    link's, ``leaderboards.pusher_cut.whole_step``)."""
+    from leaderboards.pusher_cut import whole_step
 
-    c = dataclasses.replace(contacts)
-    c.forces = passive_support(t, state, c.forces)
-    (c.obj_points, c.partner_points, c.forces, c.torsion,
-     c.support_moment) = face_support(t, state, c, 0.8)
-    world = state.pos.unsqueeze(1) + rotate(quat_to_mat(state.quat).unsqueeze(1),
-                                            c.obj_points)
-    nxt = t.step(state, qdot, world, c.forces, torque=c.torque())
-    rot = quat_to_mat(state.quat)[0]
-    r = rot @ c.obj_points[0, link]
-    normal = -rot @ t.object_shape.normal(c.obj_points[0, link:link + 1])[0]
-    v_obj = nxt.vel[0] + torch.linalg.cross(nxt.omega[0], r, dim=-1)
-    pos0, mat0 = t.link_poses(state.q)
-    pos1, mat1 = t.link_poses(nxt.q)
-    p = c.partner_points[0, link]
-    v_link = (pos1[0, link] + mat1[0, link] @ p - pos0[0, link] - mat0[0, link] @ p) / t.dt
-    return float((v_obj - v_link) @ normal)
+    assert link == 0
+    return whole_step(t, state, qdot, contacts, 0.8)[0]
 
 
 @pytest.mark.parametrize("offset", [0.0, 0.012])
