@@ -1259,26 +1259,22 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None, *,
     f = contacts.forces
     f_links = f[:, :n_links]
     rl = r[:, :n_links]
-    inertia = rot @ t.inertia @ rot.transpose(-1, -2)
-    inv = torch.linalg.inv(inertia)
-
-    def spin(moment):  # the angular velocity change over the step of a moment (B, ..., 3)
-        shape = (inv.shape[0],) + (1,) * (moment.dim() - 2) + (3, 3)
-        return t.dt * (inv.reshape(shape) @ moment.unsqueeze(-1)).squeeze(-1)
-
-    own_moment = torch.linalg.cross(rl, f_links, dim=-1)  # (B, L, 3)
-    if contacts.link_torsion is not None:
-        own_moment = own_moment + contacts.link_torsion.unsqueeze(-1) * contacts.link_axes
-    dv = t.dt * f_links / t.mass  # (B, L, 3)
-    dw = spin(own_moment)  # (B, L, 3)
-    # link k's own part of the separation rate, the free object's
-    b = ((dv + torch.linalg.cross(dw, rl, dim=-1)) * normals).sum(-1)
     pushing = (f_links * normals).sum(-1) > 0
     if getattr(t, "pusher_face", False):  # (the template has a passive face)
         limited, whole = _face_scale(t, state, qdot, contacts, rl, normals, v_link,
                                      passive_table, friction, face_scale)
         scale = torch.where(pushing & (whole > 0), limited, torch.ones_like(whole))
     else:
+        inertia = rot @ t.inertia @ rot.transpose(-1, -2)
+        inv = torch.linalg.inv(inertia)
+
+        def spin(moment):  # the angular velocity change over the step of a moment
+            shape = (inv.shape[0],) + (1,) * (moment.dim() - 2) + (3, 3)
+            return t.dt * (inv.reshape(shape) @ moment.unsqueeze(-1)).squeeze(-1)
+
+        own_moment = torch.linalg.cross(rl, f_links, dim=-1)  # (B, L, 3)
+        if contacts.link_torsion is not None:
+            own_moment = own_moment + contacts.link_torsion.unsqueeze(-1) * contacts.link_axes
         gyro = torch.linalg.cross(state.omega, rotate(inertia, state.omega), dim=-1)
         # the object's velocities after the step under everything but the links (of the
         # table pairs, only their vertical push), then each link's own part
@@ -1286,10 +1282,13 @@ def pusher_limit(template, state, qdot, contacts, link_poses=None, *,
         support[:, 2] = f[:, n_links:, 2].sum(-1)
         vel = state.vel + t.dt * (t.gravity + support / t.mass)
         omega = state.omega - spin(gyro)
+        dv = t.dt * f_links / t.mass  # (B, L, 3)
+        dw = spin(own_moment)  # (B, L, 3)
         all_v, all_w = vel + dv.sum(1), omega + dw.sum(1)
         others_v = all_v.unsqueeze(1) - dv  # (B, L, 3): everything but link k itself
         others_w = all_w.unsqueeze(1) - dw
         a = ((others_v + torch.linalg.cross(others_w, rl, dim=-1) - v_link) * normals).sum(-1)
+        b = ((dv + torch.linalg.cross(dw, rl, dim=-1)) * normals).sum(-1)
         cap = pushing & (b > 1e-12) & (a + b > 0)
         scale = torch.where(cap, (-a / b.clamp_min(1e-12)).clamp(0.0, 1.0),
                             torch.ones_like(a))
