@@ -17,7 +17,8 @@ For each seed the script resets the env and binds the policy, then
 It reports the success rate at the end and at any step of each, how far MuJoCo's object
 (open loop) ends from the planned one: position (cm) and rotation (rad), and the object's
 peak angular speed in the plan and in the open loop (a one-step kick of the template's light
-cube shows as tens of rad/s in the plan only). A plan that succeeds
+cube shows as tens of rad/s in the plan only), and the object's signed turn about the vertical
+in each. A plan that succeeds
 where the open loop does not is a template MuJoCo cannot follow; an open loop that succeeds
 where the closed loop does not is feedback that goes wrong.
 
@@ -46,6 +47,18 @@ import numpy as np
 def _quat_angle(a: np.ndarray, b: np.ndarray) -> float:
     """The rotation angle (rad) between unit quaternions ``a`` and ``b``."""
     return float(2.0 * np.arccos(np.clip(abs(float(np.dot(a, b))), 0.0, 1.0)))
+
+
+def yaw_turn(start: np.ndarray, end: np.ndarray) -> float:
+    """The signed turn (rad, in (-pi, pi]) about the world vertical from unit quaternion
+    ``start`` to ``end`` (w, x, y, z): the difference of their headings."""
+
+    def heading(q):
+        w, x, y, z = (float(v) for v in q)
+        return np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+    d = heading(end) - heading(start)
+    return float(d - 2.0 * np.pi * np.round(d / (2.0 * np.pi)))
 
 
 def _plan(policy, steps: int):
@@ -170,8 +183,10 @@ def hand_groups(policy, model) -> list[list[int]]:
 def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),
             steps: int | None = None) -> dict:
     """Per seed: ``plan`` / ``open`` / ``closed`` success at the end and at any step, the
-    open loop's final object offset from the plan (``pos_error`` m, ``rot_error`` rad), and the
-    plan's work per pair (``work``, J, pairs in the template's order, the table pairs last).
+    open loop's final object offset from the plan (``pos_error`` m, ``rot_error`` rad), the
+    object's signed turn about the vertical from its start to the end of the plan and of the
+    open loop (``turn``, rad: a plan and an open loop that turn opposite ways show here), and
+    the plan's work per pair (``work``, J, pairs in the template's order, the table pairs last).
     ``steps`` defaults to the env's episode length."""
     import gymnasium as gym
 
@@ -189,6 +204,8 @@ def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),
         out: dict = {}
         for seed in seeds:
             t = reset_bound(env, policy, seed, env_id)
+            a = t.object_qpos
+            start = base.data.qpos[a + 3:a + 7].copy()
             states, work, n_links = _plan(policy, steps)
             plan_ok = _score_plan(base, t, states)
             runs = {}
@@ -204,6 +221,7 @@ def measure(policy_dir: str, env_id: str = "CubeTwoFinger-v1", seeds=(0,),
                 "pos_error": float(np.linalg.norm(pos - plan_pos)),
                 "rot_error": _quat_angle(quat, plan_quat),
                 "peak_spin": {"plan": max(st[3] for st in states), "open": open_peak},
+                "turn": {"plan": yaw_turn(start, plan_quat), "open": yaw_turn(start, quat)},
                 "work": work.sum(0).tolist(),
                 "positive_work": np.maximum(work, 0.0).sum(0).tolist(),
                 "n_links": n_links,
@@ -224,6 +242,10 @@ def summary(res: dict) -> dict:
            for k in ("plan", "open", "closed") for w in ("end", "once")}
     out["median_pos_error"] = float(np.median([r["pos_error"] for r in res.values()]))
     out["median_rot_error"] = float(np.median([r["rot_error"] for r in res.values()]))
+    # seeds where plan and open loop both turn (more than 0.1 rad) and turn opposite ways
+    out["opposite_turns"] = sum(abs(r["turn"]["plan"]) > 0.1 and abs(r["turn"]["open"]) > 0.1
+                                and r["turn"]["plan"] * r["turn"]["open"] < 0
+                                for r in res.values())
     for side in ("plan", "open"):  # the object's fastest turn: a one-step kick shows here
         peaks = [r["peak_spin"][side] for r in res.values()]
         out[f"median_peak_spin_{side}"] = float(np.median(peaks))
@@ -266,7 +288,8 @@ def main(argv=None) -> int:
         work = " ".join(f"{1000 * w:+.2f}" for w in r["work"])
         print(f"  seed {seed}: {cells}  offset {100 * r['pos_error']:.1f} cm "
               f"{r['rot_error']:.2f} rad  peak spin {r['peak_spin']['plan']:.1f} | "
-              f"{r['peak_spin']['open']:.1f} rad/s  work {work}")
+              f"{r['peak_spin']['open']:.1f} rad/s  turn {r['turn']['plan']:+.2f} | "
+              f"{r['turn']['open']:+.2f} rad  work {work}")
     s = summary(res)
     share = "—" if s["table_positive"] is None else f"{100 * s['table_positive']:.0f} %"
     print(f"over {s['seeds']} seeds: plan {100 * s['plan_end']:.0f} % / "
@@ -276,6 +299,7 @@ def main(argv=None) -> int:
           f"{s['median_rot_error']:.2f} rad; the cube's peak spin, median (largest): plan "
           f"{s['median_peak_spin_plan']:.1f} ({s['max_peak_spin_plan']:.1f}) rad/s, open "
           f"loop {s['median_peak_spin_open']:.1f} ({s['max_peak_spin_open']:.1f}) rad/s; "
+          f"plan and open loop turn opposite ways on {s['opposite_turns']} seeds; "
           f"the plan's positive work on the object, median "
           f"per seed: links {1000 * s['median_link_positive']:.3f} mJ, table "
           f"{1000 * s['median_table_positive']:.3f} mJ (the table's share {share})")

@@ -270,6 +270,9 @@ def test_the_plan_fidelity_script_scores_plans_and_balances_the_plans_energy(tmp
     for side in ("plan", "open"):
         peaks = [r["peak_spin"][side] for r in res["seeds"].values()]
         assert s[f"max_peak_spin_{side}"] == max(peaks) >= s[f"median_peak_spin_{side}"] >= 0
+    assert 0 <= s["opposite_turns"] <= 2
+    assert all(-np.pi <= r["turn"][k] <= np.pi for r in res["seeds"].values()
+               for k in ("plan", "open"))
     assert "the table's share" in capsys.readouterr().out
     assert plan_fidelity.main(["--policy", str(folder), "--steps", "0"]) == 2
     assert plan_fidelity.main(["--policy", str(folder), "--frozen", "0"]) == 2
@@ -283,3 +286,22 @@ def test_the_plan_fidelity_script_scores_plans_and_balances_the_plans_energy(tmp
     assert list(fid) == ["adam"] and list(fid["adam"]) == ["7"]
     assert fid["adam"]["7"]["seeds"] == 1
     assert "MuJoCo open loop" in bench._fidelity_text(fid["adam"]["7"])
+
+
+def test_yaw_turn_is_the_signed_turn_about_the_vertical():
+    from leaderboards.plan_fidelity import yaw_turn
+
+    def about_z(a, tilt=0.0):  # a turn about z after a tilt about x
+        qz = np.array([np.cos(a / 2), 0.0, 0.0, np.sin(a / 2)])
+        qx = np.array([np.cos(tilt / 2), np.sin(tilt / 2), 0.0, 0.0])
+        w1, x1, y1, z1 = qz
+        w2, x2, y2, z2 = qx
+        return np.array([w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+                         w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+                         w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+                         w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2])
+
+    assert yaw_turn(about_z(0.3), about_z(1.1)) == pytest.approx(0.8)
+    assert yaw_turn(about_z(1.1), about_z(0.3)) == pytest.approx(-0.8)
+    assert yaw_turn(about_z(3.0), about_z(-3.0)) == pytest.approx(2 * np.pi - 6.0)  # wraps
+    assert yaw_turn(about_z(0.2, 0.4), about_z(0.9, 0.4)) == pytest.approx(0.7)
