@@ -2,6 +2,7 @@
 contact-proposal template's passive face with separate bounds and with ``coupled_face``.
 
     python -m leaderboards.face_limit --env CubeTwoFinger-v1 [--directions 0 15 30 45 60 75 90]
+        [--response 0.9 1 1.05 1.1 1.2 1.5 2]
 
 A horizontal force ``F`` and a moment ``M`` about the vertical act together on the cube at rest
 on the table, in a fixed proportion: the direction ``a`` in the plane of ``(F / (mu N),
@@ -12,6 +13,13 @@ in those units at which the cube gives way: in MuJoCo, when it moves faster than
 it); in the template, when its face (friction ``mu`` the residual's 0.8, MuJoCo's own in the
 last column) lets it move at all after one step, with separate bounds for the sliding and
 the torsion (the default) and with one shared bound (``coupled_face``).
+
+With ``--response`` it also prints, per direction and load length (in the same units), how
+fast the cube moves and turns after one control step from rest in MuJoCo
+(:func:`trainers.contact_gn.creep.step_response`) and in the template with ``coupled_face`` at
+MuJoCo's friction, and the turn over that step (the spin times the step): the template's
+face stops the light cube's turn within a step, so a plan turns it by single steps whose load
+passes the bound, and this is how far each model turns it for a given excess.
 """
 
 from __future__ import annotations
@@ -52,6 +60,15 @@ def template_moves(template, state, force: float, moment: float, friction: float
     """Whether the template's resting cube moves after one step under a link force ``force``
     (N, along world x, at its centre of mass) and a link moment ``moment`` (N m) about the
     vertical, through the passive face."""
+    speed, spin = template_response(template, state, force, moment, friction)
+    return speed > 1e-9 or abs(spin) > 1e-9
+
+
+def template_response(template, state, force: float, moment: float,
+                      friction: float) -> tuple[float, float]:
+    """``(speed m/s, spin rad/s about the vertical)`` of the template's cube after one step
+    from ``state`` under a link force ``force`` (N, along world x, at its centre of mass) and a
+    link moment ``moment`` (N m) about the vertical, through the passive face."""
     import torch
 
     from trainers.contact_gn.residuals import Contacts
@@ -77,7 +94,7 @@ def template_moves(template, state, force: float, moment: float, friction: float
                                             c.obj_points)
     nxt = t.step(state, torch.zeros(1, t.n_joints, dtype=t.dtype), world, c.forces,
                  torque=c.torque())
-    return bool(nxt.vel[0, :2].norm() > 1e-9 or nxt.omega[0, 2].abs() > 1e-9)
+    return float(nxt.vel[0, :2].norm()), float(nxt.omega[0, 2])
 
 
 def template_breakaway(template, state, directions, *, mu: float, friction: float,
@@ -109,16 +126,24 @@ def main(argv=None) -> int:
     p.add_argument("--env", default="CubeTwoFinger-v1")
     p.add_argument("--directions", type=float, nargs="+", default=list(DIRECTIONS),
                    metavar="DEG", help="0: a pure push, 90: a pure twist")
+    p.add_argument("--response", type=float, nargs="+", default=None, metavar="S",
+                   help="also the motion after one step under loads of these lengths (units "
+                        "of the bound), per direction")
     a = p.parse_args(argv)
     import gymnasium as gym
     import torch
 
-    from trainers.contact_gn.creep import breakaway
+    from trainers.contact_gn.creep import breakaway, step_response
     from trainers.contact_gn.residuals import Weights
 
     if any(not 0 <= d <= 90 for d in a.directions):
         print(f"error: --directions must be in [0, 90] degrees, got {a.directions}",
               file=sys.stderr)
+        return 2
+    if a.response is not None and any(not (math.isfinite(x) and 0 <= x <= 10)
+                                      for x in a.response):
+        print(f"error: --response lengths must be in [0, 10] (units of the bound), got "
+              f"{a.response}", file=sys.stderr)
         return 2
     try:
         env, env_id, t = resting_template(a.env, table_torsion=True, passive_face=True)
@@ -153,6 +178,26 @@ def main(argv=None) -> int:
         print(f"{d:>9g}  {s:.3f} ({s * math.cos(rad[i]):.3f}, {s * math.sin(rad[i]):.3f})"
               f"  {rows['separate'][i]:>18.3f}  {rows['coupled'][i]:>7.3f}  "
               f"{rows['coupled_mu'][i]:>7.3f}")
+    if a.response is not None:
+        loads = [(x, r) for r in rad for x in a.response]
+        mj = step_response(m, u.data, body, t.torsion_radius, n_sub, loads)
+        weight = t.mass * t.gravity_norm
+        kept = t.coupled_face
+        t.coupled_face = True
+        try:
+            tm = [template_response(t, state, x * math.cos(r) * mu * weight,
+                                    x * math.sin(r) * mu * weight * t.torsion_radius, mu)
+                  for x, r in loads]
+        finally:
+            t.coupled_face = kept
+        print(f"after one step ({1000 * u.control_dt:g} ms) from rest: speed cm/s, spin rad/s "
+              f"and the turn over the step (rad) in MuJoCo and in the template (coupled_face,"
+              f" friction {mu:g})")
+        print("direction  load   MuJoCo speed  spin   turn   template speed  spin   turn")
+        for (x, r), (ms, mw), (ts, tw) in zip(loads, mj, tm, strict=True):
+            print(f"{math.degrees(r):>9g}  {x:>4.2f}  {100 * ms:>12.2f} {mw:>6.2f} "
+                  f"{mw * u.control_dt:>6.3f}  {100 * ts:>14.2f} {tw:>6.2f} "
+                  f"{tw * u.control_dt:>6.3f}")
     env.close()
     return 0
 

@@ -169,6 +169,7 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
         planned_state,
         run_steps,
         step_work,
+        yaw_turn,
     )
     from trainers.contact_gn.openloop import OpenLoop, geometric_ramp
     from trainers.contact_gn.trainer import encode
@@ -252,7 +253,8 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
                         "goal_rot": None if goal_q is None else _quat_angle(quat, goal_q)}
 
             a = t.object_qpos
-            at_start = to_goal(base.data.qpos[a:a + 3].copy(), base.data.qpos[a + 3:a + 7].copy())
+            start_quat = base.data.qpos[a + 3:a + 7].copy()
+            at_start = to_goal(base.data.qpos[a:a + 3].copy(), start_quat)
             plan = [(nxt.qdot[b:b + 1].to(torch.float64), _slice(c, b)) for _, c, nxt in steps]
             policy._plan = list(plan)
             open_forces: list = []
@@ -278,6 +280,11 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
                 "open_end": to_goal(pos, quat),
                 "forced": {"end": forced_ok[-1], "once": any(forced_ok)},
                 "forced_end": to_goal(*forced_poses[-1]),
+                # the signed turn about the vertical from the start (rad): plan, MuJoCo open
+                # loop, the plan's forces applied (opposite signs: MuJoCo turns it the other way)
+                "turn": {"plan": yaw_turn(start_quat, states[-1][2]),
+                         "open": yaw_turn(start_quat, quat),
+                         "forced": yaw_turn(start_quat, forced_poses[-1][1])},
                 "pos_error": float(np.linalg.norm(pos - plan_pos)),
                 "rot_error": _quat_angle(quat, plan_quat),
                 "peak_spin": {"plan": max(st[3] for st in states), "open": open_peak},
@@ -377,6 +384,12 @@ def summary(res: dict) -> dict:
         out.update({f"expert_{w}": sum(r["expert"][w] for r in rows) / n
                     for w in ("end", "once")})
     out["median_peak_spin_plan"] = float(np.median([r["peak_spin"]["plan"] for r in rows]))
+    # seeds where the plan and MuJoCo (open loop / forces applied) both turn the object more
+    # than 0.1 rad about the vertical, the opposite ways
+    for k in ("open", "forced"):
+        out[f"opposite_turns_{k}"] = sum(
+            abs(r["turn"]["plan"]) > 0.1 and abs(r["turn"][k]) > 0.1
+            and r["turn"]["plan"] * r["turn"][k] < 0 for r in rows)
     out["max_peak_spin_plan"] = float(np.max([r["peak_spin"]["plan"] for r in rows]))
     out["seeds"] = n
     return out
@@ -521,7 +534,7 @@ def main(argv=None) -> int:
           "still), distance to the goal at the start, the plan's end and MuJoCo's "
           "end, the open loop's offset from the plan, peak spin, positive work (mJ), MuJoCo's "
           "joints' largest gap from the plan's, the plan's deepest overlap of a hand body into the "
-          "object (MuJoCo's geometry)")
+          "object (MuJoCo's geometry), the turn about the vertical in plan | open loop | forced")
     for s, r in res["seeds"].items():
         cells = " ".join(f"{k} {int(r[k]['end'])}/{int(r[k]['once'])}"
                          for k in ("plan", "open", "forced"))
@@ -531,7 +544,8 @@ def main(argv=None) -> int:
               f"{r['rot_error']:.2f} rad  spin {r['peak_spin']['plan']:.1f} | "
               f"{r['peak_spin']['open']:.1f} rad/s  work links {1000 * r['link_positive']:.2f}"
               f" table {1000 * r['table_positive']:.2f}  joints off by {r['max_joint_error']:.2f}"
-              f" rad  deepest {_depth(r)}"
+              f" rad  deepest {_depth(r)}  turn {r['turn']['plan']:+.2f} | "
+              f"{r['turn']['open']:+.2f} | {r['turn']['forced']:+.2f} rad"
               + ("" if "expert" not in r else
                  f"  expert {int(r['expert']['end'])}/{int(r['expert']['once'])} "
                  f"{_rot(r['expert']['goal_rot'])}"))
@@ -548,7 +562,8 @@ def main(argv=None) -> int:
           f"{100 * s['median_pos_error']:.1f} cm {s['median_rot_error']:.2f} rad; peak spin "
           f"median (largest) {s['median_peak_spin_plan']:.1f} "
           f"({s['max_peak_spin_plan']:.1f}) rad/s; deepest overlap median "
-          f"{1000 * s['median_deepest']:.1f} mm"
+          f"{1000 * s['median_deepest']:.1f} mm; turned the other way: open loop "
+          f"{s['opposite_turns_open']}, forces applied {s['opposite_turns_forced']} seeds"
           + ("" if "expert_end" not in s else
              f"; the expert over the horizon {100 * s['expert_end']:.0f} % / "
              f"{100 * s['expert_once']:.0f} %"))

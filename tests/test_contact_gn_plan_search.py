@@ -147,6 +147,15 @@ def test_plan_search_script(tmp_path, capsys):
         assert 0.2 < open_f[0][2] < 0.5
         assert r["deepest"] == min(list(r["clearance"].values()) + [0.01])
         assert all(-0.05 < v < 0.01 for v in r["clearance"].values())
+        # the signed turns about the vertical: a 3-step open loop barely turns the cube, and
+        # the turn is the heading change whose distance to the goal the trace shows
+        assert set(r["turn"]) == {"plan", "open", "forced"}
+        assert all(-np.pi < v <= np.pi for v in r["turn"].values())
+        assert abs(r["turn"]["open"]) < 0.5
+        assert abs(r["turn"]["plan"]) + 1e-6 >= abs(r["plan_end"]["goal_rot"]
+                                                    - r["start"]["goal_rot"]) - 0.05
+    assert 0 <= res["summary"]["opposite_turns_open"] <= 2
+    assert 0 <= res["summary"]["opposite_turns_forced"] <= 2
     # with no ramp the search minimises the very loss it reports
     assert res["loss"]["after"] < res["loss"]["before"]
     # the speed ratio of two searches of one problem

@@ -317,3 +317,40 @@ def test_coupled_face_gives_way_where_mujocos_cube_does(face_setup):
                             [math.pi / 4])
     env.close()
     assert diagonal == pytest.approx(1 / math.sqrt(2), rel=0.05)  # measured: 0.695
+
+
+def test_one_step_response_past_the_bound_in_mujoco_and_the_template(face_setup):
+    """After one step from rest under a pure twist: the template's coupled face holds the cube
+    up to its bound and past it turns it by exactly the excess moment over the step
+    (``(s - 1) mu N r dt / I``); MuJoCo's resting cube, held by the twist at half its bound,
+    already turns under 0.9 of it and turns faster the larger the load (measured: 0.09, 7.5,
+    22.8 rad/s at 0.5, 0.9, 1.2)."""
+    import math
+
+    import gymnasium as gym
+
+    from leaderboards.face_limit import template_response
+    from trainers.contact_gn.creep import step_response
+
+    t, state = face_setup
+    kept = t.coupled_face
+    t.coupled_face = True
+    unit = t.mass * t.gravity_norm * t.torsion_radius  # mu 1
+    inertia = float(t.inertia[2, 2])
+    try:
+        held = template_response(t, state, 0.0, 0.9 * unit, 1.0)
+        past = template_response(t, state, 0.0, 1.2 * unit, 1.0)
+    finally:
+        t.coupled_face = kept
+    assert held == (0.0, 0.0)
+    assert past[1] == pytest.approx(0.2 * unit * t.dt / inertia, rel=1e-6)
+    env = gym.make(ENV)
+    env.reset(seed=0)
+    u = env.unwrapped
+    m = u.model
+    n_sub = int(round(u.control_dt / m.opt.timestep))
+    (_, half), (_, under), (_, over) = step_response(
+        m, u.data, m.body(t.object_body).id, t.torsion_radius, n_sub,
+        [(0.5, math.pi / 2), (0.9, math.pi / 2), (1.2, math.pi / 2)])
+    env.close()
+    assert abs(half) < 0.5 and under > 2.0 and over > under

@@ -16,6 +16,7 @@ from trainers.contact_gn.residuals import (  # noqa: E402
     Weights,
     orientation_error,
     step_residuals,
+    task_residuals,
 )
 from trainers.contact_gn.template import State, TemplateModel  # noqa: E402
 
@@ -297,3 +298,26 @@ def test_the_spin_term_is_off_by_default_and_counts_only_speed_above_its_limit(p
     assert spin([0.0, 2.0, 2.0]) == 0.0            # 2.83 rad/s: under the limit
     # 5 rad/s about z (the table's friction torque and gravity change it by far less in a step)
     assert spin([0.0, 0.0, 5.0]) == pytest.approx(10.0 * 2.0, rel=1e-2)
+
+
+def test_the_spin_change_term_is_off_by_default_and_weighs_the_step_s_change_of_turn(parts):
+    """``spin_change`` is the change of the object's angular velocity over the step (times the
+    weight): absent by default, zero for a steady turn that the step keeps, and the step's
+    whole change for a turn the table stops (the kick-stop pattern of the template's plans);
+    refused without the step's start."""
+    t, q0, link_pos = parts
+    state, contacts, qdot = _resting(t, q0, link_pos)
+    assert "spin_change" not in _terms(t, state, contacts, qdot)
+    w = dataclasses.replace(DEFAULT, spin_change=2.0)
+    assert float(_terms(t, state, contacts, qdot, weights=w)["spin_change"].abs().max()) == 0.0
+    turning = dataclasses.replace(state, omega=torch.tensor([[0.0, 0.0, 4.0]], dtype=F64))
+    # a steady turn: the contacts' forces hold no moment, so the step keeps the 4 rad/s
+    assert float(_terms(t, turning, contacts, qdot, weights=w)["spin_change"].abs().max()
+                 ) == pytest.approx(0.0, abs=1e-9)
+    # a step that stops that turn (as the template's face does within a step)
+    stopped = dataclasses.replace(turning, omega=torch.zeros(1, 3, dtype=F64))
+    gp, gq = stopped.pos.detach(), stopped.quat.detach()
+    r = step_residuals(t, turning, stopped, qdot, contacts, gp, gq, w)["spin_change"]
+    assert r.detach().numpy() == pytest.approx(np.array([[0.0, 0.0, -8.0]]), abs=1e-12)
+    with pytest.raises(ValueError, match="start state"):
+        task_residuals(t, stopped, qdot, None, None, w)

@@ -180,6 +180,24 @@ def breakaway(model, data, body: int, lever: float, n_sub: int, directions, *,
     return out
 
 
+def step_response(model, data, body: int, lever: float, n_sub: int, loads, *,
+                  steps: int = 1, settle: int = 10) -> list[tuple[float, float]]:
+    """How MuJoCo's resting ``body`` moves under a load past (or short of) its breakaway: per
+    load ``(s, a)`` (a length ``s`` in the units of :func:`breakaway` and a direction ``a``,
+    radians, in the plane of ``(F / (mu N), M / (mu N lever))``) the ``(speed m/s, spin rad/s
+    about the vertical)`` after ``steps`` control steps of ``n_sub`` physics steps from rest
+    (on the isolated model of :func:`breakaway`)."""
+    mu, weight, push = _resting(model, data, body, lever, n_sub, steps=steps, settle=settle)
+    out = []
+    for length, a in loads:
+        wrench = np.zeros(6)
+        wrench[0] = length * np.cos(a) * mu * weight
+        wrench[5] = length * np.sin(a) * mu * weight * lever
+        vel, spin = push(wrench)
+        out.append((float(np.linalg.norm(vel[:2])), spin))
+    return out
+
+
 def hold_factor(creep: Creep, load, bound_unit, scale: float):
     """The factor in [0, 1] by which the friction's holding moment (force) is reduced so that
     the object is left creeping at ``creep``'s rate: ``1 - scale * k * profile(load /

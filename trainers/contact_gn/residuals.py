@@ -132,6 +132,12 @@ class Weights:
     this term asks for a slower turn instead."""
     spin_limit: float = 3.0
     """Angular speed (rad/s) the object may reach before ``spin`` counts it (not a weight)."""
+    spin_change: float = 0.0
+    """If > 0: the change of the object's angular velocity over each step (per rad/s; off by
+    default). The template's face stops the light cube's turn within one step, so a plan can
+    turn it by kicks, a step whose load passes the face's bound by a few per cent (0.18 rad
+    for 10 %) and a step that stops it; MuJoCo's cube under the same forces turns about a third
+    of that (STUDY.md). This term asks for a steady turn instead."""
     friction: float = 0.8
     """Friction coefficient of the cone (not a weight)."""
     overlap_margin: float = 0.0
@@ -610,16 +616,16 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
         gap = (state.pos.unsqueeze(1) + rotate(rot.unsqueeze(1), anchor_obj)
                - link_pos - rotate(link_mat, anchor_link))
         out["reach"] = w.reach * gap.flatten(1)
-    out.update(task_residuals(template, nxt, qdot, goal_pos, goal_quat, weights))
+    out.update(task_residuals(template, nxt, qdot, goal_pos, goal_quat, weights, state))
     return out
 
 
 def task_residuals(template: TemplateModel, nxt: State, qdot: torch.Tensor,
                    goal_pos: torch.Tensor | None, goal_quat: torch.Tensor | None,
-                   weights: Weights) -> dict[str, torch.Tensor]:
+                   weights: Weights, state: State | None = None) -> dict[str, torch.Tensor]:
     """The terms that are not physical consistency: joint limits and the command regulariser
     at the step, and the task errors of the state it reaches (all a penalty-contact rollout
-    has)."""
+    has); with ``state``, the step's start, also ``spin_change``."""
     w = weights
     out = {"joint_limit": w.joint_limit * (torch.relu(nxt.q - template.q_high)
                                            + torch.relu(template.q_low - nxt.q)),
@@ -632,6 +638,11 @@ def task_residuals(template: TemplateModel, nxt: State, qdot: torch.Tensor,
         # smooth at rest (a plain norm has no derivative at zero, which forward mode needs)
         speed = torch.sqrt(nxt.omega.pow(2).sum(-1, keepdim=True) + 1e-12)
         out["spin"] = w.spin * torch.relu(speed - w.spin_limit)
+    if w.spin_change > 0:
+        if state is None:
+            raise ValueError("spin_change weighs the change of the object's angular velocity "
+                             "over the step: pass the step's start state")
+        out["spin_change"] = w.spin_change * (nxt.omega - state.omega)
     return out
 
 

@@ -2374,7 +2374,8 @@ class ContactGNTrainer(Trainer):
                                                         poses[1][:, :n_links]),
                                        (poses_next[0][:, :n_links], poses_next[1][:, :n_links]),
                                        PENALTY)
-                    terms.append(task_residuals(t, nxt, qdot, gpos, gquat, self.weights))
+                    terms.append(task_residuals(t, nxt, qdot, gpos, gquat, self.weights,
+                                                state))
                     state, poses = nxt, poses_next
                     continue
                 state, poses, step_terms = self._advance(
