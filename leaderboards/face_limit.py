@@ -2,7 +2,7 @@
 contact-proposal template's passive face with separate bounds and with ``coupled_face``.
 
     python -m leaderboards.face_limit --env CubeTwoFinger-v1 [--directions 0 15 30 45 60 75 90]
-        [--response 0.9 1 1.05 1.1 1.2 1.5 2]
+        [--response 0.9 1 1.05 1.1 1.2 1.5 2] [--cone elliptic] [--impratio 10]
 
 A horizontal force ``F`` and a moment ``M`` about the vertical act together on the cube at rest
 on the table, in a fixed proportion: the direction ``a`` in the plane of ``(F / (mu N),
@@ -19,7 +19,9 @@ fast the cube moves and turns after one control step from rest in MuJoCo
 (:func:`trainers.contact_gn.creep.step_response`) and in the template with ``coupled_face`` at
 MuJoCo's friction, and the turn over that step (the spin times the step): the template's
 face stops the light cube's turn within a step, so a plan turns it by single steps whose load
-passes the bound, and this is how far each model turns it for a given excess.
+passes the bound, and this is how far each model turns it for a given excess. ``--cone`` and
+``--impratio`` measure MuJoCo's cube with other friction-cone settings (on a copy of the
+env's model; the env itself keeps its pyramidal cone and impratio 1).
 """
 
 from __future__ import annotations
@@ -129,6 +131,10 @@ def main(argv=None) -> int:
     p.add_argument("--response", type=float, nargs="+", default=None, metavar="S",
                    help="also the motion after one step under loads of these lengths (units "
                         "of the bound), per direction")
+    p.add_argument("--cone", choices=("pyramidal", "elliptic"), default=None,
+                   help="MuJoCo's friction cone for the measurement (default: the env's)")
+    p.add_argument("--impratio", type=float, default=None,
+                   help="MuJoCo's impratio for the measurement (default: the env's)")
     a = p.parse_args(argv)
     import gymnasium as gym
     import torch
@@ -139,6 +145,9 @@ def main(argv=None) -> int:
     if any(not 0 <= d <= 90 for d in a.directions):
         print(f"error: --directions must be in [0, 90] degrees, got {a.directions}",
               file=sys.stderr)
+        return 2
+    if a.impratio is not None and not (math.isfinite(a.impratio) and a.impratio >= 1):
+        print(f"error: --impratio must be a number >= 1, got {a.impratio}", file=sys.stderr)
         return 2
     if a.response is not None and any(not (math.isfinite(x) and 0 <= x <= 10)
                                       for x in a.response):
@@ -152,6 +161,17 @@ def main(argv=None) -> int:
         return 2
     u = env.unwrapped
     m = u.model
+    if a.cone is not None or a.impratio is not None:
+        import copy
+
+        import mujoco
+
+        m = copy.deepcopy(m)  # the measurement's own physics; the env keeps its options
+        if a.cone is not None:
+            m.opt.cone = (mujoco.mjtCone.mjCONE_ELLIPTIC if a.cone == "elliptic"
+                          else mujoco.mjtCone.mjCONE_PYRAMIDAL)
+        if a.impratio is not None:
+            m.opt.impratio = a.impratio
     body = m.body(t.object_body).id
     mu = float(max(m.geom_friction[g, 0] for g in range(m.ngeom)
                    if int(m.geom_bodyid[g]) == body))
@@ -168,9 +188,11 @@ def main(argv=None) -> int:
                                           coupled=True),
             "coupled_mu": template_breakaway(t, state, rad, mu=mu, friction=mu,
                                              coupled=True)}
+    cone = "elliptic" if int(m.opt.cone) == 1 else "pyramidal"
     print(f"{env_id}: the load (F / (mu N), M / (mu N r)) at which the resting cube gives way, "
           f"its length per direction (mu {mu:g}, N {t.mass * t.gravity_norm:.3f} N, "
-          f"r {1000 * t.torsion_radius:.1f} mm)")
+          f"r {1000 * t.torsion_radius:.1f} mm; MuJoCo's cone {cone}, impratio "
+          f"{float(m.opt.impratio):g})")
     print("direction  MuJoCo (F, M)          template: separate  coupled  coupled at "
           f"friction {mu:g}")
     for i, d in enumerate(a.directions):

@@ -324,7 +324,8 @@ def test_one_step_response_past_the_bound_in_mujoco_and_the_template(face_setup)
     up to its bound and past it turns it by exactly the excess moment over the step
     (``(s - 1) mu N r dt / I``); MuJoCo's resting cube, held by the twist at half its bound,
     already turns under 0.9 of it and turns faster the larger the load (measured: 0.09, 7.5,
-    22.8 rad/s at 0.5, 0.9, 1.2)."""
+    22.8 rad/s at 0.5, 0.9, 1.2), where with an elliptic cone it holds (0.08 and 7.1 rad/s
+    at 0.9 and 1.2)."""
     import math
 
     import gymnasium as gym
@@ -352,5 +353,18 @@ def test_one_step_response_past_the_bound_in_mujoco_and_the_template(face_setup)
     (_, half), (_, under), (_, over) = step_response(
         m, u.data, m.body(t.object_body).id, t.torsion_radius, n_sub,
         [(0.5, math.pi / 2), (0.9, math.pi / 2), (1.2, math.pi / 2)])
-    env.close()
     assert abs(half) < 0.5 and under > 2.0 and over > under
+    # the env's pyramidal cone: the twisted cube hops off the table and turns under 0.9 of
+    # the bound; with an elliptic cone (a copy of the model) it holds there, as the template's
+    # face does, and gives way past the bound
+    import copy
+
+    import mujoco
+
+    elliptic = copy.deepcopy(m)
+    elliptic.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
+    (_, under), (_, over) = step_response(elliptic, u.data, m.body(t.object_body).id,
+                                          t.torsion_radius, n_sub,
+                                          [(0.9, math.pi / 2), (1.2, math.pi / 2)])
+    env.close()
+    assert abs(under) < 0.5 and over > 2.0
