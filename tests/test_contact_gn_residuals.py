@@ -321,3 +321,28 @@ def test_the_spin_change_term_is_off_by_default_and_weighs_the_step_s_change_of_
     assert r.detach().numpy() == pytest.approx(np.array([[0.0, 0.0, -8.0]]), abs=1e-12)
     with pytest.raises(ValueError, match="start state"):
         task_residuals(t, stopped, qdot, None, None, w)
+
+
+def test_the_edge_term_prices_a_link_force_near_an_edge_of_the_box(parts):
+    """``edge`` is each link's force times how far its point lies within ``edge_margin`` of
+    the nearest edge of its face: absent by default, zero for a push at a face's centre or
+    for no force at an edge, the whole margin at an edge and the rest of it nearer in."""
+    t, q0, link_pos = parts
+    state, contacts, qdot = _resting(t, q0, link_pos)
+    assert "edge" not in _terms(t, state, contacts, qdot)
+    h = float(t.object_half[0])
+    w = dataclasses.replace(DEFAULT, edge=1000.0, edge_margin=0.005)
+
+    def edge(point, force):
+        obj = contacts.obj_points.clone()
+        obj[0, 0] = torch.tensor(point, dtype=F64)
+        f = contacts.forces.clone()
+        f[0, 0] = torch.tensor([-force, 0.0, 0.0], dtype=F64)
+        c = dataclasses.replace(contacts, obj_points=obj, forces=f)
+        return _terms(t, state, c, qdot, weights=w)["edge"][0].detach().numpy()
+
+    assert edge([h, 0.0, 0.0], 0.2) == pytest.approx([0.0, 0.0], abs=1e-12)  # face centre
+    assert edge([h, h, 0.0], 0.0) == pytest.approx([0.0, 0.0], abs=1e-5)     # no force
+    assert edge([h, h, 0.0], 0.2)[0] == pytest.approx(1000.0 * 0.005 * 0.2, rel=1e-6)
+    # 2 mm in from the edge along the face, far from the other edges: 3 mm of the margin
+    assert edge([h, h - 0.002, 0.0], 0.2)[0] == pytest.approx(1000.0 * 0.003 * 0.2, rel=1e-6)

@@ -132,6 +132,16 @@ class Weights:
     this term asks for a slower turn instead."""
     spin_limit: float = 3.0
     """Angular speed (rad/s) the object may reach before ``spin`` counts it (not a weight)."""
+    edge: float = 0.0
+    """If > 0 (per metre-newton; off by default; box objects only): each link's force times how
+    far its proposed point on the object lies within ``edge_margin`` of an edge of the box
+    (the distance to the nearest edge of the face it is on). A push on an edge of the cube
+    turns it with the largest lever in the template, but a fingertip a millimetre off meets
+    the other face, or slides off, and a push near a face's centre turns it either way: the
+    template's plans used both, and MuJoCo turned those cubes less or the other way
+    (STUDY.md)."""
+    edge_margin: float = 0.005
+    """Distance (m) from an edge within which ``edge`` counts a link's force (not a weight)."""
     spin_change: float = 0.0
     """If > 0: the change of the object's angular velocity over each step (per rad/s; off by
     default). The template's face stops the light cube's turn within one step, so a plan can
@@ -495,6 +505,16 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     if has_table:
         outside.append(contacts.partner_points[:, n_links:, 2] - template.table_z)
     out["outside"] = (w.outside * c) * torch.cat(outside, -1)
+    if w.edge > 0:
+        if template.object_half is None:
+            raise ValueError("the edge term measures the distance to a box's edges: the "
+                             "object must be one box (the cube tasks)")
+        # per point, how far inside each face pair; on a face the least is ~0, and the
+        # middle one is the distance to that face's nearest edge
+        inner = torch.relu(template.object_half - contacts.obj_points[:, :n_links].abs())
+        to_edge = inner.sum(-1) - inner.amin(-1) - inner.amax(-1)
+        fmag = f[:, :n_links].pow(2).sum(-1).add(1e-12).sqrt()
+        out["edge"] = w.edge * torch.relu(w.edge_margin - to_edge) * fmag
 
     # penetration: link shapes into the object and the table; the object into the table
     world = link_pos[:, geo.sample_link] + rotate(link_mat[:, geo.sample_link],
