@@ -17,7 +17,8 @@ the torsion (the default) and with one shared bound (``coupled_face``).
 With ``--response`` it also prints, per direction and load length (in the same units), how
 fast the cube moves and turns after one control step from rest in MuJoCo
 (:func:`trainers.contact_gn.creep.step_response`) and in the template with ``coupled_face`` at
-MuJoCo's friction, and the turn over that step (the spin times the step): the template's
+MuJoCo's friction, and the spin times the step (the template's turn over the step; for
+MuJoCo, whose spin changes within the step, only a measure of its pace): the template's
 face stops the light cube's turn within a step, so a plan turns it by single steps whose load
 passes the bound, and this is how far each model turns it for a given excess. ``--cone`` and
 ``--impratio`` measure MuJoCo's cube with other friction-cone settings (on a copy of the
@@ -213,9 +214,9 @@ def main(argv=None) -> int:
         finally:
             t.coupled_face = kept
         print(f"after one step ({1000 * u.control_dt:g} ms) from rest: speed cm/s, spin rad/s "
-              f"and the turn over the step (rad) in MuJoCo and in the template (coupled_face,"
-              f" friction {mu:g})")
-        print("direction  load   MuJoCo speed  spin   turn   template speed  spin   turn")
+              f"and spin x step (rad) in MuJoCo and in the template (coupled_face, friction "
+              f"{mu:g})")
+        print("direction  load   MuJoCo speed  spin  x step  template speed  spin  x step")
         for (x, r), (ms, mw), (ts, tw) in zip(loads, mj, tm, strict=True):
             print(f"{math.degrees(r):>9g}  {x:>4.2f}  {100 * ms:>12.2f} {mw:>6.2f} "
                   f"{mw * u.control_dt:>6.3f}  {100 * ts:>14.2f} {tw:>6.2f} "
