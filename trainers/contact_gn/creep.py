@@ -170,14 +170,20 @@ def breakaway(model, data, body: int, lever: float, n_sub: int, directions, *,
         lo, hi = 0.0, 2.0
         for _ in range(bisections):
             mid = 0.5 * (lo + hi)
-            wrench = np.zeros(6)
-            wrench[0] = mid * np.cos(a) * mu * weight
-            wrench[5] = mid * np.sin(a) * mu * weight * lever
-            vel, spin = push(wrench)
+            vel, spin = push(_load(mid, a, mu * weight, lever))
             moving = np.linalg.norm(vel[:2]) > speed or abs(spin) * lever > speed
             lo, hi = (lo, mid) if moving else (mid, hi)
         out.append(lo)
     return out
+
+
+def _load(length: float, a: float, bound: float, lever: float) -> np.ndarray:
+    """The world wrench of a load ``length`` in direction ``a`` of the plane ``(F / bound,
+    M / (bound lever))``: a force along x and a moment about the vertical."""
+    wrench = np.zeros(6)
+    wrench[0] = length * np.cos(a) * bound
+    wrench[5] = length * np.sin(a) * bound * lever
+    return wrench
 
 
 def step_response(model, data, body: int, lever: float, n_sub: int, loads, *,
@@ -190,10 +196,7 @@ def step_response(model, data, body: int, lever: float, n_sub: int, loads, *,
     mu, weight, push = _resting(model, data, body, lever, n_sub, steps=steps, settle=settle)
     out = []
     for length, a in loads:
-        wrench = np.zeros(6)
-        wrench[0] = length * np.cos(a) * mu * weight
-        wrench[5] = length * np.sin(a) * mu * weight * lever
-        vel, spin = push(wrench)
+        vel, spin = push(_load(length, a, mu * weight, lever))
         out.append((float(np.linalg.norm(vel[:2])), spin))
     return out
 
