@@ -346,3 +346,14 @@ def test_the_edge_term_prices_a_link_force_near_an_edge_of_the_box(parts):
     assert edge([h, h, 0.0], 0.2)[0] == pytest.approx(1000.0 * 0.005 * 0.2, rel=1e-6)
     # 2 mm in from the edge along the face, far from the other edges: 3 mm of the margin
     assert edge([h, h - 0.002, 0.0], 0.2)[0] == pytest.approx(1000.0 * 0.003 * 0.2, rel=1e-6)
+
+
+def test_the_edge_weight_is_refused_for_an_object_that_is_not_one_box():
+    """WheelTurn's wheel has no box edges: the trainer says so when it sets up, before any
+    rollout."""
+    import trainers
+
+    with pytest.raises(ValueError, match="is not one box"):
+        trainers.make("contact_gn", weights={"edge": 10.0}, pool=2, batch=2, horizon=2,
+                      hidden=(8,), test_rollouts=2).fit(
+            "dexenvs/WheelTurn-v1", trainers.Budget(seconds=1), seed=0, progress=False)

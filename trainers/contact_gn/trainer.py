@@ -2164,6 +2164,9 @@ class ContactGNTrainer(Trainer):
             if (cfg.start_velocity_noise > 0 or cfg.start_spin_noise > 0) and self.template.hinge:
                 raise ValueError(f"start_velocity_noise / start_spin_noise kick a free object; "
                                  f"the wheel of {env_id} turns on a hinge")
+            if float(cfg.weights.get("edge", 0.0)) > 0 and self.template.object_half is None:
+                raise ValueError(f"the edge weight prices forces near a box's edges; the "
+                                 f"object of {env_id} is not one box")
             self._pool = self._draw_states(env, cfg.pool)
             self._test_pool = self._draw_states(env, cfg.test_rollouts)
             self._demo_pool = (self._demo_states(env, env_id) if cfg.demo_fraction > 0
