@@ -1,0 +1,94 @@
+"""``leaderboards.replan``: receding-horizon replanning of the contact-proposal residual from
+MuJoCo's state."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+
+def test_shifted_advances_the_plan_and_holds_its_last_output():
+    from leaderboards.replan import shifted
+
+    raw = torch.arange(2 * 5 * 3, dtype=torch.float64).reshape(2, 5, 3)
+    out = shifted(raw, 2)
+    assert out.shape == raw.shape
+    assert torch.equal(out[:, :3], raw[:, 2:])
+    assert torch.equal(out[:, 3], raw[:, 4]) and torch.equal(out[:, 4], raw[:, 4])
+    whole = shifted(raw, 5)  # every step executed: the last output over the whole horizon
+    assert torch.equal(whole, raw[:, 4:5].repeat(1, 5, 1))
+    out[0, 0, 0] = -1.0
+    assert raw[0, 2, 0] == 6.0  # a copy, not a view
+
+
+def test_the_first_segment_runs_the_plan_as_plan_search_does(tmp_path):
+    """With a loaded plan and one replan that executes all of it, the loop is plan_search's
+    open loop: MuJoCo's cube is where plan_search's run of the same plan leaves it, step by
+    step."""
+    from leaderboards import plan_search, replan
+
+    plans = tmp_path / "plans.npz"
+    searched = tmp_path / "search.json"
+    seeds = ["--seeds", "1000000", "1000001"]
+    assert plan_search.main(["--env", "CubeTwoFinger-v1", *seeds, "--iterations", "3",
+                             "--horizon", "4", "--ramp", "0", "--save-plans", str(plans),
+                             "--json", str(searched), "hidden=16"]) == 0
+    out = tmp_path / "replan.json"
+    assert replan.main(["--env", "CubeTwoFinger-v1", *seeds, "--steps", "4", "--horizon", "4",
+                        "--every", "4", "--load-plans", str(plans), "--json", str(out),
+                        "hidden=16"]) == 0
+    ref = json.loads(searched.read_text())["seeds"]
+    res = json.loads(out.read_text())
+    assert res["result"]["replans"] == 1
+    for s, r in res["result"]["seeds"].items():
+        assert len(r["trace"]) == 4 and len(r["segments"]) == 1
+        for a, b in zip(r["trace"], ref[s]["trace"]["open"], strict=True):
+            assert a["goal_rot"] == pytest.approx(b["goal_rot"], abs=1e-9)
+            assert a["goal_pos"] == pytest.approx(b["goal_pos"], abs=1e-9)
+        # the segment's predicted turn is the plan's
+        assert r["segments"][0]["predicted"] == pytest.approx(ref[s]["turn"]["plan"], abs=1e-6)
+        assert r["segments"][0]["realised"] == pytest.approx(r["turn"], abs=1e-9)
+
+
+def test_replan_script(tmp_path, capsys):
+    """A short replanning run from a fresh first search: the loop replans every ``every``
+    steps, reports success, safety and the segments' turns; bad input is refused."""
+    from leaderboards import replan
+
+    out = tmp_path / "replan.json"
+    rc = replan.main(["--env", "CubeTwoFinger-v1", "--frozen", "2", "--steps", "7",
+                      "--horizon", "4", "--every", "3", "--iterations", "2",
+                      "--first-iterations", "2", "--json", str(out), "hidden=16"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "3 replans of 4 steps every 3 steps" in text and "over 2 seeds: success" in text
+    res = json.loads(out.read_text())
+    assert res["result"]["replans"] == 3 and len(res["result"]["loss"]) == 3
+    assert len(res["result"]["terms"]) == 3 and "task_rot" in res["result"]["terms"][0]
+    for r in res["result"]["seeds"].values():
+        assert len(r["trace"]) == 7 and len(r["segments"]) == 3  # 3 + 3 + 1 steps
+        assert set(r["success"]) == {"end", "once"} and isinstance(r["safe"], bool)
+        assert r["start"]["goal_rot"] > 0.1  # the frozen seeds start away from the goal
+        assert r["trace"][-1] == r["end"]
+        # the segments' realised turns add up to the episode's
+        assert sum(g["realised"] for g in r["segments"]) == pytest.approx(r["turn"], abs=1e-6)
+    s = res["summary"]
+    assert s["seeds"] == 2 and 0 <= s["success_end"] <= 1 and 0 <= s["safe"] <= 1
+    assert np.isfinite(s["median_end_goal_rot"])
+    assert replan.main(["--frozen", "1", "--horizon", "3", "--every", "4"]) == 2
+    assert replan.main(["--frozen", "1", "--steps", "0"]) == 2
+    assert replan.main(["--frozen", "1", "--ramp", "2"]) == 2
+    assert replan.main(["--frozen", "1", "--replan-ramp", "-1"]) == 2
+    assert replan.main(["--seeds", "5", "--load-plans", str(tmp_path / "none.npz")]) == 2
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, raw=np.zeros((1, 2, 3)), seeds=np.array([5]))
+    assert replan.main(["--seeds", "5", "--horizon", "3", "--every", "1",
+                        "--load-plans", str(bad)]) == 2
+    assert replan.main(["--seeds", "6", "--load-plans", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "must not exceed the horizon" in err and "steps must be an int >= 1" in err
+    assert "--ramp" in err and "replan_ramp must be in [0, 1]" in err
+    assert "first plans have shape" in err and "holds plans of seeds" in err
