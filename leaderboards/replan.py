@@ -225,7 +225,7 @@ def summary(res: dict) -> dict:
     pred = np.array([g["predicted"] for r in rows for g in r["segments"]])
     real = np.array([g["realised"] for r in rows for g in r["segments"]])
     moving = np.abs(pred) > 0.02
-    return {"seeds": len(rows),
+    return {"seeds": len(rows), "segments": len(pred),
             "success_end": float(np.mean([r["success"]["end"] for r in rows])),
             "success_once": float(np.mean([r["success"]["once"] for r in rows])),
             "safe": float(np.mean([r["safe"] for r in rows])),
@@ -237,7 +237,10 @@ def summary(res: dict) -> dict:
             "realised_over_predicted": (float(real[moving].sum() / pred[moving].sum())
                                         if moving.any() else None),
             "same_sign_share": (float(np.mean(np.sign(real[moving]) == np.sign(pred[moving])))
-                                if moving.any() else None)}
+                                if moving.any() else None),
+            # over all segments: does MuJoCo turn more where the plan says it will?
+            "correlation": (float(np.corrcoef(pred, real)[0, 1])
+                            if len(pred) > 1 and pred.std() > 0 and real.std() > 0 else None)}
 
 
 def _rot(x) -> str:
@@ -312,13 +315,15 @@ def main(argv=None) -> int:
               f"{_rot(r['end']['goal_rot'])}  turn {r['turn']:+.2f} rad  predicted "
               f"{pred:+.2f} realised {real:+.2f} rad")
     s = summary(res)
-    ratio, same = s["realised_over_predicted"], s["same_sign_share"]
+    ratio, same, corr = s["realised_over_predicted"], s["same_sign_share"], s["correlation"]
     print(f"over {s['seeds']} seeds: success {100 * s['success_end']:.0f} % at end, "
           f"{100 * s['success_once']:.0f} % once, {100 * s['safe']:.0f} % safe; median distance "
           f"to the goal {_rot(s['median_start_goal_rot'])} -> {_rot(s['median_end_goal_rot'])}"
           f"; over {s['turning_segments']} turning segments MuJoCo turned "
           f"{'—' if ratio is None else f'{ratio:.2f}'} of the predicted turn, the same way in "
-          f"{'—' if same is None else f'{100 * same:.0f} %'} of them")
+          f"{'—' if same is None else f'{100 * same:.0f} %'} of them; correlation of the "
+          f"predicted and realised turns over all {s['segments']} segments "
+          f"{'—' if corr is None else f'{corr:.2f}'}")
     if a.json:
         from dexenvs.io import write_json
 

@@ -92,3 +92,31 @@ def test_replan_script(tmp_path, capsys):
     assert "must not exceed the horizon" in err and "steps must be an int >= 1" in err
     assert "--ramp" in err and "replan_ramp must be in [0, 1]" in err
     assert "first plans have shape" in err and "holds plans of seeds" in err
+
+
+def test_summary_compares_the_predicted_and_realised_turns():
+    from leaderboards.replan import summary
+
+    def row(pred, real, end):
+        return {"segments": [{"predicted": p, "realised": r}
+                             for p, r in zip(pred, real, strict=True)],
+                "success": {"end": end, "once": end}, "safe": True,
+                "start": {"goal_rot": 1.0, "goal_pos": 0.0},
+                "end": {"goal_rot": 0.05 if end else 0.9, "goal_pos": 0.01}}
+
+    # MuJoCo turns half of what each plan predicts: ratio 0.5, one sign, correlation 1
+    res = {"seeds": {1: row([0.1, 0.2], [0.05, 0.1], True), 2: row([0.0, 0.0], [0.0, 0.0], False)}}
+    s = summary(res)
+    assert s["seeds"] == 2 and s["segments"] == 4 and s["turning_segments"] == 2
+    assert s["success_end"] == 0.5 and s["safe"] == 1.0
+    assert s["realised_over_predicted"] == pytest.approx(0.5)
+    assert s["same_sign_share"] == 1.0 and s["correlation"] == pytest.approx(1.0)
+    assert s["median_end_goal_rot"] == pytest.approx(0.475)
+    # the other way round: negative ratio, no shared sign
+    s = summary({"seeds": {1: row([0.1, 0.3], [-0.1, -0.3], False)}})
+    assert s["realised_over_predicted"] == pytest.approx(-1.0) and s["same_sign_share"] == 0.0
+    assert s["correlation"] == pytest.approx(-1.0)
+    # no plan turns: nothing to compare
+    s = summary({"seeds": {1: row([0.0, 0.0], [0.1, 0.0], False)}})
+    assert s["turning_segments"] == 0 and s["realised_over_predicted"] is None
+    assert s["correlation"] is None
