@@ -413,6 +413,16 @@ def speed_ratio(adam: dict, gn: dict) -> dict:
     return ratio(curve(gn), curve(adam))
 
 
+def load_plans(path: str, seeds) -> np.ndarray:
+    """The outputs (seeds, horizon, outputs) of plans saved by ``--save-plans`` in ``path``
+    (no pickles), which must hold plans of exactly ``seeds``, in that order."""
+    with np.load(path, allow_pickle=False) as saved:
+        held = [int(x) for x in saved["seeds"]]
+        if held != [int(s) for s in seeds]:
+            raise ValueError(f"{path} holds plans of seeds {held}, not {list(seeds)}")
+        return saved["raw"]
+
+
 def _depth(r: dict) -> str:
     """A seed's deepest planned overlap as text (the body; "none" beyond 1 cm)."""
     if not r["clearance"]:
@@ -498,13 +508,7 @@ def main(argv=None) -> int:
         env_id = resolve_env_id(a.env)
         overrides = parse_overrides(ContactGNTrainer, a.overrides)
         tick = max(1, a.iterations // 10)
-        start_raw = None
-        if a.load_plans:
-            with np.load(a.load_plans, allow_pickle=False) as saved:
-                if [int(x) for x in saved["seeds"]] != a.seeds:
-                    raise ValueError(f"{a.load_plans} holds plans of seeds "
-                                     f"{[int(x) for x in saved['seeds']]}, not {a.seeds}")
-                start_raw = saved["raw"]
+        start_raw = None if a.load_plans is None else load_plans(a.load_plans, a.seeds)
         plans: dict = {}
         res = search(env_id, a.seeds, overrides, iterations=a.iterations,
                      learning_rate=a.learning_rate, solver=a.solver, ramp=a.ramp,

@@ -182,9 +182,10 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
                 before = base.data.qpos[a + 3:a + 7].copy()
                 p._plan = [(nxt.qdot[b:b + 1].to(torch.float64), _slice(c, b))
                            for _, c, nxt in plan[:run]]
-                r = out[seeds[b]]
+                r, ran = out[seeds[b]], 0
                 for _ in range(run):
                     _, _, terminated, truncated, _ = env.step(p.act(None))
+                    ran += 1
                     mon.check()
                     r["success"].append(bool(base.task.evaluate(base).success))
                     r["trace"].append(to_goal(b, base.data.qpos[a:a + 3].copy(),
@@ -192,7 +193,8 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
                     if terminated or truncated:
                         done[b] = True
                         break
-                predicted = yaw_turn(plan[0][0].quat[b].numpy(), plan[run - 1][2].quat[b].numpy())
+                # the plan's turn over the steps that ran (fewer where the episode ended)
+                predicted = yaw_turn(plan[0][0].quat[b].numpy(), plan[ran - 1][2].quat[b].numpy())
                 r["segments"].append({"predicted": predicted,
                                       "realised": yaw_turn(before, base.data.qpos[a + 3:a + 7])})
             k += run
@@ -243,12 +245,9 @@ def summary(res: dict) -> dict:
                             if len(pred) > 1 and pred.std() > 0 and real.std() > 0 else None)}
 
 
-def _rot(x) -> str:
-    return "—" if x is None else f"{x:.2f} rad"
-
-
 def main(argv=None) -> int:
     from leaderboards.plan_clearance import add_seed_arguments, frozen_seeds
+    from leaderboards.plan_search import _rot, load_plans
 
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--env", default="CubeTwoFinger-v1")
@@ -284,13 +283,7 @@ def main(argv=None) -> int:
             raise ValueError(f"--ramp must be in [0, 1], got {a.ramp}")
         env_id = resolve_env_id(a.env)
         overrides = parse_overrides(ContactGNTrainer, a.overrides)
-        start_raw = None
-        if a.load_plans:
-            with np.load(a.load_plans, allow_pickle=False) as saved:
-                if [int(x) for x in saved["seeds"]] != a.seeds:
-                    raise ValueError(f"{a.load_plans} holds plans of seeds "
-                                     f"{[int(x) for x in saved['seeds']]}, not {a.seeds}")
-                start_raw = saved["raw"]
+        start_raw = None if a.load_plans is None else load_plans(a.load_plans, a.seeds)
         res = replan(env_id, a.seeds, overrides, steps=a.steps, horizon=a.horizon,
                      every=a.every, iterations=a.iterations,
                      first_iterations=a.first_iterations, learning_rate=a.learning_rate,
