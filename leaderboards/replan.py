@@ -70,6 +70,33 @@ def shifted(raw, every: int):
     return torch.cat([raw[:, every:], raw[:, -1:].repeat(1, every, 1)], 1).clone()
 
 
+def plan_moment(t, state, contacts, b: int) -> float:
+    """The moment about the vertical (N m) that the plan's links put on the object of rollout
+    ``b`` in a step: their forces at their proposed points, about the object's centre, and
+    their torsional moments."""
+    from trainers.contact_gn.template import quat_to_mat
+
+    n = len(t.link_names)
+    rot = quat_to_mat(state.quat[b:b + 1])[0].double().numpy()
+    lever = contacts.obj_points[b, :n].double().numpy() @ rot.T
+    torque = np.cross(lever, contacts.forces[b, :n].double().numpy()).sum(0)
+    if contacts.link_torsion is not None:
+        torque = torque + (contacts.link_torsion[b].double().numpy()[:, None]
+                           * contacts.link_axes[b].double().numpy()).sum(0)
+    return float(torque[2])
+
+
+def mujoco_moments(base, t, groups, n_links: int) -> tuple[float, float]:
+    """MuJoCo's moments about the vertical through the object's centre (N m) now: from the
+    policy's contact links together, and from the rest of the hand (:func:`~leaderboards.
+    plan_fidelity.hand_groups`, whose last group it is)."""
+    from trainers.contact_gn.agreement import mujoco_pair_wrenches
+
+    centre = base.data.xpos[base.model.body(t.object_body).id]
+    w = mujoco_pair_wrenches(base.model, base.data, t.object_geoms, groups, centre)
+    return float(w["moments"][:n_links, 2].sum()), float(w["moments"][-1, 2])
+
+
 def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: int = 20,
            every: int = 4, iterations: int = 30, first_iterations: int = 400,
            learning_rate: float = 1e-2, solver: str = "adam", cg_iterations: int = 30,
@@ -92,7 +119,7 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
 
     from dexenvs.harness.safety import SafetyMonitor
     from leaderboards.plan_clearance import reset_bound
-    from leaderboards.plan_fidelity import _quat_angle, yaw_turn
+    from leaderboards.plan_fidelity import _quat_angle, hand_groups, yaw_turn
     from leaderboards.plan_search import _slice, prepared_trainer
     from trainers.contact_gn.openloop import OpenLoop, geometric_ramp
     from trainers.contact_gn.trainer import encode
@@ -123,7 +150,9 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
             m.reset()
             policies.append(p)
             monitors.append(m)
-        a = t.object_qpos
+        a, n_links = t.object_qpos, len(t.link_names)
+        groups = [hand_groups(p, env.unwrapped.model) for p, env in zip(policies, envs,
+                                                                        strict=True)]
 
         def observe():
             obs = [p._observe(torch.zeros(1, t.n_joints, dtype=p.template.dtype)
@@ -182,10 +211,12 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
                 before = base.data.qpos[a + 3:a + 7].copy()
                 p._plan = [(nxt.qdot[b:b + 1].to(torch.float64), _slice(c, b))
                            for _, c, nxt in plan[:run]]
-                r, ran = out[seeds[b]], 0
-                for _ in range(run):
+                r, ran, moments = out[seeds[b]], 0, []
+                for st, c, _ in plan[:run]:
                     _, _, terminated, truncated, _ = env.step(p.act(None))
                     ran += 1
+                    moments.append((plan_moment(t, st, c, b),
+                                    *mujoco_moments(base, t, groups[b], n_links)))
                     mon.check()
                     r["success"].append(bool(base.task.evaluate(base).success))
                     r["trace"].append(to_goal(b, base.data.qpos[a:a + 3].copy(),
@@ -195,8 +226,14 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
                         break
                 # the plan's turn over the steps that ran (fewer where the episode ended)
                 predicted = yaw_turn(plan[0][0].quat[b].numpy(), plan[ran - 1][2].quat[b].numpy())
+                mean = np.mean(moments, 0)
                 r["segments"].append({"predicted": predicted,
-                                      "realised": yaw_turn(before, base.data.qpos[a + 3:a + 7])})
+                                      "realised": yaw_turn(before, base.data.qpos[a + 3:a + 7]),
+                                      # mean moments about the vertical on the object (N m):
+                                      # the plan's links, MuJoCo's links, the rest of MuJoCo's
+                                      # hand
+                                      "moment": {"plan": float(mean[0]), "links": float(mean[1]),
+                                                 "hand": float(mean[2])}})
             k += run
             replans += 1
             if progress is not None:

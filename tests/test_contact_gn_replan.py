@@ -75,6 +75,9 @@ def test_replan_script(tmp_path, capsys):
         assert r["trace"][-1] == r["end"]
         # the segments' realised turns add up to the episode's
         assert sum(g["realised"] for g in r["segments"]) == pytest.approx(r["turn"], abs=1e-6)
+        for g in r["segments"]:  # the links' moments about the vertical, plan and MuJoCo
+            assert set(g["moment"]) == {"plan", "links", "hand"}
+            assert all(abs(v) < 0.1 for v in g["moment"].values())
     s = res["summary"]
     assert s["seeds"] == 2 and 0 <= s["success_end"] <= 1 and 0 <= s["safe"] <= 1
     assert np.isfinite(s["median_end_goal_rot"])
@@ -120,3 +123,26 @@ def test_summary_compares_the_predicted_and_realised_turns():
     s = summary({"seeds": {1: row([0.0, 0.0], [0.1, 0.0], False)}})
     assert s["turning_segments"] == 0 and s["realised_over_predicted"] is None
     assert s["correlation"] is None
+
+
+def test_plan_moment_sums_the_links_levers_and_torsion():
+    """A link's 1 N push along y at 1 cm along the object's x turns it by 0.01 N m about the
+    vertical; turned a quarter about z the same object point lies along world y, and the push
+    gives -0.01; a link's torsion about the vertical adds to it; the table pair counts not."""
+    from types import SimpleNamespace
+
+    from leaderboards.replan import plan_moment
+
+    t = SimpleNamespace(link_names=("a", "b"))
+    pts = torch.tensor([[[0.01, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, -0.01]]])
+    f = torch.tensor([[[0.0, 1.0, 0.0], [0.0, 0.0, 0.0], [1.0, 0.0, 0.0]]])
+    axes = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]])
+    c = SimpleNamespace(obj_points=pts, forces=f, link_torsion=torch.tensor([[0.0, 0.002]]),
+                        link_axes=axes)
+    level = SimpleNamespace(quat=torch.tensor([[1.0, 0.0, 0.0, 0.0]]))
+    assert plan_moment(t, level, c, 0) == pytest.approx(0.012)
+    half = np.sqrt(0.5)
+    quarter = SimpleNamespace(quat=torch.tensor([[half, 0.0, 0.0, half]]))
+    c.forces = torch.tensor([[[1.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 1.0, 0.0]]])
+    c.link_torsion = None
+    assert plan_moment(t, quarter, c, 0) == pytest.approx(-0.01)
