@@ -27,7 +27,9 @@ the same seeds and config; the first ``--horizon`` steps of them) or from a sear
 the task's success at the end and at any step, the harness's safety rules
 (:class:`dexenvs.harness.safety.SafetyMonitor`), the distance to the goal per step, and per
 replan how far each segment's plan said the object would turn and how far MuJoCo turned it
-(``predicted`` and ``realised``, rad about the vertical). If replanning reaches the goal where
+(``predicted`` and ``realised``, rad about the vertical), and the mean moment about the
+vertical on the object from the plan's links, MuJoCo's same links and the rest of MuJoCo's
+hand (``moment``: ``plan``, ``links``, ``hand``, N m). If replanning reaches the goal where
 the open loop does not, MuJoCo can be steered by the template with feedback, and a network that
 matched these plans from MuJoCo's states (e.g. trained on them) would be the way to it; if it
 does not, the template's short-horizon predictions are off, and ``realised / predicted`` says
@@ -109,7 +111,8 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
     ``end`` distances to the goal (``goal_pos`` m, ``goal_rot`` rad), ``trace`` (per step, the
     distance to the goal in MuJoCo), ``turn`` (the signed turn about the vertical from the
     start, rad) and ``segments``: per replan the turn the plan predicted over the executed
-    steps and the turn MuJoCo made. ``start_raw`` (B, >= horizon, outputs): the first plan
+    steps, the turn MuJoCo made, and the mean moments about the vertical (:func:`plan_moment`,
+    :func:`mujoco_moments`). ``start_raw`` (B, >= horizon, outputs): the first plan
     (its first ``horizon`` steps), else one is searched for with ``first_iterations``.
     ``replan_ramp``: each replan ramps the consistency weight from the config's
     ``consistency_start`` to 1 over that fraction of its iterations (0: full consistency
