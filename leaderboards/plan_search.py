@@ -91,6 +91,18 @@ def _slice(contacts, b: int):
         for f in dataclasses.fields(contacts) if getattr(contacts, f.name) is not None})
 
 
+def links_moment(contacts, b: int, n_links: int, rot: np.ndarray) -> np.ndarray:
+    """(3,) the world moment about the object's centre of rollout ``b``'s first ``n_links``
+    pairs (the links): their forces at their proposed points on the object, turned into the
+    world by ``rot`` (3, 3), plus their torsional moments."""
+    lever = contacts.obj_points[b, :n_links].double().numpy() @ rot.T
+    torque = np.cross(lever, contacts.forces[b, :n_links].double().numpy()).sum(0)
+    if contacts.link_torsion is not None:
+        torque = torque + (contacts.link_torsion[b].double().numpy()[:, None]
+                           * contacts.link_axes[b].double().numpy()).sum(0)
+    return torque
+
+
 def _applied(env, t, plan, hold: np.ndarray):
     """MuJoCo's object under the plan's link forces and moments applied to it directly
     (``xfrc_applied``, each force at its proposed point on the object, its lever taken at
@@ -108,13 +120,8 @@ def _applied(env, t, plan, hold: np.ndarray):
     try:
         for _, c in plan:
             mujoco.mju_quat2Mat(rot, d.qpos[a + 3:a + 7])
-            lever = c.obj_points[0, :n_links].numpy() @ rot.reshape(3, 3).T
-            f = c.forces[0, :n_links].numpy()
-            torque = np.cross(lever, f).sum(0)
-            if c.link_torsion is not None:
-                torque += (c.link_torsion[0].numpy()[:, None] * c.link_axes[0].numpy()).sum(0)
-            d.xfrc_applied[body, :3] = f.sum(0)
-            d.xfrc_applied[body, 3:] = torque
+            d.xfrc_applied[body, :3] = c.forces[0, :n_links].numpy().sum(0)
+            d.xfrc_applied[body, 3:] = links_moment(c, 0, n_links, rot.reshape(3, 3))
             _, _, terminated, truncated, _ = env.step(hold)
             success.append(bool(base.task.evaluate(base).success))
             poses.append((d.qpos[a:a + 3].copy(), d.qpos[a + 3:a + 7].copy()))

@@ -76,16 +76,11 @@ def plan_moment(t, state, contacts, b: int) -> float:
     """The moment about the vertical (N m) that the plan's links put on the object of rollout
     ``b`` in a step: their forces at their proposed points, about the object's centre, and
     their torsional moments."""
+    from leaderboards.plan_search import links_moment
     from trainers.contact_gn.template import quat_to_mat
 
-    n = len(t.link_names)
     rot = quat_to_mat(state.quat[b:b + 1])[0].double().numpy()
-    lever = contacts.obj_points[b, :n].double().numpy() @ rot.T
-    torque = np.cross(lever, contacts.forces[b, :n].double().numpy()).sum(0)
-    if contacts.link_torsion is not None:
-        torque = torque + (contacts.link_torsion[b].double().numpy()[:, None]
-                           * contacts.link_axes[b].double().numpy()).sum(0)
-    return float(torque[2])
+    return float(links_moment(contacts, b, len(t.link_names), rot)[2])
 
 
 def mujoco_moments(base, t, groups, n_links: int) -> tuple[float, float]:
