@@ -103,25 +103,41 @@ def links_moment(contacts, b: int, n_links: int, rot: np.ndarray) -> np.ndarray:
     return torque
 
 
+def apply_links_wrench(base, t, contacts) -> None:
+    """Set MuJoCo's applied wrench on ``t``'s object (``xfrc_applied``) to the one the
+    contacts' links (rollout 0) put on it: their summed force, and their moment about the
+    object's centre with each force at its proposed point, the lever turned by MuJoCo's pose
+    of the object now. The caller zeroes it when done."""
+    import mujoco
+
+    m, d = base.model, base.data
+    body, a, n_links = int(m.body(t.object_body).id), t.object_qpos, len(t.link_names)
+    rot = np.empty(9)
+    mujoco.mju_quat2Mat(rot, d.qpos[a + 3:a + 7])
+    d.xfrc_applied[body, :3] = contacts.forces[0, :n_links].numpy().sum(0)
+    d.xfrc_applied[body, 3:] = links_moment(contacts, 0, n_links, rot.reshape(3, 3))
+
+
+def hold_action(base, t) -> np.ndarray:
+    """The env action (in [-1, 1]) that holds the robot at its actuators' targets now."""
+    ctrl = base.data.ctrl[base.active_actuators]
+    return (2.0 * (ctrl - t.act_low) / (t.act_high - t.act_low) - 1.0).astype(np.float32)
+
+
 def _applied(env, t, plan, hold: np.ndarray):
     """MuJoCo's object under the plan's link forces and moments applied to it directly
     (``xfrc_applied``, each force at its proposed point on the object, its lever taken at
     MuJoCo's pose), the hand held at ``hold`` (the reset targets) and MuJoCo's own table: the
     template's object and table without its fingers. The success at each step and the
     object's (pos, quat) after each."""
-    import mujoco
-
     base = env.unwrapped
     m, d = base.model, base.data
     body = int(m.body(t.object_body).id)
-    a, n_links = t.object_qpos, len(t.link_names)
-    rot = np.empty(9)
+    a = t.object_qpos
     success, poses = [], []
     try:
         for _, c in plan:
-            mujoco.mju_quat2Mat(rot, d.qpos[a + 3:a + 7])
-            d.xfrc_applied[body, :3] = c.forces[0, :n_links].numpy().sum(0)
-            d.xfrc_applied[body, 3:] = links_moment(c, 0, n_links, rot.reshape(3, 3))
+            apply_links_wrench(base, t, c)
             _, _, terminated, truncated, _ = env.step(hold)
             success.append(bool(base.task.evaluate(base).success))
             poses.append((d.qpos[a:a + 3].copy(), d.qpos[a + 3:a + 7].copy()))
@@ -274,11 +290,7 @@ def search(env_id: str, seeds, overrides: dict, *, iterations: int = 600,
             pos, quat = open_poses[-1]
             _, plan_pos, plan_quat, _ = states[len(open_ok) - 1]
             env.reset(seed=s)
-            pt = policy.template
-            ctrl = base.data.ctrl[base.active_actuators]
-            hold = (2.0 * (ctrl - pt.act_low) / (pt.act_high - pt.act_low) - 1.0).astype(
-                np.float32)
-            forced_ok, forced_poses = _applied(env, t, plan, hold)
+            forced_ok, forced_poses = _applied(env, t, plan, hold_action(base, policy.template))
             positive = np.maximum(work[b], 0.0).sum(0)
             out[s] = {
                 "plan": {"end": plan_ok[-1], "once": any(plan_ok)},

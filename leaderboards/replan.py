@@ -45,6 +45,8 @@ import time
 
 import numpy as np
 
+DELIVERIES = ("fingers", "forces")
+
 
 def _batch_states(states, dtype):
     """One template :class:`~trainers.contact_gn.template.State` of single-rollout states,
@@ -94,11 +96,21 @@ def mujoco_moments(base, t, groups, n_links: int) -> tuple[float, float]:
     return float(w["moments"][:n_links, 2].sum()), float(w["moments"][-1, 2])
 
 
+def untouchable_hand(model) -> None:
+    """Make the geoms of the hand's bodies (``rh_...``) of ``model`` collide with nothing."""
+    from leaderboards.plan_clearance import hand_bodies
+
+    bodies = hand_bodies(model)
+    for g in range(model.ngeom):
+        if int(model.geom_bodyid[g]) in bodies:
+            model.geom_contype[g] = model.geom_conaffinity[g] = 0
+
+
 def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: int = 20,
            every: int = 4, iterations: int = 30, first_iterations: int = 400,
            learning_rate: float = 1e-2, solver: str = "adam", cg_iterations: int = 30,
            ramp: float | None = None, replan_ramp: float = 0.0, start_raw=None,
-           progress=None) -> dict:
+           deliver: str = "fingers", progress=None) -> dict:
     """Run the receding-horizon loop above on ``seeds`` (batched) for ``steps`` control steps.
     Returns ``{"seconds", "replans", "seeds": {seed: {...}}, "loss": [...], "terms": [...]}``
     (``loss`` and the residual's ``terms`` of each replan's plan, all seeds together); per
@@ -112,13 +124,28 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
     ``replan_ramp``: each replan ramps the consistency weight from the config's
     ``consistency_start`` to 1 over that fraction of its iterations (0: full consistency
     throughout), the continuation the first search has, so that a replan can make contacts
-    anew where MuJoCo left the hand elsewhere than the last plan had it."""
+    anew where MuJoCo left the hand elsewhere than the last plan had it.
+
+    ``deliver``: ``"fingers"`` (MuJoCo's hand executes the plans, as a deployed policy) or
+    ``"forces"``: the plan's link forces and moments are applied to MuJoCo's object directly
+    (:func:`~leaderboards.plan_search.apply_links_wrench`), the hand held at its reset targets
+    with its geoms unable to touch anything, while the policy's commanded joints follow the
+    plan (so ``robot_state=commanded`` is required): the template's fingers delivering
+    exactly what they planned, MuJoCo's object and table answering. Where replanning reaches
+    the goal this way and not with ``"fingers"``, the fingers' delivery is what fails; where
+    it does not, the template's object and table are off even under feedback. MuJoCo's
+    ``links`` moment is then that of the applied wrench."""
     import torch
 
     from dexenvs.harness.safety import SafetyMonitor
     from leaderboards.plan_clearance import reset_bound
     from leaderboards.plan_fidelity import _quat_angle, hand_groups, yaw_turn
-    from leaderboards.plan_search import _slice, prepared_trainer
+    from leaderboards.plan_search import (
+        _slice,
+        apply_links_wrench,
+        hold_action,
+        prepared_trainer,
+    )
     from trainers.contact_gn.openloop import OpenLoop, geometric_ramp
     from trainers.contact_gn.trainer import encode
 
@@ -132,23 +159,32 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
             raise ValueError(f"{name} must be an int >= {low}, got {v!r}")
     if not 0 <= replan_ramp <= 1:
         raise ValueError(f"replan_ramp must be in [0, 1], got {replan_ramp!r}")
+    if deliver not in DELIVERIES:
+        raise ValueError(f"deliver must be one of {', '.join(DELIVERIES)}, got {deliver!r}")
     if every > horizon:
         raise ValueError(f"every ({every}) must not exceed the horizon ({horizon}): each "
                          "replan executes that many steps of its plan")
     tr = prepared_trainer(env_id, overrides)
     cfg, t = tr.config, tr.template
+    if deliver == "forces" and cfg.robot_state != "commanded":
+        raise ValueError("deliver='forces' holds MuJoCo's hand still, so the plans must start "
+                         "from the policy's commanded joints: set robot_state=commanded")
     ramp = cfg.consistency_ramp if ramp is None else float(ramp)
     envs = [tr.make_env() for _ in seeds]
     try:
-        policies, monitors = [], []
+        policies, monitors, holds = [], [], []
         for env, s in zip(envs, seeds, strict=True):
             p = tr._policy()
             reset_bound(env, p, s, env_id)
+            holds.append(hold_action(env.unwrapped, p.template))
+            if deliver == "forces":
+                untouchable_hand(env.unwrapped.model)
             m = SafetyMonitor(env.unwrapped)
             m.reset()
             policies.append(p)
             monitors.append(m)
         a, n_links = t.object_qpos, len(t.link_names)
+        body = int(envs[0].unwrapped.model.body(t.object_body).id)
         groups = [hand_groups(p, env.unwrapped.model) for p, env in zip(policies, envs,
                                                                         strict=True)]
 
@@ -211,10 +247,19 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
                            for _, c, nxt in plan[:run]]
                 r, ran, moments = out[seeds[b]], 0, []
                 for st, c, _ in plan[:run]:
-                    _, _, terminated, truncated, _ = env.step(p.act(None))
+                    action = p.act(None)  # the policy's commanded joints follow the plan
+                    if deliver == "forces":
+                        apply_links_wrench(base, t, _slice(c, b))
+                        applied = float(base.data.xfrc_applied[body, 5])
+                        _, _, terminated, truncated, _ = env.step(holds[b])
+                        base.data.xfrc_applied[body] = 0.0
+                        hand = mujoco_moments(base, t, groups[b], n_links)[1]
+                        mujoco_m = (applied, hand)
+                    else:
+                        _, _, terminated, truncated, _ = env.step(action)
+                        mujoco_m = mujoco_moments(base, t, groups[b], n_links)
                     ran += 1
-                    moments.append((plan_moment(t, st, c, b),
-                                    *mujoco_moments(base, t, groups[b], n_links)))
+                    moments.append((plan_moment(t, st, c, b), *mujoco_m))
                     mon.check()
                     r["success"].append(bool(base.task.evaluate(base).success))
                     r["trace"].append(to_goal(b, base.data.qpos[a:a + 3].copy(),
@@ -303,6 +348,9 @@ def main(argv=None) -> int:
     p.add_argument("--replan-ramp", type=float, default=0.0,
                    help="each replan ramps the consistency weight to 1 over this fraction of "
                         "its iterations (default 0: full consistency)")
+    p.add_argument("--deliver", default="fingers", choices=list(DELIVERIES),
+                   help="fingers: MuJoCo's hand runs the plans; forces: the plans' link "
+                        "forces applied to MuJoCo's object, the hand held out of the way")
     p.add_argument("--json", default=None, help="also write the per-seed results and summary")
     p.add_argument("overrides", nargs="*", metavar="key=value",
                    help="the contact_gn config (dexenvs train --trainer contact_gn --help)")
@@ -323,7 +371,7 @@ def main(argv=None) -> int:
                      every=a.every, iterations=a.iterations,
                      first_iterations=a.first_iterations, learning_rate=a.learning_rate,
                      solver=a.solver, cg_iterations=a.cg_iterations, ramp=a.ramp,
-                     replan_ramp=a.replan_ramp, start_raw=start_raw,
+                     replan_ramp=a.replan_ramp, start_raw=start_raw, deliver=a.deliver,
                      progress=lambda i, k, loss: print(f"  replan {i}: step {k}, loss {loss:.4g}",
                                                        file=sys.stderr))
     except (ValueError, FileNotFoundError, KeyError) as e:
@@ -358,7 +406,7 @@ def main(argv=None) -> int:
         write_json(a.json, {"env": env_id, "overrides": a.overrides, "seeds": a.seeds,
                             "steps": a.steps, "horizon": a.horizon, "every": a.every,
                             "iterations": a.iterations, "solver": a.solver,
-                            "replan_ramp": a.replan_ramp,
+                            "replan_ramp": a.replan_ramp, "deliver": a.deliver,
                             "load_plans": a.load_plans, "result": {
                                 **res, "seeds": {str(k): v for k, v in res["seeds"].items()}},
                             "summary": s})

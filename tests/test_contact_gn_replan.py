@@ -53,6 +53,39 @@ def test_the_first_segment_runs_the_plan_as_plan_search_does(tmp_path):
         assert r["segments"][0]["realised"] == pytest.approx(r["turn"], abs=1e-9)
 
 
+def test_forces_delivered_run_the_plan_as_plan_search_applies_them(tmp_path, capsys):
+    """With ``--deliver forces`` one replan executing a whole loaded plan is plan_search's
+    forces-applied run of it (the reset hand does not reach the cube there), step by step; the
+    segment's MuJoCo moment is the applied one. Without the commanded robot state, or with an
+    unknown delivery, the script refuses."""
+    from leaderboards import plan_search, replan
+
+    plans, searched = tmp_path / "plans.npz", tmp_path / "search.json"
+    seeds, config = ["--seeds", "1000000", "1000001"], ["hidden=16", "robot_state=commanded"]
+    assert plan_search.main(["--env", "CubeTwoFinger-v1", *seeds, "--iterations", "3",
+                             "--horizon", "4", "--ramp", "0", "--save-plans", str(plans),
+                             "--json", str(searched), *config]) == 0
+    out = tmp_path / "replan.json"
+    assert replan.main(["--env", "CubeTwoFinger-v1", *seeds, "--steps", "4", "--horizon", "4",
+                        "--every", "4", "--load-plans", str(plans), "--deliver", "forces",
+                        "--json", str(out), *config]) == 0
+    ref = json.loads(searched.read_text())["seeds"]
+    res = json.loads(out.read_text())
+    assert res["deliver"] == "forces"
+    for s, r in res["result"]["seeds"].items():
+        for a, b in zip(r["trace"], ref[s]["trace"]["forced"], strict=True):
+            assert a["goal_rot"] == pytest.approx(b["goal_rot"], abs=1e-9)
+            assert a["goal_pos"] == pytest.approx(b["goal_pos"], abs=1e-9)
+        m = r["segments"][0]["moment"]
+        assert m["hand"] == 0.0  # the hand touches nothing
+        assert m["links"] == pytest.approx(m["plan"], rel=0.2)  # the plan's, at MuJoCo's pose
+        assert r["safe"]
+    assert replan.main(["--seeds", "5", "--deliver", "forces", "hidden=16"]) == 2
+    assert "set robot_state=commanded" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="deliver must be one of fingers, forces"):
+        replan.replan("dexenvs/CubeTwoFinger-v1", [5], {}, deliver="hand")
+
+
 def test_replan_script(tmp_path, capsys):
     """A short replanning run from a fresh first search: the loop replans every ``every``
     steps, reports success, safety and the segments' turns; bad input is refused."""
