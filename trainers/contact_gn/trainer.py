@@ -174,6 +174,15 @@ class ContactGNConfig:
     edge, where MuJoCo's normal is the side's and the object's nearest face was the top
     (74 degrees off in the median over its contacts; the capsule's normal at MuJoCo's contact
     point is MuJoCo's, STUDY.md). Saved with the policy."""
+    contact_servo: bool = False
+    """Deployment: also close each pushing link's gap in MuJoCo. For every link pair whose
+    proposed force is at least ``CONTACT_SERVO_FORCE`` (0.02 N), the joint offset moves the
+    link's proposed point (on the link, at MuJoCo's link pose) onto the pair's proposed point
+    on the object (at MuJoCo's object pose), as well as ``f / stiffness`` on into it, through
+    the Jacobian of that point on the link. Without it the offsets carry the force only, and a
+    finger that MuJoCo left a few millimetres short of where the plan has it never touches
+    (``leaderboards.replan``: in two fifths of the plans' turning segments MuJoCo's links put
+    no moment on the cube). Off by default; saved with the policy."""
     offset_rate_limit: bool = True
     """Deployment: let the force offsets change by at most half of what the acceleration
     limits allow per step (the default); ``false`` lets them jump to each step's ``f /
@@ -1744,6 +1753,11 @@ def proposed_step(template, state, poses, out, anchors, goal_pos, goal_quat, wei
 
 
 # ------------------------------------------------------------------------ the trainer
+CONTACT_SERVO_FORCE = 0.02
+"""N: the proposed force from which ``contact_servo`` closes a link's gap (about a
+twentieth of CubeTwoFinger's cube's weight)."""
+
+
 class ContactGNPolicy(BasePolicy):
     """Deploys a trained contact-proposal network in the env (``joint_pos`` actions)."""
 
@@ -1756,7 +1770,8 @@ class ContactGNPolicy(BasePolicy):
                  link_torsion: bool = False, command_margin: float = COMMAND_MARGIN,
                  servo_lag: bool = False, gap_gate: float = 0.0,
                  passive_face: bool = False, pusher_limit: bool = False,
-                 offset_rate_limit: bool = True, target_limit: bool = False,
+                 offset_rate_limit: bool = True, contact_servo: bool = False,
+                 target_limit: bool = False,
                  servo_load: bool = False, contact_normals: str = "object",
                  table_creep: bool = False, pusher_face: bool = False,
                  coupled_face: bool = False, **info) -> None:
@@ -1770,6 +1785,7 @@ class ContactGNPolicy(BasePolicy):
         self.coupled_face = bool(coupled_face)
         self.contact_normals = check_contact_normals(contact_normals, CheckpointError)
         self.offset_rate_limit = bool(offset_rate_limit)
+        self.contact_servo = bool(contact_servo)
         if servo_load and not servo_lag:
             raise CheckpointError("servo_load needs servo_lag (the servos it loads)")
         self.servo_load = bool(servo_load)
@@ -2015,7 +2031,10 @@ class ContactGNPolicy(BasePolicy):
     def _force_offsets(self, state, contacts) -> np.ndarray:
         """Joint offsets pushing each link by ``f / stiffness`` (its reaction on the link is
         ``-f``, so the link moves along ``f`` into the object), through MuJoCo's Jacobian of
-        the link's origin at the current state (coupled joints folded into their drivers)."""
+        the link's origin at the current state (coupled joints folded into their drivers).
+        With ``contact_servo`` each link pushing with at least ``CONTACT_SERVO_FORCE`` also
+        moves its proposed point onto the proposed point on the object, both where MuJoCo
+        has them now, through the Jacobian at the link's point."""
         import mujoco
 
         env, t = self._env, self.template
@@ -2029,12 +2048,20 @@ class ContactGNPolicy(BasePolicy):
             bodies = [int(m.body(b).id) for b in t.link_names]
             self._jac = (dofs, coupled, bodies, np.zeros((3, m.nv)))
         dofs, coupled, bodies, jacp = self._jac
+        obj = int(m.body(t.object_body).id)
         offset = np.zeros(t.n_joints)
         for i, body in enumerate(bodies):
-            dx = contacts.forces[0, i].numpy() / self.stiffness
+            f = contacts.forces[0, i].numpy()
+            dx, at = f / self.stiffness, d.xpos[body]
+            if self.contact_servo and np.linalg.norm(f) >= CONTACT_SERVO_FORCE:
+                at = d.xpos[body] + d.xmat[body].reshape(3, 3) @ \
+                    contacts.partner_points[0, i].numpy()
+                on_object = d.xpos[obj] + d.xmat[obj].reshape(3, 3) @ \
+                    contacts.obj_points[0, i].numpy()
+                dx = dx + (on_object - at)
             if not np.any(dx):
                 continue
-            mujoco.mj_jac(m, d, jacp, None, d.xpos[body], body)
+            mujoco.mj_jac(m, d, jacp, None, at, body)
             jac = jacp[:, dofs].copy()
             for follower, driver, ratio in coupled:
                 jac[:, driver] += ratio * jacp[:, follower]
@@ -2057,6 +2084,7 @@ class ContactGNPolicy(BasePolicy):
                 "command_margin": self.command_margin, "servo_lag": self.servo_lag,
                 "gap_gate": self.gap_gate, "passive_face": self.passive_face,
                 "pusher_limit": self.pusher_limit, "offset_rate_limit": self.offset_rate_limit,
+                "contact_servo": self.contact_servo,
                 "target_limit": self.target_limit, "servo_load": self.servo_load,
                 "contact_normals": self.contact_normals, "table_creep": self.table_creep,
                 "pusher_face": self.pusher_face, "coupled_face": self.coupled_face}
@@ -2094,6 +2122,7 @@ class ContactGNPolicy(BasePolicy):
                    passive_face=bool(extra.get("passive_face", False)),
                    pusher_limit=bool(extra.get("pusher_limit", False)),
                    offset_rate_limit=bool(extra.get("offset_rate_limit", True)),
+                   contact_servo=bool(extra.get("contact_servo", False)),
                    target_limit=bool(extra.get("target_limit", False)),
                    servo_load=bool(extra.get("servo_load", False)),
                    contact_normals=str(extra.get("contact_normals", "object")),
@@ -2732,6 +2761,7 @@ class ContactGNTrainer(Trainer):
                                gap_gate=cfg.gap_gate, passive_face=cfg.passive_face,
                                pusher_limit=cfg.pusher_limit,
                                offset_rate_limit=cfg.offset_rate_limit,
+                               contact_servo=cfg.contact_servo,
                                target_limit=cfg.target_limit, servo_load=cfg.servo_load,
                                contact_normals=cfg.contact_normals,
                                table_creep=cfg.table_creep, pusher_face=cfg.pusher_face,
