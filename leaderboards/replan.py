@@ -45,6 +45,8 @@ import time
 
 import numpy as np
 
+from leaderboards.plan_fidelity import yaw_turn
+
 DELIVERIES = ("fingers", "forces")
 
 
@@ -85,6 +87,22 @@ def plan_moment(t, state, contacts, b: int) -> float:
     return float(links_moment(contacts, b, len(t.link_names), rot)[2])
 
 
+def step_record(t, state, contacts, nxt, b: int, before, after, moments) -> dict:
+    """One executed step of rollout ``b``: the turn about the vertical the plan made in it
+    and MuJoCo's (``predicted``, ``realised``, rad), the moments of :func:`plan_moment` and
+    :func:`mujoco_moments` (``plan``, ``links``, ``hand``, N m), and the plan's load on the
+    table's face: the links' horizontal force (``push``, N) and the table pairs' vertical
+    force (``support``, N). The first step of a segment starts from MuJoCo's state, so there
+    plan and MuJoCo answer the same wrench (with ``deliver="forces"``) from the same state."""
+    n = len(t.link_names)
+    f = contacts.forces[b].double().numpy()
+    return {"predicted": yaw_turn(state.quat[b].numpy(), nxt.quat[b].numpy()),
+            "realised": yaw_turn(before, after),
+            "plan": moments[0], "links": moments[1], "hand": moments[2],
+            "push": float(np.linalg.norm(f[:n, :2].sum(0))),
+            "support": float(f[n:, 2].sum())}
+
+
 def mujoco_moments(base, t, groups, n_links: int) -> tuple[float, float]:
     """MuJoCo's moments about the vertical through the object's centre (N m) now: from the
     policy's contact links together, and from the rest of the hand (:func:`~leaderboards.
@@ -118,9 +136,10 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
     ``end`` distances to the goal (``goal_pos`` m, ``goal_rot`` rad), ``trace`` (per step, the
     distance to the goal in MuJoCo), ``turn`` (the signed turn about the vertical from the
     start, rad) and ``segments``: per replan the turn the plan predicted over the executed
-    steps, the turn MuJoCo made, and the mean moments about the vertical (:func:`plan_moment`,
-    :func:`mujoco_moments`). ``start_raw`` (B, >= horizon, outputs): the first plan
-    (its first ``horizon`` steps), else one is searched for with ``first_iterations``.
+    steps, the turn MuJoCo made, the mean moments about the vertical (:func:`plan_moment`,
+    :func:`mujoco_moments`) and ``steps``, each executed step (:func:`step_record`).
+    ``start_raw`` (B, >= horizon, outputs): the first plan (its first ``horizon`` steps),
+    else one is searched for with ``first_iterations``.
     ``replan_ramp``: each replan ramps the consistency weight from the config's
     ``consistency_start`` to 1 over that fraction of its iterations (0: full consistency
     throughout), the continuation the first search has, so that a replan can make contacts
@@ -139,7 +158,7 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
 
     from dexenvs.harness.safety import SafetyMonitor
     from leaderboards.plan_clearance import reset_bound
-    from leaderboards.plan_fidelity import _quat_angle, hand_groups, yaw_turn
+    from leaderboards.plan_fidelity import _quat_angle, hand_groups
     from leaderboards.plan_search import (
         _slice,
         apply_links_wrench,
@@ -245,8 +264,9 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
                 before = base.data.qpos[a + 3:a + 7].copy()
                 p._plan = [(nxt.qdot[b:b + 1].to(torch.float64), _slice(c, b))
                            for _, c, nxt in plan[:run]]
-                r, ran, moments = out[seeds[b]], 0, []
-                for st, c, _ in plan[:run]:
+                r, ran, moments, per_step = out[seeds[b]], 0, [], []
+                for st, c, nxt in plan[:run]:
+                    was = base.data.qpos[a + 3:a + 7].copy()
                     action = p.act(None)  # the policy's commanded joints follow the plan
                     if deliver == "forces":
                         apply_links_wrench(base, t, _slice(c, b))
@@ -260,6 +280,8 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
                         mujoco_m = mujoco_moments(base, t, groups[b], n_links)
                     ran += 1
                     moments.append((plan_moment(t, st, c, b), *mujoco_m))
+                    per_step.append(step_record(t, st, c, nxt, b, was,
+                                                base.data.qpos[a + 3:a + 7], moments[-1]))
                     mon.check()
                     r["success"].append(bool(base.task.evaluate(base).success))
                     r["trace"].append(to_goal(b, base.data.qpos[a:a + 3].copy(),
@@ -276,7 +298,8 @@ def replan(env_id: str, seeds, overrides: dict, *, steps: int = 100, horizon: in
                                       # the plan's links, MuJoCo's links, the rest of MuJoCo's
                                       # hand
                                       "moment": {"plan": float(mean[0]), "links": float(mean[1]),
-                                                 "hand": float(mean[2])}})
+                                                 "hand": float(mean[2])},
+                                      "steps": per_step})
             k += run
             replans += 1
             if progress is not None:

@@ -111,6 +111,13 @@ def test_replan_script(tmp_path, capsys):
         for g in r["segments"]:  # the links' moments about the vertical, plan and MuJoCo
             assert set(g["moment"]) == {"plan", "links", "hand"}
             assert all(abs(v) < 0.1 for v in g["moment"].values())
+            # per step: the turns add up to the segment's, the moments average to its mean
+            steps = g["steps"]
+            assert len(steps) == (1 if g is r["segments"][-1] else 3)
+            assert sum(x["realised"] for x in steps) == pytest.approx(g["realised"], abs=1e-9)
+            assert sum(x["predicted"] for x in steps) == pytest.approx(g["predicted"], abs=1e-9)
+            assert np.mean([x["plan"] for x in steps]) == pytest.approx(g["moment"]["plan"])
+            assert all(x["push"] >= 0 and np.isfinite(x["support"]) for x in steps)
     s = res["summary"]
     assert s["seeds"] == 2 and 0 <= s["success_end"] <= 1 and 0 <= s["safe"] <= 1
     assert np.isfinite(s["median_end_goal_rot"])
