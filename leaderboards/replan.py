@@ -4,7 +4,8 @@ contact-proposal residual from MuJoCo's state, on the frozen seeds.
     python -m leaderboards.replan --env CubeTwoFinger-v1 [--frozen 8 | --seeds 0 1] \\
         [--steps 100] [--horizon 20] [--every 4] [--iterations 30] \\
         [--first-iterations 400 | --load-plans P.npz] [--learning-rate 0.01] \\
-        [--solver adam|gn] [--ramp 0.5] [--replan-ramp 0.5] [--json OUT.json] [key=value ...]
+        [--solver adam|gn] [--ramp 0.5] [--replan-ramp 0.5] [--deliver fingers|forces] \\
+        [--json OUT.json] [key=value ...]
 
 The trailing ``key=value`` pairs are the trainer's config, as for
 :mod:`leaderboards.plan_search`. Per seed the env is reset and a contact_gn policy of that
@@ -33,7 +34,9 @@ hand (``moment``: ``plan``, ``links``, ``hand``, N m). If replanning reaches the
 the open loop does not, MuJoCo can be steered by the template with feedback, and a network that
 matched these plans from MuJoCo's states (e.g. trained on them) would be the way to it; if it
 does not, the template's short-horizon predictions are off, and ``realised / predicted`` says
-by how much. Free objects only (the cube tasks)."""
+by how much. ``--deliver forces`` splits that: the plans' link forces are applied to MuJoCo's
+object directly while the hand stays out of the way, so what is left is the template's object
+and table against MuJoCo's. Free objects only (the cube tasks)."""
 
 from __future__ import annotations
 

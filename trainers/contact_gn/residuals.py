@@ -564,14 +564,21 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
     fn = (f * normals).sum(-1)
     ft = f - fn.unsqueeze(-1) * normals
     ft_norm = ft.pow(2).sum(-1).add(1e-12).sqrt() - 1e-6  # smooth |f_t|, zero at zero
-    cone = torch.relu(ft_norm - w.friction * fn)
+    # the links' cone has the residual's friction; the table's, the face's where the
+    # template has one (face_friction)
+    face = getattr(template, "face_friction", None)
+    mu_table = w.friction if face is None else float(face)
+    mu = torch.full_like(fn[:1], w.friction)
+    if has_table and mu_table != w.friction:
+        mu = torch.cat([mu[:, :n_links], torch.full_like(mu[:, n_links:], mu_table)], -1)
+    cone = torch.relu(ft_norm - mu * fn)
     tors = contacts.torsion
     if tors is not None:
         # torsional friction: |tau| <= mu r f_n, in force units (divided by the lever r)
         r = template.torsion_radius
         fn_table = fn[:, n_links:]
         tau_norm = tors.pow(2).add(1e-16).sqrt() - 1e-8
-        cone = torch.cat([cone, torch.relu(tau_norm / r - w.friction * fn_table)], -1)
+        cone = torch.cat([cone, torch.relu(tau_norm / r - mu_table * fn_table)], -1)
         out["force"] = torch.cat([out["force"], (w.force * c) * tors / r], -1)
     link_tors = contacts.link_torsion
     if link_tors is not None:
@@ -596,7 +603,7 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
         rel_n = (rel * normals).sum(-1)
         rel_t = rel - rel_n.unsqueeze(-1) * normals
         rel_t_norm = rel_t.pow(2).sum(-1).add(1e-16).sqrt() - 1e-8  # smooth |s_t|, 0 at 0
-        coulomb = rel_t_norm.unsqueeze(-1) * ft + (w.friction * fn).unsqueeze(-1) * rel_t
+        coulomb = rel_t_norm.unsqueeze(-1) * ft + (mu * fn).unsqueeze(-1) * rel_t
         out["slip"] = (w.slip * c) * torch.cat([coulomb.flatten(1), rel_n * fn], -1)
     else:
         out["slip"] = (w.slip * c) * (rel.unsqueeze(-1) * f.unsqueeze(-2)).flatten(1)
@@ -609,7 +616,7 @@ def step_residuals(template: TemplateModel, state: State, nxt: State, qdot: torc
         r = template.torsion_radius
         if friction_model == "coulomb":
             s_abs = s_turn.pow(2).add(1e-16).sqrt() - 1e-8
-            spin = s_abs * tors + (w.friction * r) * fn[:, n_links:] * s_turn
+            spin = s_abs * tors + (mu_table * r) * fn[:, n_links:] * s_turn
         else:
             spin = s_turn * r * fn[:, n_links:]
         out["slip"] = torch.cat([out["slip"], (w.slip * c) * spin], -1)

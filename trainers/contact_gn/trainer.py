@@ -297,6 +297,16 @@ class ContactGNConfig:
     it in the template (``python -m leaderboards.face_limit``; STUDY.md). With
     ``passive_face_ramp`` the torsion's share of the bound ramps as its bound does. Saved
     with the policy."""
+    face_friction: str = "cone"
+    """With ``passive_face``: the friction coefficient of the table's face. ``cone`` (the
+    default): the residual's ``friction``, the links' cone's (0.8 by default); ``mujoco``: the
+    env's own sliding friction between the object and the table (its geoms' ``friction[0]``,
+    mixed as MuJoCo mixes them: the higher ``priority``'s, else the larger; 1.0 on the cube
+    tasks). The face's bounds and the table pairs' cone, slip and torsion terms use it; the
+    links' cone keeps ``friction``. With the cone's 0.8 the plans' kicks, loading the face 30 %
+    past its bound, load MuJoCo's 4 % past its own, and MuJoCo's cube under the plans' very
+    forces turns 0.39 of their turn (``leaderboards.replan --deliver forces``; STUDY.md).
+    Saved with the policy."""
     table_creep: bool = False
     """With ``passive_face``: the face's friction lets the object slide and turn on under a
     load below its bound, at the rate MuJoCo's soft friction gives that load (measured on the
@@ -535,6 +545,7 @@ class ContactGNConfig:
         if self.coupled_face and not self.passive_face:
             raise ValueError("coupled_face couples the passive face's sliding friction and "
                              "torsion: set passive_face=true too")
+        check_face_friction(self.face_friction, self.passive_face)
         if self.pusher_face and not (self.pusher_limit and self.passive_face):
             raise ValueError("pusher_face counts the passive face's hold in the pusher limit: "
                              "set pusher_limit=true and passive_face=true too")
@@ -595,7 +606,8 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
                  dense_overlap: bool = False, passive_face: bool = False,
                  target_limit: bool = False, servo_load: bool = False,
                  contact_normals: str = "object", table_creep: bool = False,
-                 pusher_face: bool = False, coupled_face: bool = False):
+                 pusher_face: bool = False, coupled_face: bool = False,
+                 face_friction: str = "cone"):
     """The template model of an env (unwrapped DexEnv) with the given contact links;
     ``collisions`` says which other hand bodies must stay out of the object: ``all`` (every
     robot body with a collision shape), ``none``, or ``auto`` (all for a hinged object, none
@@ -613,8 +625,9 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     ``table_creep``: the passive face lets the object creep as MuJoCo's soft friction does,
     measured on the env's model with the object in its model pose; ``pusher_face``: the
     pusher limit counts the passive face's hold (needs ``passive_face``); ``coupled_face``:
-    the face's sliding friction and torsion share one bound (needs ``passive_face``; all of
-    them: see :class:`ContactGNConfig`)."""
+    the face's sliding friction and torsion share one bound (needs ``passive_face``);
+    ``face_friction``: ``cone`` or ``mujoco``, the face's friction coefficient (needs
+    ``passive_face`` for ``mujoco``; all of them: see :class:`ContactGNConfig`)."""
     import mujoco
     import torch
 
@@ -699,6 +712,10 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
         raise ValueError("coupled_face couples the passive face's sliding friction and "
                          "torsion: set passive_face=true too")
     t.coupled_face = bool(coupled_face)
+    check_face_friction(face_friction, t.passive_face)
+    #: the face's friction coefficient, or None for the residual's (the links' cone's)
+    t.face_friction = (object_table_friction(m, t.object_geoms)
+                       if face_friction == "mujoco" else None)
     t.link_torsion = bool(link_torsion)
     t.link_torsion_mu = None
     if t.link_torsion:
@@ -728,6 +745,39 @@ def template_for(env, links, dtype, collisions: str = "auto", table_pairs: int =
     t.acc_limit = t._t([margin * (ARM_ACCELERATION_LIMIT if j in mount
                                           else HAND_ACCELERATION_LIMIT) for j in act_joint])
     return t
+
+
+FACE_FRICTIONS = ("cone", "mujoco")
+
+
+def check_face_friction(value, passive_face: bool, error: type[Exception] = ValueError) -> str:
+    """``value`` if it is one of :data:`FACE_FRICTIONS` (``mujoco`` only with a passive face),
+    else ``error`` saying what is expected."""
+    if value not in FACE_FRICTIONS:
+        raise error(f"face_friction must be one of {', '.join(FACE_FRICTIONS)}, got {value!r}")
+    if value == "mujoco" and not passive_face:
+        raise error("face_friction=mujoco sets the passive face's friction: set "
+                    "passive_face=true too")
+    return value
+
+
+def object_table_friction(model, object_geoms) -> float:
+    """MuJoCo's sliding friction coefficient between the object's colliding geoms and the
+    table's (the body named ``table``), mixed as MuJoCo mixes a pair's: the geom of higher
+    ``priority`` gives it, else the larger of the two; the largest over the pairs."""
+    table = [g for g in range(model.ngeom)
+             if model.body(int(model.geom_bodyid[g])).name == "table"
+             and (model.geom_contype[g] or model.geom_conaffinity[g])]
+    if not table:
+        raise ValueError("face_friction=mujoco needs the scene's table (a body named 'table' "
+                         "with a colliding geom)")
+    mus = []
+    for a in object_geoms:
+        for b in table:
+            pa, pb = int(model.geom_priority[a]), int(model.geom_priority[b])
+            fa, fb = float(model.geom_friction[a, 0]), float(model.geom_friction[b, 0])
+            mus.append(fa if pa > pb else fb if pb > pa else max(fa, fb))
+    return max(mus)
 
 
 def _check_links(env, links) -> tuple[str, ...]:
@@ -1443,7 +1493,8 @@ def face_support(template, state, contacts, friction: float, torsion_scale: floa
     pressure acts is passive, and the tipping moment below stands for it. First the table
     pairs' horizontal forces are replaced by the friction that stops the object sliding over
     the step, given the links' horizontal forces, its length clipped to ``friction x f_n``
-    (``f_n`` the table pairs' summed normal force) and shared evenly: a proposed tangential
+    (``f_n`` the table pairs' summed normal force; ``friction`` is the template's
+    ``face_friction`` where it has one) and shared evenly: a proposed tangential
     table force at a point off the face's centre would otherwise turn the object by itself.
     Then the moment that brings the object's turn to rest over the step, given the moments
     of all the pairs' forces (at their points) and of the links'
@@ -1488,6 +1539,8 @@ def face_support(template, state, contacts, friction: float, torsion_scale: floa
         slide = slide * hold_factor(creep["slide"], length, fn, template.mass / template.dt
                                     ).unsqueeze(-1)
         length = slide.pow(2).sum(-1).add(1e-30).sqrt()
+    face = getattr(template, "face_friction", None)
+    friction = friction if face is None else face
     slide_bound = friction * fn
     inertia = rot @ template.inertia @ rot.transpose(-1, -2)
     spin_bound = (torsion_scale * friction * template.torsion_radius) * fn
@@ -1774,8 +1827,9 @@ class ContactGNPolicy(BasePolicy):
                  target_limit: bool = False,
                  servo_load: bool = False, contact_normals: str = "object",
                  table_creep: bool = False, pusher_face: bool = False,
-                 coupled_face: bool = False, **info) -> None:
+                 coupled_face: bool = False, face_friction: str = "cone", **info) -> None:
         super().__init__(**info)
+        self.face_friction = check_face_friction(face_friction, passive_face, CheckpointError)
         self.table_creep = bool(table_creep)
         if pusher_face and not (pusher_limit and passive_face):
             raise CheckpointError("pusher_face needs pusher_limit and passive_face")
@@ -1854,7 +1908,8 @@ class ContactGNPolicy(BasePolicy):
                                          contact_normals=self.contact_normals,
                                          table_creep=self.table_creep,
                                          pusher_face=self.pusher_face,
-                                         coupled_face=self.coupled_face)
+                                         coupled_face=self.coupled_face,
+                                         face_friction=self.face_friction)
         except ValueError as e:
             raise CheckpointError(f"this contact_gn policy does not fit "
                                   f"{env.spec.id if env.spec else env}: {e}") from None
@@ -2087,7 +2142,8 @@ class ContactGNPolicy(BasePolicy):
                 "contact_servo": self.contact_servo,
                 "target_limit": self.target_limit, "servo_load": self.servo_load,
                 "contact_normals": self.contact_normals, "table_creep": self.table_creep,
-                "pusher_face": self.pusher_face, "coupled_face": self.coupled_face}
+                "pusher_face": self.pusher_face, "coupled_face": self.coupled_face,
+                "face_friction": self.face_friction}
 
     @classmethod
     def _from_checkpoint(cls, manifest: dict, arrays: dict) -> ContactGNPolicy:
@@ -2128,7 +2184,8 @@ class ContactGNPolicy(BasePolicy):
                    contact_normals=str(extra.get("contact_normals", "object")),
                    table_creep=bool(extra.get("table_creep", False)),
                    pusher_face=bool(extra.get("pusher_face", False)),
-                   coupled_face=bool(extra.get("coupled_face", False)), **kw,
+                   coupled_face=bool(extra.get("coupled_face", False)),
+                   face_friction=extra.get("face_friction", "cone"), **kw,
                    **cls._common(manifest))
 
 
@@ -2179,7 +2236,7 @@ class ContactGNTrainer(Trainer):
                                          cfg.passive_face, cfg.target_limit,
                                          cfg.servo_load, cfg.contact_normals,
                                          cfg.table_creep, cfg.pusher_face,
-                                         cfg.coupled_face)
+                                         cfg.coupled_face, cfg.face_friction)
             if cfg.contact_model == "penalty" and self.template.hinge:
                 raise ValueError("contact_model='penalty' models a free box pushed by soft "
                                  "contacts; the hinged object of "
@@ -2766,6 +2823,7 @@ class ContactGNTrainer(Trainer):
                                contact_normals=cfg.contact_normals,
                                table_creep=cfg.table_creep, pusher_face=cfg.pusher_face,
                                coupled_face=cfg.coupled_face,
+                               face_friction=cfg.face_friction,
                                output_scale=cfg.output_scale,
                                velocity_scale=cfg.velocity_scale, stiffness=cfg.stiffness,
                                loss_curve=curve, **self.policy_info())
