@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -34,7 +33,7 @@ def _moved(env, t, offset, body, point):
     return d.xpos[body] + d.xmat[body].reshape(3, 3) @ point
 
 
-def test_contact_servo_moves_a_pushing_link_onto_its_proposed_point(tmp_path):
+def test_contact_servo_moves_a_pushing_link_onto_its_proposed_point(tmp_path, deployed):
     """A first fingertip proposed to push 0.1 N at a point 6 mm from where MuJoCo has the
     fingertip's own proposed point: the servo's offset takes the link's point onto the
     object's (to within a millimetre, the Jacobian's linearisation) and ``f / stiffness`` on
@@ -45,13 +44,7 @@ def test_contact_servo_moves_a_pushing_link_onto_its_proposed_point(tmp_path):
                            hidden=(8,), test_rollouts=2, contact_servo=True).fit(
         ENV, trainers.Budget(seconds=1), seed=0, progress=False)
     assert policy.contact_servo
-    env = gym.make(ENV)
-    try:
-        env.reset(seed=0)
-        base = env.unwrapped
-        policy.bind(base)
-        policy.reset()
-        policy.act(None)
+    with deployed(policy, ENV, steps=1) as base:
         t = policy.template
         state, gp, gq = policy._observe(policy._command)
         _, contacts = policy._decide(state, gp, gq)
@@ -86,7 +79,5 @@ def test_contact_servo_moves_a_pushing_link_onto_its_proposed_point(tmp_path):
         weak = _moved(base, t, policy._force_offsets(state, contacts_with(light)), body, zero)
         # under the threshold no gap is closed: the origin moves by about 0.1 mm
         assert np.linalg.norm(weak - origin) < 2e-4
-    finally:
-        env.close()
     loaded = trainers.load_policy(policy.save(tmp_path / "p"))
     assert loaded.contact_servo is True
