@@ -2101,9 +2101,9 @@ class ContactGNPolicy(BasePolicy):
                        for a, drv, r in zip(t.coupled_index, t.coupled_driver,
                                             t.coupled_ratio, strict=True)]
             bodies = [int(m.body(b).id) for b in t.link_names]
-            self._jac = (dofs, coupled, bodies, np.zeros((3, m.nv)))
-        dofs, coupled, bodies, jacp = self._jac
-        obj = int(m.body(t.object_body).id)
+            self._jac = (dofs, coupled, bodies, int(m.body(t.object_body).id),
+                         np.zeros((3, m.nv)))
+        dofs, coupled, bodies, obj, jacp = self._jac
         offset = np.zeros(t.n_joints)
         for i, body in enumerate(bodies):
             f = contacts.forces[0, i].numpy()
